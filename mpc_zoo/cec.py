@@ -1,0 +1,253 @@
+"""The receding-horizon CEC problem shared by every CEC controller.
+
+The NLP (CasADi), the successive-linearisation QPs and the cvxpy LTV-MPC all solve
+the *same* finite-horizon problem, defined once here. At step ``t`` from state ``x``,
+with ``e_i`` the error state of the predicted ``x_i`` against ``r_{t+i}``::
+
+    min  sum_{i=0}^{T-1} gamma^i [ p~_{i+1}' Q p~_{i+1} + q (1 - cos th~_{i+1})^2
+                                   + u_i' R u_i ]
+         + terminal_weight * gamma^T * ( p~_T' Q p~_T + q (1 - cos th~_T)^2 )
+         + slack_penalty * sum_i gamma^i sum_j s_{i,j}                (exact L1)
+    s.t. x_0 = x,  x_{i+1} = f(x_i, u_i),  u_min <= u_i <= u_max,
+         ||p_{i+1} - c_j|| >= r_j + margin_{i+1} - s_{i,j},  s >= 0,
+         map_min + map_margin <= p_{i+1} <= map_max - map_margin   (soft as well)
+
+The state cost is charged on the *predicted* states ``x_1 .. x_T`` (the cost of ``x_0``
+is a constant). ``margin_i`` is noise-aware by default: ``margin_sigmas`` standard
+deviations of the position noise accumulated over ``min(i, margin_growth_steps)``
+steps, so that a one-step noise excursion toward an obstacle stays outside it with high
+probability. The slack keeps every instance feasible when noise has already pushed the
+robot inside the margin.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+
+from mpc_zoo.model import (
+    FloatArray,
+    Problem,
+    _as_matrix,
+    error_state,
+    obstacle_distances,
+    reference,
+    reference_window,
+    rollout_nominal,
+    step,
+    wrap_angle,
+)
+
+
+@dataclass(frozen=True)
+class CECSettings:
+    """Settings of the finite-horizon CEC problem (shared by all CEC controllers)."""
+
+    horizon: int = 15
+    """Prediction horizon T in steps."""
+    Q: tuple[tuple[float, float], tuple[float, float]] | None = None
+    """Position-error weight (2x2, positive definite); None takes the problem's."""
+    R: tuple[tuple[float, float], tuple[float, float]] | None = None
+    """Control weight (2x2, positive definite); None takes the problem's."""
+    q: float | None = None
+    """Heading-error weight of ``q (1 - cos th~)^2``; None takes the problem's."""
+    gamma: float | None = None
+    """Discount factor in (0, 1]; None takes the problem's."""
+    terminal_weight: float = 0.0
+    """Extra weight on the state cost of x_T (times gamma^T): a cheap stand-in for the
+    cost-to-go beyond the horizon. 0 is the seed report's choice (no terminal cost)."""
+    margin: float | None = None
+    """Fixed obstacle safety margin in metres; None makes it noise-aware (see below)."""
+    margin_sigmas: float = 4.0
+    """Noise-aware margin: this many standard deviations of the accumulated position noise."""
+    margin_growth_steps: int = 1
+    """Noise accumulates over min(i, this) steps for predicted state i (1 = one step)."""
+    slack_penalty: float = 1000.0
+    """Weight of the exact L1 penalty on constraint violation (per metre)."""
+    map_margin: float = 0.0
+    """Keep predicted positions this far inside the map bounds (metres)."""
+
+    def __post_init__(self) -> None:
+        if int(self.horizon) != self.horizon or self.horizon < 1:
+            raise ValueError(f"horizon must be a positive integer, got {self.horizon!r}")
+        object.__setattr__(self, "horizon", int(self.horizon))
+        if self.Q is not None:
+            object.__setattr__(self, "Q", _as_matrix(self.Q, 2, "Q"))
+        if self.R is not None:
+            object.__setattr__(self, "R", _as_matrix(self.R, 2, "R"))
+        if self.q is not None and (not math.isfinite(self.q) or self.q <= 0):
+            raise ValueError(f"q must be > 0, got {self.q!r}")
+        if self.gamma is not None and not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
+        for name in ("terminal_weight", "margin_sigmas", "map_margin"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value!r}")
+        if self.margin is not None and (not math.isfinite(self.margin) or self.margin < 0):
+            raise ValueError(f"margin must be >= 0 or None, got {self.margin!r}")
+        if (
+            int(self.margin_growth_steps) != self.margin_growth_steps
+            or self.margin_growth_steps < 1
+        ):
+            raise ValueError(
+                f"margin_growth_steps must be a positive integer, got {self.margin_growth_steps!r}"
+            )
+        if not math.isfinite(self.slack_penalty) or self.slack_penalty <= 0:
+            raise ValueError(f"slack_penalty must be > 0, got {self.slack_penalty!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def replace(self, **changes: Any) -> CECSettings:
+        return replace(self, **changes)
+
+
+PRESETS: dict[str, CECSettings] = {
+    # The seed report's values: Q = R = I, q = 1, gamma = 0.95, T = 15, no terminal cost.
+    "seed": CECSettings(),
+    # Tuned (see README, "Tuned weights"): position error weighs more than effort, so the
+    # robot keeps pace with the reference instead of trading lag for speed cost.
+    "tuned": CECSettings(
+        Q=((10.0, 0.0), (0.0, 10.0)),
+        R=((0.1, 0.0), (0.0, 0.1)),
+        q=5.0,
+        terminal_weight=5.0,
+    ),
+}
+DEFAULT_PRESET = "tuned"
+
+
+def resolve_settings(preset: str | CECSettings | None = None, **overrides: Any) -> CECSettings:
+    """A :class:`CECSettings` from a preset name (or instance) and field overrides."""
+    if preset is None:
+        preset = DEFAULT_PRESET
+    if isinstance(preset, CECSettings):
+        base = preset
+    else:
+        try:
+            base = PRESETS[preset]
+        except KeyError:
+            raise ValueError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}") from None
+    known = {f.name for f in fields(CECSettings)}
+    unknown = set(overrides) - known
+    if unknown:
+        raise ValueError(
+            f"unknown CEC setting(s) {sorted(unknown)}; settings: {', '.join(sorted(known))}"
+        )
+    return replace(base, **overrides) if overrides else base
+
+
+@dataclass(frozen=True)
+class CECWeights:
+    """Numeric weights resolved against a problem."""
+
+    Q: FloatArray
+    R: FloatArray
+    q: float
+    gamma: float
+    horizon: int
+    terminal_weight: float
+    slack_penalty: float
+
+    @property
+    def discounts(self) -> FloatArray:
+        """gamma^i for i = 0 .. T-1 (weights of stage i: u_i and x_{i+1})."""
+        return self.gamma ** np.arange(self.horizon)
+
+    @property
+    def terminal_discount(self) -> float:
+        return float(self.terminal_weight * self.gamma**self.horizon)
+
+
+def weights(problem: Problem, settings: CECSettings) -> CECWeights:
+    return CECWeights(
+        Q=np.array(settings.Q if settings.Q is not None else problem.Q, dtype=float),
+        R=np.array(settings.R if settings.R is not None else problem.R, dtype=float),
+        q=float(settings.q if settings.q is not None else problem.q),
+        gamma=float(settings.gamma if settings.gamma is not None else problem.gamma),
+        horizon=settings.horizon,
+        terminal_weight=settings.terminal_weight,
+        slack_penalty=settings.slack_penalty,
+    )
+
+
+def weighted_state_cost(w: CECWeights, errors: FloatArray) -> FloatArray:
+    """``p~' Q p~ + q (1 - cos th~)^2`` with the CEC weights, vectorised."""
+    p = errors[..., :2]
+    return np.einsum("...i,ij,...j->...", p, w.Q, p) + w.q * (1.0 - np.cos(errors[..., 2])) ** 2
+
+
+def margins(problem: Problem, settings: CECSettings) -> FloatArray:
+    """Obstacle margin for the predicted states x_1 .. x_T, shape (T,)."""
+    steps = np.minimum(np.arange(1, settings.horizon + 1), settings.margin_growth_steps)
+    if settings.margin is not None:
+        return np.full(settings.horizon, float(settings.margin))
+    sigma_xy = 0.5 * (problem.sigma[0] + problem.sigma[1])
+    return settings.margin_sigmas * sigma_xy * np.sqrt(steps)
+
+
+def horizon_references(problem: Problem, t: int, horizon: int) -> FloatArray:
+    """References r_{t} .. r_{t+T}, shape (T+1, 3)."""
+    return reference_window(problem, t, horizon + 1)
+
+
+def feasible_guess(
+    problem: Problem, settings: CECSettings, t: int, x: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """A dynamically feasible first guess: the course's proportional law rolled out on
+    the noise-free model. Returns ``(states (T+1, 3), controls (T, 2))``."""
+    T = settings.horizon
+    states = np.empty((T + 1, 3))
+    controls = np.empty((T, 2))
+    states[0] = x
+    for i in range(T):
+        ref = reference(problem, t + i)
+        v = 0.55 * np.hypot(ref[0] - states[i, 0], ref[1] - states[i, 1])
+        omega = float(wrap_angle(ref[2] - states[i, 2]))
+        controls[i] = np.clip([v, omega], problem.u_lower, problem.u_upper)
+        states[i + 1] = step(problem, states[i], controls[i])
+    return states, controls
+
+
+def constraint_violation(problem: Problem, settings: CECSettings, states: FloatArray) -> FloatArray:
+    """Violation (>= 0) of the obstacle constraints by states x_1 .. x_T, shape (T, n_obs)."""
+    d = obstacle_distances(problem, states[1:])
+    return np.maximum(0.0, margins(problem, settings)[:, None] - d)
+
+
+def objective(
+    problem: Problem,
+    settings: CECSettings,
+    t: int,
+    x: FloatArray,
+    controls: FloatArray,
+    include_penalty: bool = True,
+) -> float:
+    """The CEC objective of the module docstring for a control sequence (noise-free
+    rollout from ``x``); with ``include_penalty`` the L1 obstacle penalty is added at the
+    least slack that makes the obstacle constraints hold."""
+    w = weights(problem, settings)
+    controls = np.asarray(controls, dtype=float).reshape(settings.horizon, 2)
+    states = rollout_nominal(problem, x, controls)
+    errors = error_state(problem, np.arange(t + 1, t + settings.horizon + 1), states[1:])
+    state_terms = weighted_state_cost(w, errors)
+    stage = state_terms + np.einsum("ti,ij,tj->t", controls, w.R, controls)
+    total = float(np.sum(w.discounts * stage) + w.terminal_discount * state_terms[-1])
+    if include_penalty:
+        viol = constraint_violation(problem, settings, states).sum(axis=1)
+        total += float(w.slack_penalty * np.sum(w.discounts * viol))
+    return total
+
+
+def obstacle_halfspace(
+    center: FloatArray, radius: float, point: FloatArray
+) -> tuple[FloatArray, float]:
+    """The half-space ``n' p >= b`` tangent to the circle (``center``, ``radius``) at the
+    projection of ``point`` onto it. ``point`` at the centre takes the +x normal."""
+    diff = np.asarray(point, dtype=float)[:2] - np.asarray(center, dtype=float)
+    norm = float(np.hypot(diff[0], diff[1]))
+    normal = diff / norm if norm > 1e-9 else np.array([1.0, 0.0])
+    return normal, float(normal @ center + radius)

@@ -1,0 +1,23 @@
+"""The built-in controllers, in the order studies list them.
+
+One entry per registered name. Each method's module owns its own entries below, so
+adding a backend touches only its block.
+"""
+
+from __future__ import annotations
+
+from mpc_zoo.controllers.registry import ControllerSpec, register
+
+
+def register_builtin() -> None:
+    entries: list[ControllerSpec] = [
+        # -- course baseline -----------------------------------------------------------
+        ControllerSpec(
+            name="baseline-p",
+            factory="mpc_zoo.controllers.baseline:ProportionalController",
+            description="the course's proportional controller (PROBLEM.md)",
+            family="baseline",
+        ),
+    ]
+    for entry in entries:
+        register(entry, overwrite=True)

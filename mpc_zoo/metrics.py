@@ -1,0 +1,125 @@
+"""Per-run metrics, as PROBLEM.md's "How results are scored" lists them."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from mpc_zoo.controllers.base import Status
+from mpc_zoo.model import (
+    error_state,
+    noise_floor,
+    outside_map,
+    signed_distance,
+    stage_cost,
+    wrap_angle,
+)
+
+if TYPE_CHECKING:
+    from mpc_zoo.simulate import Rollout
+
+METRIC_COLUMNS: dict[str, str] = {
+    "course_error_trans": "float64",
+    "course_error_rot": "float64",
+    "aligned_error_trans": "float64",
+    "aligned_error_rot": "float64",
+    "rms_pos_error": "float64",
+    "max_pos_error": "float64",
+    "discounted_cost": "float64",
+    "collision_steps": "int64",
+    "max_penetration": "float64",
+    "min_clearance": "float64",
+    "outside_map_steps": "int64",
+    "controls_outside_u": "int64",
+    "n_ok": "int64",
+    "n_fallback": "int64",
+    "n_failed": "int64",
+    "step_time_first": "float64",
+    "step_time_median": "float64",
+    "step_time_p95": "float64",
+    "step_time_max": "float64",
+    "step_time_mean": "float64",
+    "solve_time_median": "float64",
+    "solve_time_p95": "float64",
+    "solve_time_max": "float64",
+    "build_time_median": "float64",
+    "build_time_total": "float64",
+    "iterations_mean": "float64",
+    "iterations_max": "int64",
+    "setup_time": "float64",
+    "peak_memory_mb": "float64",
+    "noise_floor": "float64",
+}
+"""Every metric :func:`rollout_metrics` returns, with its dtype (the study schema)."""
+
+
+def rollout_metrics(rollout: Rollout) -> dict[str, float]:
+    """Compute every metric of :data:`METRIC_COLUMNS` for one rollout."""
+    problem = rollout.problem
+    n = rollout.n_steps
+    states = rollout.states
+    refs = rollout.references
+    nxt = states[1 : n + 1]
+
+    # Course error compares x_{t+1} with r_t; aligned error with r_{t+1}.
+    course_trans = np.linalg.norm(nxt[:, :2] - refs[:n, :2], axis=1)
+    course_rot = np.abs(wrap_angle(nxt[:, 2] - refs[:n, 2]))
+    aligned_trans = np.linalg.norm(nxt[:, :2] - refs[1 : n + 1, :2], axis=1)
+    aligned_rot = np.abs(wrap_angle(nxt[:, 2] - refs[1 : n + 1, 2]))
+
+    errors = error_state(problem, np.arange(n), states[:n])
+    discounts = problem.gamma ** np.arange(n)
+    discounted = float(np.sum(discounts * stage_cost(problem, errors, rollout.controls)))
+
+    clearance = signed_distance(problem, nxt)
+    statuses = [r.status for r in rollout.results]
+    step_times = np.array([r.step_time for r in rollout.results])
+    solve_times = np.array([r.solve_time for r in rollout.results])
+    build_times = np.array([r.build_time for r in rollout.results])
+    iterations = np.array([r.iterations for r in rollout.results if r.iterations >= 0])
+
+    return {
+        "course_error_trans": float(course_trans.sum()),
+        "course_error_rot": float(course_rot.sum()),
+        "aligned_error_trans": float(aligned_trans.sum()),
+        "aligned_error_rot": float(aligned_rot.sum()),
+        "rms_pos_error": float(np.sqrt(np.mean(aligned_trans**2))),
+        "max_pos_error": float(aligned_trans.max()),
+        "discounted_cost": discounted,
+        "collision_steps": int(np.sum(clearance < 0.0)),
+        "max_penetration": float(max(0.0, -clearance.min())),
+        "min_clearance": float(clearance.min()),
+        "outside_map_steps": int(np.sum(outside_map(problem, nxt))),
+        "controls_outside_u": int(sum(r.clipped for r in rollout.results)),
+        "n_ok": int(sum(s == Status.OK for s in statuses)),
+        "n_fallback": int(sum(s == Status.FALLBACK for s in statuses)),
+        "n_failed": int(sum(s == Status.FAILED for s in statuses)),
+        "step_time_first": float(step_times[0]),
+        "step_time_median": float(np.median(step_times)),
+        "step_time_p95": float(np.percentile(step_times, 95)),
+        "step_time_max": float(step_times.max()),
+        "step_time_mean": float(step_times.mean()),
+        "solve_time_median": float(np.median(solve_times)),
+        "solve_time_p95": float(np.percentile(solve_times, 95)),
+        "solve_time_max": float(solve_times.max()),
+        "build_time_median": float(np.median(build_times)),
+        "build_time_total": float(build_times.sum()),
+        "iterations_mean": float(iterations.mean()) if iterations.size else float("nan"),
+        "iterations_max": int(iterations.max()) if iterations.size else -1,
+        "setup_time": float(rollout.setup_info.get("setup_time", 0.0)),
+        "peak_memory_mb": float(rollout.setup_info.get("peak_memory", 0.0)) / 2**20,
+        "noise_floor": noise_floor(problem) * rollout.noise_scale
+        if rollout.noise_mode != "off"
+        else 0.0,
+    }
+
+
+def percentiles(values: np.ndarray) -> dict[str, float]:
+    """Median, p95 and max: the figures every benchmark prints."""
+    values = np.asarray(values, dtype=float)
+    return {
+        "median": float(np.median(values)),
+        "p95": float(np.percentile(values, 95)),
+        "max": float(values.max()),
+    }

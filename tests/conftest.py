@@ -1,0 +1,23 @@
+"""Shared fixtures: the course problem and the list of controllers to test."""
+
+from __future__ import annotations
+
+import pytest
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo.model import Problem
+
+# Settings that keep a controller quick in the contract tests (for example a tiny GPI
+# grid); every other controller is tested with its registered defaults.
+FAST_SETTINGS: dict[str, dict[str, object]] = {}
+
+ALL_CONTROLLERS = controllers.available(include_benchmark=True)
+
+
+@pytest.fixture
+def problem() -> Problem:
+    return Problem()
+
+
+def make_fast(name: str, problem: Problem | None = None) -> controllers.Controller:
+    return controllers.make(name, problem=problem, **FAST_SETTINGS.get(name, {}))
