@@ -18,6 +18,14 @@ def register_builtin() -> None:
             description="the course's proportional controller (PROBLEM.md)",
             family="baseline",
         ),
+        # -- CEC as a full NLP (mpc_zoo.controllers.nlp) ---------------------------------
+        # (nlp block)
+        # -- CEC by successive linearisation (mpc_zoo.controllers.sqp) ------------------
+        # (sqp block)
+        # -- CEC as cvxpy LTV-MPC (mpc_zoo.controllers.ltv_cvxpy) -----------------------
+        # (ltv block)
+        # -- GPI on the discretised MDP (mpc_zoo.controllers.gpi) -----------------------
+        # (gpi block)
     ]
     for entry in entries:
         register(entry, overwrite=True)
