@@ -1,0 +1,111 @@
+"""Tracking check: closed-loop error and safety of controllers over a range of seeds.
+
+The acceptance figure of every controller issue ("mean aligned error over seeds 0-19,
+zero steps inside an obstacle") comes from here::
+
+    python -m studies.tracking nlp-ipopt rti-osqp --seeds 0-19
+    python -m studies.tracking gpi --seeds 0-19 --set grid=fine
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import pandas as pd
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo.simulate import NOISE_MODES, simulate
+
+REPORTED = [
+    "aligned_error_trans",
+    "aligned_error_rot",
+    "course_error_trans",
+    "course_error_rot",
+    "rms_pos_error",
+    "collision_steps",
+    "min_clearance",
+    "n_fallback",
+    "n_failed",
+    "step_time_median",
+]
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-19"``, ``"3,5,8"`` or ``"10"`` to a list of seeds."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        if "-" in part.strip()[1:]:
+            lo, hi = part.split("-", 1)
+            seeds.extend(range(int(lo), int(hi) + 1))
+        else:
+            seeds.append(int(part))
+    return seeds
+
+
+def parse_settings(pairs: list[str]) -> dict[str, Any]:
+    settings: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise ValueError(f"--set takes key=value, got {pair!r}")
+        try:
+            settings[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            settings[key] = value
+    return settings
+
+
+def _one_run(name: str, seed: int, noise: str, settings: dict[str, Any]) -> dict[str, Any]:
+    rollout = simulate(controllers.make(name, **settings), seed=seed, noise=noise)
+    return {"controller": name, "seed": seed, **rollout.metrics()}
+
+
+def evaluate(
+    names: list[str],
+    seeds: list[int],
+    noise: str = "crn",
+    settings: dict[str, Any] | None = None,
+    jobs: int = 1,
+) -> pd.DataFrame:
+    """One row per (controller, seed) with every metric of the core."""
+    settings = settings or {}
+    tasks = [(n, s, noise, settings) for n in names for s in seeds]
+    if jobs > 1:
+        with ProcessPoolExecutor(jobs) as pool:
+            rows = list(pool.map(_one_run, *zip(*tasks, strict=True)))
+    else:
+        rows = [_one_run(*task) for task in tasks]
+    return pd.DataFrame(rows)
+
+
+def summarise(table: pd.DataFrame) -> pd.DataFrame:
+    grouped = table.groupby("controller", sort=False)
+    summary = grouped[REPORTED].mean()
+    summary["collision_steps"] = grouped["collision_steps"].sum()
+    summary["min_clearance"] = grouped["min_clearance"].min()
+    summary["aligned_error_trans_std"] = grouped["aligned_error_trans"].std()
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("controllers", nargs="+")
+    parser.add_argument("--seeds", default="0-19")
+    parser.add_argument("--noise", default="crn", choices=NOISE_MODES)
+    parser.add_argument("--set", nargs="*", default=[], help="controller settings key=value")
+    parser.add_argument("--jobs", type=int, default=1)
+    args = parser.parse_args(argv)
+    table = evaluate(
+        args.controllers, parse_seeds(args.seeds), args.noise, parse_settings(args.set), args.jobs
+    )
+    with pd.option_context("display.width", 200, "display.max_columns", 30):
+        print(summarise(table).T.to_string(float_format=lambda v: f"{v:.4g}"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
