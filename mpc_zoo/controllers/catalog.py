@@ -23,7 +23,25 @@ def register_builtin() -> None:
         # -- CEC by successive linearisation (mpc_zoo.controllers.sqp) ------------------
         # (sqp block)
         # -- CEC as cvxpy LTV-MPC (mpc_zoo.controllers.ltv_cvxpy) -----------------------
-        # (ltv block)
+        ControllerSpec(
+            name="ltv-osqp",
+            factory="mpc_zoo.controllers.ltv_cvxpy:LTVController",
+            description="CEC as a DPP-compiled cvxpy LTV-MPC QP (shifted-plan linearisation), OSQP",
+            family="cec-ltv",
+            requires=("cvxpy", "osqp"),
+            settings={"solver": "OSQP"},
+            install_hint="pip install cvxpy osqp",
+        ),
+        ControllerSpec(
+            name="ltv-clarabel",
+            factory="mpc_zoo.controllers.ltv_cvxpy:LTVController",
+            description="CEC as a DPP-compiled cvxpy LTV-MPC QP (shifted-plan linearisation), "
+            "Clarabel",
+            family="cec-ltv",
+            requires=("cvxpy", "clarabel"),
+            settings={"solver": "CLARABEL"},
+            install_hint="pip install cvxpy clarabel",
+        ),
         # -- GPI on the discretised MDP (mpc_zoo.controllers.gpi) -----------------------
         # (gpi block)
     ]
