@@ -25,6 +25,7 @@ multiplied elementwise into the state columns, which keeps the compiled paramete
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Any, ClassVar
 
 import cvxpy as cp
@@ -75,10 +76,8 @@ def fitting_solvers() -> list[str]:
 
 def check_solver(solver: str) -> str:
     """The canonical (upper-case) cvxpy name of ``solver``; ValueError if it does not fit."""
-    if not isinstance(solver, str):
-        raise ValueError(f"solver must be a cvxpy solver name, got {solver!r}")
-    name = solver.upper()
     fits = fitting_solvers()
+    name = solver.upper() if isinstance(solver, str) else None
     if name not in fits:
         raise ValueError(
             f"solver {solver!r} is not an installed cvxpy solver that fits this QP; "
@@ -266,7 +265,9 @@ class LTVController(Controller):
             + penalty
         )
         self.cvx_problem = cp.Problem(cp.Minimize(cost), constraints)
-        self._vars = {"x": x_all, "u": u}
+        self._vars = {"x": x_all, "u": u, "map_slack": map_slack}
+        if n_obs:
+            self._vars["obstacle_slack"] = obs_slack
         self._pack = pack
         self._a_entries, self._b_entries = a_entries, b_entries
         self._compiled = False
@@ -389,7 +390,10 @@ class LTVController(Controller):
         message = ""
         solve_start = time.perf_counter()
         try:
-            self.cvx_problem.solve(**solve_kwargs)
+            with warnings.catch_warnings():
+                # cvxpy warns on inaccurate solutions; the status is handled below instead.
+                warnings.simplefilter("ignore", UserWarning)
+                self.cvx_problem.solve(**solve_kwargs)
             status = str(self.cvx_problem.status)
         except SolverError as exc:
             status = "solver_error"
