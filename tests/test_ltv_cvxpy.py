@@ -253,14 +253,14 @@ def test_cvxpy_qp_matches_the_sqp_qp_on_the_same_linearisation() -> None:
     x = _x_near_obstacle()
     problem = Problem()
     ltv = LTVController(problem, solver_options=TIGHT_OSQP)
-    other = sqp.SQPController(problem, **_tight_sqp_settings(sqp))
-    for t in (0, 5):
+    # Tight tolerances on both sides (an interior-point QP on the SQP side), so that the
+    # comparison measures the formulations, not solver round-off.
+    other = sqp.SQPController(problem, backend="clarabel", qp_tol=1e-10)
+    for t in (0, 5, 40):
         states, controls = feasible_guess(problem, ltv.settings, t, x)
         a = ltv.solve_linearised(t, x, states, controls)
         b = other.solve_linearised(t, x, states, controls)
         assert a.status == Status.OK and b.status == Status.OK
-        np.testing.assert_allclose(a.control, b.control, atol=1e-4)
-
-
-def _tight_sqp_settings(sqp: object) -> dict[str, object]:
-    return {}
+        # Measured agreement is ~1e-7; 1e-6 leaves room for solver round-off only.
+        np.testing.assert_allclose(a.control, b.control, atol=1e-6)
+        np.testing.assert_allclose(a.plan_controls, b.plan_controls, atol=1e-6)
