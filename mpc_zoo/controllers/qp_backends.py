@@ -1,0 +1,514 @@
+"""Sparse QP backends with a fixed sparsity pattern, filled with numbers at every solve.
+
+The QP is held in OSQP's form::
+
+    min 1/2 z' P z + q' z   s.t.   l <= A z <= u
+
+with ``P`` given by its upper-triangular entries. :class:`QPStructure` fixes, once, the
+coordinates (row, column) of every entry of ``P`` and ``A`` and which rows are equalities
+or one-sided; a solve passes only the numeric values in that triplet order. Each backend
+precomputes, at set-up, a gather index (and a sign) from the triplet values into the data
+array of its own CSC matrices, so a solve costs one numpy gather per matrix and no sparse
+matrix construction:
+
+- ``osqp``: OSQP 1.x, ``setup`` once, then ``update(Px=, Ax=, q=, l=, u=)`` and an explicit
+  warm start;
+- ``clarabel``: Clarabel's ``DefaultSolver`` once (presolve off so that data updates are
+  allowed), then ``update(P=, q=, A=, b=)``; equality rows go to a zero cone, the finite
+  sides of the other rows to the nonnegative cone;
+- any solver :mod:`qpsolvers` knows (daqp, piqp, proxqp, highs, quadprog, ecos, scs, ...)
+  through ``qpsolvers.solve_problem`` with ``G z <= h``, ``A_eq z = b`` assembled into
+  pre-built CSC matrices (converted to dense for the dense-only solvers).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+NATIVE_BACKENDS: tuple[str, ...] = ("osqp", "clarabel")
+
+# Dense active-set solvers that need a positive definite P (the slack columns of the CEC QP
+# have no curvature): they get this proximal term on the diagonal, small enough that the
+# solution moves far less than the tolerance the backends are compared at.
+PD_REGULARISATION: dict[str, float] = {"quadprog": 1e-9, "daqp": 1e-9}
+
+# How each qpsolvers backend takes a tolerance (solvers absent here run at their defaults;
+# the active-set ones, daqp and quadprog, solve to machine precision anyway).
+_QPSOLVERS_TOLERANCE: dict[str, tuple[str, ...]] = {
+    "osqp": ("eps_abs", "eps_rel"),
+    "scs": ("eps_abs", "eps_rel"),
+    "proxqp": ("eps_abs", "eps_rel"),
+    "piqp": ("eps_abs", "eps_rel"),
+    "clarabel": ("tol_gap_abs", "tol_gap_rel", "tol_feas"),
+    "ecos": ("abstol", "reltol", "feastol"),
+    "highs": ("primal_feasibility_tolerance", "dual_feasibility_tolerance"),
+}
+
+
+def installed_backends() -> list[str]:
+    """Every backend name usable here: the native OSQP and Clarabel adapters (when their
+    modules are installed) and every solver in ``qpsolvers.available_solvers``."""
+    names = [n for n in NATIVE_BACKENDS if importlib.util.find_spec(n) is not None]
+    if importlib.util.find_spec("qpsolvers") is not None:
+        import qpsolvers
+
+        names.extend(n for n in qpsolvers.available_solvers if n not in names)
+    return names
+
+
+@dataclass(frozen=True)
+class QPStructure:
+    """The fixed shape of the QP: triplet coordinates of ``P`` (upper) and ``A``."""
+
+    n: int
+    m: int
+    P_rows: IntArray
+    P_cols: IntArray
+    A_rows: IntArray
+    A_cols: IntArray
+    equality: NDArray[np.bool_]
+    """Rows with ``l == u`` at every solve."""
+    lower_finite: NDArray[np.bool_]
+    upper_finite: NDArray[np.bool_]
+
+    def __post_init__(self) -> None:
+        if np.any(self.P_rows > self.P_cols):
+            raise ValueError("P triplets must be upper-triangular (row <= col)")
+        for name, rows, cols, n_rows in (
+            ("P", self.P_rows, self.P_cols, self.n),
+            ("A", self.A_rows, self.A_cols, self.m),
+        ):
+            if rows.shape != cols.shape:
+                raise ValueError(f"{name} rows and cols must have the same shape")
+            if rows.size and (rows.min() < 0 or rows.max() >= n_rows or cols.max() >= self.n):
+                raise ValueError(f"{name} triplets out of range")
+            keys = rows * self.n + cols
+            if np.unique(keys).size != keys.size:
+                raise ValueError(f"{name} triplets must not repeat an entry")
+
+    @property
+    def nnz_P(self) -> int:
+        return int(self.P_rows.size)
+
+    @property
+    def nnz_A(self) -> int:
+        return int(self.A_rows.size)
+
+
+@dataclass
+class QPData:
+    """Numeric values of one QP instance, in the triplet order of its structure."""
+
+    P_vals: FloatArray
+    q: FloatArray
+    A_vals: FloatArray
+    l: FloatArray
+    u: FloatArray
+
+
+@dataclass
+class QPResult:
+    """What a backend returns for one solve."""
+
+    x: FloatArray | None
+    ok: bool
+    status: str
+    iterations: int = -1
+    solve_time: float = 0.0
+    """The solver's own time where it reports one, otherwise wall time around the call."""
+    prep_time: float = 0.0
+    """Time the adapter spent converting data into the solver's format."""
+    y: FloatArray | None = None
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+def csc_gather(
+    n_rows: int, n_cols: int, rows: IntArray, cols: IntArray
+) -> tuple[IntArray, IntArray, IntArray]:
+    """CSC ``(indptr, indices)`` of the triplets and the gather ``order`` such that
+    ``data = values[order]``; entries are sorted by column, then row."""
+    order = np.lexsort((rows, cols)).astype(np.int64)
+    indices = rows[order].astype(np.int64)
+    counts = np.bincount(cols, minlength=n_cols)
+    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return indptr, indices, order
+
+
+def _csc(n_rows: int, n_cols: int, rows: IntArray, cols: IntArray) -> tuple[Any, IntArray]:
+    """A scipy CSC matrix with the triplets' pattern (data zero) and its gather order."""
+    from scipy import sparse
+
+    indptr, indices, order = csc_gather(n_rows, n_cols, rows, cols)
+    matrix = sparse.csc_matrix(
+        (np.zeros(order.size), indices, indptr), shape=(n_rows, n_cols), copy=False
+    )
+    matrix.has_sorted_indices = True
+    return matrix, order
+
+
+def _inequality_stack(structure: QPStructure) -> tuple[IntArray, IntArray, FloatArray, IntArray]:
+    """Rows of ``G z <= h`` from the finite sides of the non-equality rows.
+
+    Returns the triplet source index, the G row and sign of every G entry, and for every
+    G row the original row it comes from (its sign is +1 for upper, -1 for lower rows)."""
+    eq = structure.equality
+    upper_rows = np.flatnonzero(structure.upper_finite & ~eq)
+    lower_rows = np.flatnonzero(structure.lower_finite & ~eq)
+    g_row_of_upper = np.full(structure.m, -1)
+    g_row_of_upper[upper_rows] = np.arange(upper_rows.size)
+    g_row_of_lower = np.full(structure.m, -1)
+    g_row_of_lower[lower_rows] = upper_rows.size + np.arange(lower_rows.size)
+    src_parts, row_parts, sign_parts = [], [], []
+    for g_row_of, sign in ((g_row_of_upper, 1.0), (g_row_of_lower, -1.0)):
+        k = np.flatnonzero(g_row_of[structure.A_rows] >= 0)
+        src_parts.append(k)
+        row_parts.append(g_row_of[structure.A_rows[k]])
+        sign_parts.append(np.full(k.size, sign))
+    source_rows = np.concatenate([upper_rows, lower_rows])
+    return (
+        np.concatenate(src_parts),
+        np.concatenate(row_parts),
+        np.concatenate(sign_parts),
+        source_rows,
+    )
+
+
+class QPBackend(ABC):
+    """A QP solver bound to one :class:`QPStructure`."""
+
+    name: str = "backend"
+
+    def __init__(self, structure: QPStructure, tol: float, max_iter: int) -> None:
+        if not math.isfinite(tol) or tol <= 0:
+            raise ValueError(f"qp_tol must be > 0, got {tol!r}")
+        if int(max_iter) != max_iter or max_iter < 1:
+            raise ValueError(f"qp_max_iter must be a positive integer, got {max_iter!r}")
+        self.structure = structure
+        self.tol = float(tol)
+        self.max_iter = int(max_iter)
+        self.warm_x: FloatArray | None = None
+        self.warm_y: FloatArray | None = None
+
+    def set_warm_start(self, x: FloatArray | None, y: FloatArray | None = None) -> None:
+        """Primal (and dual) guess for the next solve; backends that cannot use it ignore it."""
+        self.warm_x = x
+        self.warm_y = y
+
+    @abstractmethod
+    def solve(self, data: QPData) -> QPResult:
+        """Solve the QP with these values."""
+
+
+class OSQPBackend(QPBackend):
+    """OSQP 1.x: one ``setup``, then ``update`` of the numeric arrays and a warm start."""
+
+    name = "osqp"
+
+    def __init__(
+        self,
+        structure: QPStructure,
+        tol: float = 1e-4,
+        max_iter: int = 4000,
+        polish: bool | None = None,
+    ) -> None:
+        super().__init__(structure, tol, max_iter)
+        import osqp
+
+        self._osqp = osqp
+        self._P, self._P_order = _csc(structure.n, structure.n, structure.P_rows, structure.P_cols)
+        self._A, self._A_order = _csc(structure.m, structure.n, structure.A_rows, structure.A_cols)
+        self._infinity = float(osqp.constant("OSQP_INFTY"))
+        self._solver: Any = None
+        # Polishing (a reduced KKT solve on the guessed active set) is what makes OSQP
+        # exact when a tight tolerance is asked for; at real-time tolerances it costs time.
+        self.polish = bool(polish) if polish is not None else self.tol <= 1e-6
+        self._solved = getattr(osqp, "SolverStatus", None)
+
+    def _setup(self, data: QPData) -> None:
+        self._P.data[:] = data.P_vals[self._P_order]
+        self._A.data[:] = data.A_vals[self._A_order]
+        solver = self._osqp.OSQP()
+        solver.setup(
+            self._P,
+            data.q,
+            self._A,
+            np.maximum(data.l, -self._infinity),
+            np.minimum(data.u, self._infinity),
+            verbose=False,
+            eps_abs=self.tol,
+            eps_rel=self.tol,
+            eps_prim_inf=min(1e-5, self.tol),
+            eps_dual_inf=min(1e-5, self.tol),
+            max_iter=self.max_iter,
+            polishing=self.polish,
+            polish_refine_iter=5,
+            warm_starting=True,
+            # Checking convergence every 5 ADMM iterations (default 25) stops a warm-started
+            # solve soon after it has converged; the residual check is cheap at this size.
+            check_termination=5,
+        )
+        self._solver = solver
+
+    def solve(self, data: QPData) -> QPResult:
+        start = time.perf_counter()
+        if self._solver is None:
+            self._setup(data)
+        else:
+            self._solver.update(
+                Px=data.P_vals[self._P_order],
+                Ax=data.A_vals[self._A_order],
+                q=data.q,
+                l=np.maximum(data.l, -self._infinity),
+                u=np.minimum(data.u, self._infinity),
+            )
+        if self.warm_x is not None:
+            if self.warm_y is not None:
+                self._solver.warm_start(x=self.warm_x, y=self.warm_y)
+            else:
+                self._solver.warm_start(x=self.warm_x)
+        prep = time.perf_counter() - start
+        result = self._solver.solve(raise_error=False)
+        info = result.info
+        status = str(info.status)
+        # "solved inaccurate" met the looser inaccurate-tolerances: still a usable step.
+        ok = info.status_val in (
+            self._osqp.SolverStatus.OSQP_SOLVED,
+            self._osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+        )
+        x = np.array(result.x, dtype=float) if result.x is not None else None
+        y = np.array(result.y, dtype=float) if result.y is not None else None
+        if x is None or not np.all(np.isfinite(x)):
+            ok = False
+        return QPResult(
+            x=x,
+            ok=ok,
+            status=status,
+            iterations=int(info.iter),
+            solve_time=float(info.solve_time + info.polish_time),
+            prep_time=prep,
+            y=y,
+            extra={"rho_updates": float(info.rho_updates)},
+        )
+
+
+class ClarabelBackend(QPBackend):
+    """Clarabel (interior point): one ``DefaultSolver``, then data updates in place."""
+
+    name = "clarabel"
+
+    def __init__(self, structure: QPStructure, tol: float = 1e-7, max_iter: int = 200) -> None:
+        super().__init__(structure, tol, max_iter)
+        import clarabel
+
+        self._clarabel = clarabel
+        eq_rows = np.flatnonzero(structure.equality)
+        eq_pos = np.full(structure.m, -1)
+        eq_pos[eq_rows] = np.arange(eq_rows.size)
+        k_eq = np.flatnonzero(eq_pos[structure.A_rows] >= 0)
+        g_src, g_rows, g_sign, g_source_rows = _inequality_stack(structure)
+        n_eq = eq_rows.size
+        src = np.concatenate([k_eq, g_src])
+        rows = np.concatenate([eq_pos[structure.A_rows[k_eq]], n_eq + g_rows])
+        self._sign_all = np.concatenate([np.ones(k_eq.size), g_sign])
+        self._A, order = _csc(n_eq + g_source_rows.size, structure.n, rows, structure.A_cols[src])
+        self._A_src = src[order]
+        self._A_sign = self._sign_all[order]
+        self._P, self._P_order = _csc(structure.n, structure.n, structure.P_rows, structure.P_cols)
+        self._eq_rows = eq_rows
+        n_upper = int(np.count_nonzero(structure.upper_finite & ~structure.equality))
+        self._ub_rows = g_source_rows[:n_upper]
+        self._lb_rows = g_source_rows[n_upper:]
+        self._cones = [clarabel.ZeroConeT(int(n_eq)), clarabel.NonnegativeConeT(int(g_source_rows.size))]
+        self._solver: Any = None
+
+    def _b(self, data: QPData) -> FloatArray:
+        return np.concatenate([data.u[self._eq_rows], data.u[self._ub_rows], -data.l[self._lb_rows]])
+
+    def solve(self, data: QPData) -> QPResult:
+        start = time.perf_counter()
+        P_data = data.P_vals[self._P_order]
+        A_data = data.A_vals[self._A_src] * self._A_sign
+        b = self._b(data)
+        if self._solver is None:
+            settings = self._clarabel.DefaultSettings()
+            settings.verbose = False
+            # Data updates are refused when presolve may have removed rows or when
+            # structural zeros were dropped; both stay off so the pattern is fixed.
+            settings.presolve_enable = False
+            settings.input_sparse_dropzeros = False
+            settings.max_iter = self.max_iter
+            settings.tol_gap_abs = self.tol
+            settings.tol_gap_rel = self.tol
+            settings.tol_feas = self.tol
+            settings.tol_ktratio = min(1e-6, self.tol)
+            self._P.data[:] = P_data
+            self._A.data[:] = A_data
+            self._solver = self._clarabel.DefaultSolver(
+                self._P, data.q, self._A, b, self._cones, settings
+            )
+        else:
+            self._solver.update(P=P_data, q=data.q, A=A_data, b=b)
+        prep = time.perf_counter() - start
+        solution = self._solver.solve()
+        status = str(solution.status)
+        ok = status in ("Solved", "AlmostSolved")
+        x = np.array(solution.x, dtype=float)
+        if not np.all(np.isfinite(x)):
+            ok = False
+        return QPResult(
+            x=x,
+            ok=ok,
+            status=status,
+            iterations=int(solution.iterations),
+            solve_time=float(solution.solve_time),
+            prep_time=prep,
+        )
+
+
+class QPSolversBackend(QPBackend):
+    """Any solver known to :mod:`qpsolvers`, through ``qpsolvers.solve_problem``."""
+
+    def __init__(
+        self, structure: QPStructure, solver: str, tol: float = 1e-7, max_iter: int = 4000
+    ) -> None:
+        super().__init__(structure, tol, max_iter)
+        import qpsolvers
+
+        if solver not in qpsolvers.available_solvers:
+            raise ValueError(
+                f"unknown or uninstalled QP backend {solver!r}; installed: "
+                f"{', '.join(installed_backends())}"
+            )
+        self._qpsolvers = qpsolvers
+        self.name = solver
+        self._dense = solver not in qpsolvers.sparse_solvers
+        # qpsolvers wants the full symmetric P: mirror the strict upper triangle.
+        off = structure.P_rows != structure.P_cols
+        rows = np.concatenate([structure.P_rows, structure.P_cols[off]])
+        cols = np.concatenate([structure.P_cols, structure.P_rows[off]])
+        src = np.concatenate([np.arange(structure.nnz_P), np.flatnonzero(off)])
+        self._reg = PD_REGULARISATION.get(solver, 0.0)
+        if self._reg:
+            diag_missing = np.setdiff1d(np.arange(structure.n), structure.P_rows[~off])
+            rows = np.concatenate([rows, diag_missing])
+            cols = np.concatenate([cols, diag_missing])
+            src = np.concatenate([src, np.full(diag_missing.size, -1)])
+        self._P, order = _csc(structure.n, structure.n, rows, cols)
+        self._P_src = src[order]
+        self._P_diag = np.flatnonzero(rows[order] == cols[order])
+        eq_rows = np.flatnonzero(structure.equality)
+        eq_pos = np.full(structure.m, -1)
+        eq_pos[eq_rows] = np.arange(eq_rows.size)
+        k_eq = np.flatnonzero(eq_pos[structure.A_rows] >= 0)
+        self._Aeq, order = _csc(
+            eq_rows.size, structure.n, eq_pos[structure.A_rows[k_eq]], structure.A_cols[k_eq]
+        )
+        self._Aeq_src = k_eq[order]
+        g_src, g_rows, g_sign, g_source_rows = _inequality_stack(structure)
+        self._G, order = _csc(g_source_rows.size, structure.n, g_rows, structure.A_cols[g_src])
+        self._G_src = g_src[order]
+        self._G_sign = g_sign[order]
+        n_upper = int(np.count_nonzero(structure.upper_finite & ~structure.equality))
+        self._eq_rows = eq_rows
+        self._ub_rows = g_source_rows[:n_upper]
+        self._lb_rows = g_source_rows[n_upper:]
+        keys = _QPSOLVERS_TOLERANCE.get(solver, ())
+        self._kwargs: dict[str, Any] = {key: self.tol for key in keys}
+        if solver in ("osqp", "scs", "proxqp", "piqp", "ecos", "clarabel"):
+            self._kwargs["max_iter" if solver != "ecos" else "max_iters"] = self.max_iter
+        if solver == "osqp":
+            self._kwargs["polishing"] = self.tol <= 1e-6
+
+    def solve(self, data: QPData) -> QPResult:
+        start = time.perf_counter()
+        P_vals = np.concatenate([data.P_vals, [0.0]])  # index -1 reads the added zero
+        self._P.data[:] = P_vals[self._P_src]
+        if self._reg:
+            self._P.data[self._P_diag] += self._reg
+        self._Aeq.data[:] = data.A_vals[self._Aeq_src]
+        self._G.data[:] = data.A_vals[self._G_src] * self._G_sign
+        h = np.concatenate([data.u[self._ub_rows], -data.l[self._lb_rows]])
+        b = data.u[self._eq_rows]
+        if self._dense:
+            P: Any = self._P.toarray()
+            G: Any = self._G.toarray()
+            Aeq: Any = self._Aeq.toarray()
+        else:
+            P, G, Aeq = self._P, self._G, self._Aeq
+        problem = self._qpsolvers.Problem(P, data.q, G, h, Aeq, b)
+        prep = time.perf_counter() - start
+        start = time.perf_counter()
+        try:
+            solution = self._qpsolvers.solve_problem(problem, solver=self.name, **self._kwargs)
+        except Exception as exc:  # a solver error is a failed QP, not a crash of the step
+            return QPResult(
+                x=None,
+                ok=False,
+                status=f"error: {type(exc).__name__}: {exc}",
+                solve_time=time.perf_counter() - start,
+                prep_time=prep,
+            )
+        elapsed = time.perf_counter() - start
+        x = solution.x
+        ok = bool(solution.found) and x is not None and bool(np.all(np.isfinite(x)))
+        extra = solution.extras if isinstance(solution.extras, dict) else {}
+        iterations = _iterations_from_extras(extra)
+        return QPResult(
+            x=np.asarray(x, dtype=float) if x is not None else None,
+            ok=ok,
+            status="found" if ok else "not found",
+            iterations=iterations,
+            solve_time=elapsed,
+            prep_time=prep,
+        )
+
+
+def _iterations_from_extras(extras: dict[str, Any]) -> int:
+    """The iteration count from a qpsolvers ``Solution.extras``, where the solver gives one."""
+    for key in ("iter", "iterations", "num_iter", "iter_count"):
+        if key in extras:
+            try:
+                return int(extras[key])
+            except (TypeError, ValueError):
+                pass
+    info = extras.get("info")
+    for attr in ("iter", "iterations", "niter"):
+        if info is not None and hasattr(info, attr):
+            try:
+                return int(getattr(info, attr))
+            except (TypeError, ValueError):
+                pass
+    return -1
+
+
+def make_backend(
+    name: str, structure: QPStructure, tol: float | None = None, max_iter: int | None = None
+) -> QPBackend:
+    """The backend called ``name`` for ``structure``; unknown or uninstalled names raise
+    :class:`ValueError` listing the installed ones."""
+    installed = installed_backends()
+    if not isinstance(name, str) or name not in installed:
+        raise ValueError(
+            f"unknown or uninstalled QP backend {name!r}; installed: {', '.join(installed)}"
+        )
+    kwargs: dict[str, Any] = {}
+    if tol is not None:
+        kwargs["tol"] = tol
+    if max_iter is not None:
+        kwargs["max_iter"] = max_iter
+    if name == "osqp":
+        return OSQPBackend(structure, **kwargs)
+    if name == "clarabel":
+        return ClarabelBackend(structure, **kwargs)
+    return QPSolversBackend(structure, name, **kwargs)
