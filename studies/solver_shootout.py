@@ -1,0 +1,368 @@
+"""The solver shootout: every controller side by side on the course problem.
+
+    python -m studies.solver_shootout                  # every available controller, 10 seeds
+    python -m studies.solver_shootout --quick          # smoke run: 2 seeds, 40 steps
+    python -m studies.solver_shootout --controllers baseline-p nlp-ipopt --seeds 0-4
+    python -m studies.solver_shootout --resume         # finish an interrupted study
+    python -m studies.solver_shootout --list           # controllers and scenarios
+
+Writes ``<out>/solver_shootout_runs.csv`` (one row per run, appended as runs finish),
+``<out>/solver_shootout_steps.parquet`` (one row per step), ``..._summary.csv``, the
+figures (PNG and PDF) and the report ``<out>/solver_shootout.md``.
+Exit codes: 0 done (failed runs are rows in the table, not an error), 2 bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import importlib.util
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo.model import noise_floor
+from mpc_zoo.simulate import NOISE_MODES
+from studies import plots
+from studies.report import course_reproduction, environment, write_report
+from studies.runner import (
+    DASK_INSTALL_HINT,
+    EXECUTORS,
+    SCENARIOS,
+    RunStore,
+    StudyConfig,
+    StudyResult,
+    run_study,
+    scenario,
+)
+from studies.tracking import parse_seeds
+
+QUICK_SEEDS = (0, 1)
+QUICK_STEPS = 40
+DEFAULT_RUN_TIMEOUT_S = 1800.0
+
+
+class UsageError(ValueError):
+    """Bad command-line input: reported with exit code 2."""
+
+
+def parse_controller_settings(pairs: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """``["rti-osqp:horizon=10", ...]`` to ``{"rti-osqp": {"horizon": 10}}``."""
+    settings: dict[str, dict[str, Any]] = {}
+    for pair in pairs:
+        target, colon, assignment = pair.partition(":")
+        key, equals, value = assignment.partition("=")
+        if not colon or not equals or not target or not key:
+            raise UsageError(f"--set takes CONTROLLER:KEY=VALUE, got {pair!r}")
+        try:
+            parsed: Any = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            parsed = value
+        settings.setdefault(target, {})[key] = parsed
+    return settings
+
+
+def split_names(values: Sequence[str] | None) -> list[str] | None:
+    if values is None:
+        return None
+    names = [n.strip() for value in values for n in value.split(",") if n.strip()]
+    return names or None
+
+
+def check_controllers(names: Sequence[str]) -> None:
+    known = controllers.registered()
+    installed = controllers.available(include_benchmark=True)
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise UsageError(
+            f"unknown controller(s): {', '.join(unknown)}; available: {', '.join(installed)}"
+        )
+    missing = [n for n in names if n not in installed]
+    if missing:
+        hints = [
+            f"{n} ({controllers.spec(n).install_hint or 'a required package is missing'})"
+            for n in missing
+        ]
+        raise UsageError(f"controller(s) not installed here: {'; '.join(hints)}")
+
+
+def listing() -> str:
+    lines = ["controllers (default order; * = not installed here, b = benchmark-only):"]
+    installed = set(controllers.available(include_benchmark=True))
+    for name in controllers.registered():
+        entry = controllers.spec(name)
+        flag = ("*" if name not in installed else " ") + ("b" if entry.benchmark_only else " ")
+        lines.append(f"  {flag} {name:<22} {entry.family:<10} {entry.description}")
+    lines.append("scenarios:")
+    for name, scen in SCENARIOS.items():
+        lines.append(f"    {name:<22} {scen.description}")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m studies.solver_shootout",
+        description="Run every controller on the same seeds and write tables, figures and a "
+        "Markdown report.",
+        epilog="Exit codes: 0 done, 2 bad arguments.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--controllers",
+        nargs="+",
+        metavar="NAME",
+        help="controllers to run (space or comma separated; default: every available one)",
+    )
+    parser.add_argument("--seeds", default=None, help="seeds, e.g. 0-9 or 3,5,8 (default 0-9)")
+    parser.add_argument("--scenario", default="course", help=f"one of {', '.join(SCENARIOS)}")
+    parser.add_argument("--noise", default="crn", choices=NOISE_MODES, help="noise mode")
+    parser.add_argument("--steps", type=int, default=None, help="episode length (default 240)")
+    parser.add_argument("--out", type=Path, default=None, help="output folder (default results)")
+    parser.add_argument(
+        "--jobs", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)"
+    )
+    parser.add_argument(
+        "--executor",
+        default="auto",
+        choices=("auto", *EXECUTORS),
+        help="auto: process when --jobs > 1, else serial; dask needs " + DASK_INSTALL_HINT,
+    )
+    parser.add_argument(
+        "--dask-scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="existing dask scheduler, e.g. tcp://host:8786 (default: a LocalCluster)",
+    )
+    parser.add_argument(
+        "--run-timeout",
+        type=float,
+        default=DEFAULT_RUN_TIMEOUT_S,
+        help="seconds after which a dask run is recorded failed (default %(default)g)",
+    )
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"smoke run: seeds {QUICK_SEEDS[0]}-{QUICK_SEEDS[-1]}, {QUICK_STEPS} steps, "
+        "output in <out>/quick",
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="run only runs missing from the table"
+    )
+    parser.add_argument(
+        "--retry-failed", action="store_true", help="with --resume: rerun failed runs too"
+    )
+    parser.add_argument("--list", action="store_true", help="list controllers and scenarios")
+    parser.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="CONTROLLER:KEY=VALUE",
+        help="controller settings, e.g. rti-osqp:horizon=10",
+    )
+    parser.add_argument(
+        "--preset",
+        default=None,
+        help="CEC settings preset (seed or tuned) for every controller that takes one",
+    )
+    parser.add_argument("--plot-seed", type=int, default=None, help="seed of the trajectory plot")
+    parser.add_argument(
+        "--gif",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="CONTROLLER",
+        help="also write a GIF of one rollout (default: the first controller)",
+    )
+    parser.add_argument("--no-plots", action="store_true", help="tables and report only")
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> StudyConfig:
+    names = split_names(args.controllers)
+    if names is not None:
+        check_controllers(names)
+    elif not controllers.available():
+        raise UsageError("no controller is available here")
+    try:
+        seeds = parse_seeds(args.seeds) if args.seeds is not None else None
+    except ValueError as exc:
+        raise UsageError(f"--seeds: cannot read {args.seeds!r} ({exc})") from exc
+    if args.quick:
+        seeds = seeds if seeds is not None else list(QUICK_SEEDS)
+    n_steps = args.steps if args.steps is not None else (QUICK_STEPS if args.quick else None)
+    try:
+        scenario(args.scenario)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
+    if args.jobs < 1:
+        raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
+    executor = args.executor
+    if executor == "auto":
+        executor = "process" if args.jobs > 1 else "serial"
+    if executor == "dask" and importlib.util.find_spec("distributed") is None:
+        raise UsageError(f"--executor dask needs dask.distributed: `{DASK_INSTALL_HINT}`")
+    if args.preset is not None:
+        from mpc_zoo.cec import PRESETS
+
+        if args.preset not in PRESETS:
+            raise UsageError(f"unknown preset {args.preset!r}; presets: {', '.join(PRESETS)}")
+    settings = parse_controller_settings(args.set)
+    chosen = names if names is not None else controllers.available()
+    stray = [n for n in settings if n not in chosen]
+    if stray:
+        raise UsageError(f"--set names controller(s) not in this study: {', '.join(stray)}")
+    if args.resume is False and args.retry_failed:
+        raise UsageError("--retry-failed only makes sense with --resume")
+    out = args.out if args.out is not None else Path("results")
+    if args.quick:
+        out = out / "quick"
+    try:
+        return StudyConfig(
+            controllers=tuple(names) if names is not None else None,
+            seeds=tuple(seeds) if seeds is not None else tuple(range(10)),
+            scenario=args.scenario,
+            noise_mode=args.noise,
+            n_steps=n_steps,
+            settings=settings,
+            preset=args.preset,
+            executor=executor,
+            jobs=args.jobs,
+            out_dir=out,
+            run_timeout_s=args.run_timeout,
+            dask_scheduler=args.dask_scheduler,
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
+
+
+def config_lines(config: StudyConfig, result: StudyResult) -> list[str]:
+    scen = scenario(config.scenario)
+    noise_mode = scen.noise_mode or config.noise_mode
+    return [
+        f"scenario `{scen.name}`: {scen.description} (plant noise scale {scen.noise_scale:g})",
+        f"noise mode `{noise_mode}` (crn: every controller meets the same noise per seed)",
+        f"seeds {', '.join(str(s) for s in config.seeds)}; {config.steps()} steps per episode "
+        f"(dt = {scen.problem.dt:g} s)",
+        f"controllers: {', '.join(f'`{n}`' for n in config.controller_names())}",
+        f"preset: `{config.preset}`" if config.preset else "preset: each controller's default",
+        f"executor `{config.executor}` with {config.jobs} job(s); {result.new_runs} run(s) "
+        f"computed now, {len(result.runs) - result.new_runs} kept from an earlier run (--resume)",
+        "timings are wall-clock on a shared machine: compare ratios, not absolute values",
+    ]
+
+
+def write_outputs(
+    result: StudyResult,
+    out_dir: Path,
+    name: str = "solver_shootout",
+    make_plots: bool = True,
+    plot_seed: int | None = None,
+    gif: str | None = None,
+) -> dict[str, Path]:
+    """The separate writing step: summary CSV, figures, optional GIF and the report."""
+    config = result.config
+    scen = scenario(config.scenario)
+    problem = dataclasses.replace(scen.problem, n_steps=config.steps())
+    noise_off = (scen.noise_mode or config.noise_mode) == "off"
+    summary = result.summary()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}
+    summary_path = out_dir / f"{name}_summary.csv"
+    summary.to_csv(summary_path)
+    written["summary"] = summary_path
+    figures: dict[str, Path] = {}
+    order = list(summary.index)
+    ok_steps = result.steps
+    if make_plots and not ok_steps.empty:
+        seed = plot_seed if plot_seed is not None else int(config.seeds[0])
+        if seed not in set(ok_steps["seed"]):
+            seed = int(sorted(ok_steps["seed"].unique())[0])
+        figures[f"Trajectories, seed {seed}"] = plots.plot_trajectories(
+            ok_steps, problem, out_dir, seed=seed, order=order, stem=f"{name}_trajectories"
+        )[0]
+        figures["Position error over time"] = plots.plot_position_error(
+            ok_steps,
+            problem,
+            out_dir,
+            order=order,
+            noise_scale=0.0 if noise_off else scen.noise_scale,
+            stem=f"{name}_position_error",
+        )[0]
+        figures["Step and solve time distributions"] = plots.plot_time_distributions(
+            ok_steps, out_dir, order=order, stem=f"{name}_step_times"
+        )[0]
+        floor = 0.0 if noise_off else noise_floor(problem) * scen.noise_scale
+        figures["Aligned error against median step time"] = plots.plot_error_vs_time(
+            result.runs, summary, out_dir, floor=floor, stem=f"{name}_error_vs_time"
+        )[0]
+        if gif is not None:
+            target = gif or order[0]
+            if target not in set(ok_steps["controller"]):
+                raise UsageError(f"--gif: no steps of controller {target!r} in this study")
+            gif_path = out_dir / f"{name}_{target}_seed{seed}.gif"
+            plots.animate_rollout(ok_steps, problem, gif_path, target, seed)
+            figures[f"Animation: {target}, seed {seed}"] = gif_path
+    written.update({f"figure:{k}": v for k, v in figures.items()})
+    report_path = out_dir / f"{name}.md"
+    write_report(
+        report_path,
+        title="mpc_zoo solver shootout",
+        summary=summary,
+        runs=result.runs,
+        config_lines=config_lines(config, result),
+        controller_info=result.controller_info,
+        figures=figures,
+        problem=problem,
+        noise_scale=scen.noise_scale,
+        noise_off=noise_off,
+        env=environment(),
+        reproduction=course_reproduction(),
+        elapsed_s=result.elapsed_s,
+    )
+    written["report"] = report_path
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.list:
+        print(listing())
+        return 0
+    try:
+        config = config_from_args(args)
+        if args.gif:
+            chosen = config.controller_names()
+            if args.gif not in chosen:
+                raise UsageError(f"--gif {args.gif!r} is not one of this study's controllers")
+    except UsageError as exc:
+        parser.error(str(exc))  # exits 2 with the usage line and the message
+    start = time.perf_counter()
+    store = RunStore(config.out_dir, config.name, write_steps=config.write_steps)
+    result = run_study(
+        config, store=store, resume=args.resume, retry_failed=args.retry_failed, progress=True
+    )
+    written = write_outputs(
+        result,
+        config.out_dir,
+        name=config.name,
+        make_plots=not args.no_plots,
+        plot_seed=args.plot_seed,
+        gif=args.gif,
+    )
+    failed = int((result.runs["status"] == "failed").sum())
+    print(
+        f"{len(result.runs)} runs ({result.new_runs} new, {failed} failed) in "
+        f"{time.perf_counter() - start:.1f} s; tables {store.runs_path}, {store.steps_path}; "
+        f"report {written['report']}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
