@@ -49,10 +49,14 @@ from mpc_zoo.model import FloatArray, Problem, jacobians, rollout_nominal, step
 # branch-and-bound wrapper of ECOS for integer programs.
 _EXCLUDED_SOLVERS = frozenset({"ECOS_BB"})
 
-# Defaults per backend (user solver_options override them). cvxpy's own OSQP defaults
-# (eps 1e-5, polishing on first setup) are kept; polishing after each refactorisation
-# is left to cvxpy too, so these stay empty unless a measurement says otherwise.
-_DEFAULT_SOLVER_OPTIONS: dict[str, dict[str, Any]] = {}
+# Defaults per backend (user solver_options override them). OSQP: a fixed rho-adaptation
+# interval, because OSQP 1.x's default (0) adapts rho on a timer, which makes iteration
+# counts and solutions depend on machine load; eps 1e-4 without polishing tracks as well
+# as cvxpy's eps 1e-5 with polishing on seed 10 (aligned error 20.25 both) and is faster
+# (studies.bench_cvxpy --tricks).
+_DEFAULT_SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
+    "OSQP": {"eps_abs": 1e-4, "eps_rel": 1e-4, "polishing": False, "adaptive_rho_interval": 25},
+}
 
 # Solvers whose cvxpy interface reuses the previous solution as a starting point.
 _WARM_STARTABLE = frozenset({"OSQP", "SCS", "PIQP", "PROXQP", "DAQP", "HIGHS"})
@@ -376,7 +380,11 @@ class LTVController(Controller):
             raise ValueError("nominal_states and nominal_controls must be finite")
 
         fill_start = time.perf_counter()
-        self._fill_parameters(t, x, nominal_states, nominal_controls)
+        # Dynamics and cost are 2*pi-periodic in the heading, which grows without bound over
+        # an episode: solving with the heading recentred near zero keeps the QP data small.
+        turns = 2.0 * np.pi * np.round(x[2] / (2.0 * np.pi))
+        shift = np.array([0.0, 0.0, turns])
+        self._fill_parameters(t, x - shift, nominal_states - shift, nominal_controls)
         build_time = time.perf_counter() - fill_start
 
         first_solve = not self._compiled
@@ -428,7 +436,7 @@ class LTVController(Controller):
             and np.all(np.isfinite(X_all))
             and np.all(np.isfinite(U))
         ):
-            plan_states = np.vstack([x, X_all[1:]])
+            plan_states = np.vstack([x, X_all[1:] + shift])
             plan_controls = np.clip(U, self.problem.u_lower, self.problem.u_upper)
             return StepResult(
                 control=plan_controls[0].copy(),

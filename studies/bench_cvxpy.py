@@ -1,0 +1,205 @@
+"""Benchmark of the cvxpy LTV-MPC: compile once, then re-solve from parameters.
+
+One full episode (default seed 10) per registered ``ltv-*`` backend. Printed per backend:
+
+- ``compile``: cvxpy's own compilation time of the first solve (the DPP compile, which
+  builds the parameter-to-problem-data map), also as the median over ``--compiles`` fresh
+  controllers; ``first step``: the whole first control step (compile, solver setup, solve);
+- re-solve, steps 1..N-1: the controller's step time (median / p95 / max), the wall time of
+  ``problem.solve`` alone, and that split into the solver's own reported time and cvxpy's
+  overhead (parameter map, data hand-over, unpacking the solution);
+- tracking and status, as a check that the fast path still solves the problem.
+
+``--tricks`` repeats the OSQP episode with cvxpy's canonicalisation backends and OSQP
+options, to show what each costs or saves::
+
+    python -m studies.bench_cvxpy
+    python -m studies.bench_cvxpy --tricks
+    python -m studies.bench_cvxpy --backends ltv-osqp --seed 3
+
+Timings on a shared 2-core machine are noisy; compare rows of one run, not across runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import Counter
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo.controllers.base import Controller
+from mpc_zoo.model import Problem
+from mpc_zoo.simulate import simulate
+
+TARGET_COMPILE_MS = 30.0
+TARGET_RESOLVE_MEDIAN_MS = 3.0
+
+TRICKS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "cvxpy's OSQP defaults": {
+        "solver_options": {
+            "eps_abs": 1e-5,
+            "eps_rel": 1e-5,
+            "polishing": True,
+            "adaptive_rho_interval": 0,
+        }
+    },
+    "eps 1e-5": {"solver_options": {"eps_abs": 1e-5, "eps_rel": 1e-5}},
+    "polishing": {"solver_options": {"polishing": True}},
+    "canon SCIPY": {"canon_backend": "SCIPY"},
+    "canon CPP": {"canon_backend": "CPP"},
+    "canon COO": {"canon_backend": "COO"},
+}
+
+
+def ltv_backends() -> list[str]:
+    return [name for name in controllers.available() if name.startswith("ltv-")]
+
+
+def _ms(values: np.ndarray) -> dict[str, float]:
+    return {
+        "median": 1e3 * float(np.median(values)),
+        "p95": 1e3 * float(np.percentile(values, 95)),
+        "max": 1e3 * float(np.max(values)),
+    }
+
+
+def compile_times(name: str, settings: dict[str, Any], repeats: int) -> list[float]:
+    """cvxpy compile time of the first solve of ``repeats`` fresh controllers (s)."""
+    x0 = np.array(Problem().x0)
+    times = []
+    for _ in range(repeats):
+        ctrl = controllers.make(name, **settings)
+        ctrl.step(0, x0)
+        times.append(ctrl.setup_info["setup_time"])
+    return times
+
+
+def bench_one(name: str, seed: int, settings: dict[str, Any], repeats: int) -> dict[str, Any]:
+    ctrl: Controller = controllers.make(name, **settings)
+    rollout = simulate(ctrl, seed=seed)
+    results = rollout.results
+    later = results[1:]
+    step = np.array([r.step_time for r in later])
+    solve_wall = np.array([r.info["solve_wall"] for r in later])
+    solver = np.array([r.solve_time for r in later])
+    overhead = np.array([r.info["cvxpy_overhead"] for r in later])
+    param_map = np.array([r.info["cvxpy_compile"] for r in later])
+    fill = np.array([r.build_time for r in later])
+    iterations = np.array([r.iterations for r in later])
+    metrics = rollout.metrics()
+    compiles = compile_times(name, settings, repeats) if repeats else []
+    return {
+        "backend": name,
+        "construct_ms": 1e3 * rollout.setup_info["construct_time"],
+        "compile_ms": 1e3 * rollout.setup_info["setup_time"],
+        "compile_median_ms": 1e3 * float(np.median(compiles)) if compiles else float("nan"),
+        "first_step_ms": 1e3 * results[0].step_time,
+        **{f"step_{k}_ms": v for k, v in _ms(step).items()},
+        **{f"solve_wall_{k}_ms": v for k, v in _ms(solve_wall).items()},
+        "solver_median_ms": 1e3 * float(np.median(solver)),
+        "solver_p95_ms": 1e3 * float(np.percentile(solver, 95)),
+        "overhead_median_ms": 1e3 * float(np.median(overhead)),
+        "overhead_p95_ms": 1e3 * float(np.percentile(overhead, 95)),
+        "param_map_median_ms": 1e3 * float(np.median(param_map)),
+        "fill_median_ms": 1e3 * float(np.median(fill)),
+        "iterations_median": float(np.median(iterations)),
+        "statuses": dict(Counter(r.solver_status for r in results)),
+        "aligned_error_trans": metrics["aligned_error_trans"],
+        "aligned_error_rot": metrics["aligned_error_rot"],
+        "collision_steps": metrics["collision_steps"],
+        "n_fallback": metrics["n_fallback"],
+        "n_failed": metrics["n_failed"],
+    }
+
+
+def print_report(rows: list[dict[str, Any]], label: str) -> None:
+    frame = pd.DataFrame(rows).set_index(label)
+    pd.set_option("display.width", 200)
+    print("\n-- one-off cost (ms): cvxpy compile at the first solve, whole first step")
+    print(
+        frame[["construct_ms", "compile_ms", "compile_median_ms", "first_step_ms"]].to_string(
+            float_format="%.2f"
+        )
+    )
+    print("\n-- re-solve per step, steps 1..N-1 (ms): controller step / problem.solve wall")
+    cols = [f"step_{k}_ms" for k in ("median", "p95", "max")]
+    cols += [f"solve_wall_{k}_ms" for k in ("median", "p95", "max")]
+    print(frame[cols].to_string(float_format="%.3f"))
+    print("\n-- inside problem.solve (ms): solver's own time vs cvxpy overhead; our fill")
+    cols = [
+        "solver_median_ms",
+        "solver_p95_ms",
+        "overhead_median_ms",
+        "overhead_p95_ms",
+        "param_map_median_ms",
+        "fill_median_ms",
+        "iterations_median",
+    ]
+    print(frame[cols].to_string(float_format="%.3f"))
+    print("\n-- tracking check")
+    cols = [
+        "aligned_error_trans",
+        "aligned_error_rot",
+        "collision_steps",
+        "n_fallback",
+        "n_failed",
+        "statuses",
+    ]
+    print(frame[cols].to_string(float_format="%.2f"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, default=10)
+    parser.add_argument("--backends", nargs="*", default=None, help="default: every ltv-*")
+    parser.add_argument(
+        "--compiles", type=int, default=5, help="fresh controllers timed for the compile median"
+    )
+    parser.add_argument("--tricks", action="store_true", help="also time cvxpy/OSQP variants")
+    args = parser.parse_args(argv)
+
+    names = args.backends or ltv_backends()
+    unknown = [n for n in names if n not in ltv_backends()]
+    if unknown:
+        parser.error(f"not an available ltv backend: {unknown}; available: {ltv_backends()}")
+    # One throw-away solve so that first-use costs of the process (imports, lazily built
+    # tables inside cvxpy and the solvers) are not charged to the first backend's compile.
+    compile_times(names[0], {}, 1)
+
+    print(f"cvxpy LTV-MPC benchmark, seed {args.seed}, {Problem().n_steps} steps")
+    rows = [bench_one(name, args.seed, {}, args.compiles) for name in names]
+    print_report(rows, "backend")
+
+    if args.tricks:
+        trick_rows = []
+        for label, settings in TRICKS.items():
+            row = bench_one("ltv-osqp", args.seed, settings, args.compiles)
+            row["variant"] = label
+            trick_rows.append(row)
+        print("\n== ltv-osqp variants")
+        print_report(trick_rows, "variant")
+
+    osqp = next((r for r in rows if r["backend"] == "ltv-osqp"), None)
+    if osqp is not None:
+        compile_ms = osqp["compile_median_ms"]
+        if not np.isfinite(compile_ms):
+            compile_ms = osqp["compile_ms"]
+        compile_ok = "met" if compile_ms <= TARGET_COMPILE_MS else "MISSED"
+        median_ms = osqp["step_median_ms"]
+        median_ok = "met" if median_ms <= TARGET_RESOLVE_MEDIAN_MS else "MISSED"
+        print(
+            f"\ntargets (ltv-osqp): compile {compile_ms:.1f} ms "
+            f"(target <= {TARGET_COMPILE_MS:.0f}: {compile_ok}), "
+            f"re-solve step median {median_ms:.2f} ms "
+            f"(target <= {TARGET_RESOLVE_MEDIAN_MS:.0f}: {median_ok})"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
