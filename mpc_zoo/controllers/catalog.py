@@ -42,8 +42,54 @@ def register_builtin() -> None:
             settings={"solver": "CLARABEL"},
             install_hint="pip install cvxpy clarabel",
         ),
+        ControllerSpec(
+            name="ltv-scs",
+            factory="mpc_zoo.controllers.ltv_cvxpy:LTVController",
+            description="CEC as a DPP-compiled cvxpy LTV-MPC QP (shifted-plan linearisation), SCS",
+            family="cec-ltv",
+            requires=("cvxpy", "scs"),
+            settings={"solver": "SCS"},
+            install_hint="pip install cvxpy scs",
+        ),
+        ControllerSpec(
+            name="ltv-ecos",
+            factory="mpc_zoo.controllers.ltv_cvxpy:LTVController",
+            description="CEC as a DPP-compiled cvxpy LTV-MPC QP (shifted-plan linearisation), "
+            "ECOS (as an SOCP)",
+            family="cec-ltv",
+            requires=("cvxpy", "ecos"),
+            settings={"solver": "ECOS"},
+            install_hint="pip install cvxpy ecos",
+        ),
         # -- GPI on the discretised MDP (mpc_zoo.controllers.gpi) -----------------------
-        # (gpi block)
+        ControllerSpec(
+            name="gpi",
+            factory="mpc_zoo.controllers.gpi:GPIController",
+            description="policy iteration on the seed grid (100x21x21x10, 6x11 controls); "
+            "the policy's control at the nearest grid point",
+            family="gpi",
+            requires=("scipy", "tqdm"),
+            settings={"preset": "seed", "lookahead": False},
+        ),
+        ControllerSpec(
+            name="gpi-lookahead",
+            factory="mpc_zoo.controllers.gpi:GPIController",
+            description="policy iteration on the seed grid; one-step lookahead on the "
+            "interpolated value over 11x21 controls",
+            family="gpi",
+            requires=("scipy", "tqdm"),
+            settings={"preset": "seed", "lookahead": True},
+        ),
+        ControllerSpec(
+            name="gpi-fine",
+            factory="mpc_zoo.controllers.gpi:GPIController",
+            description="policy iteration on the fine grid (100x31x31x21, 11x21 controls) "
+            "with one-step lookahead",
+            family="gpi",
+            requires=("scipy", "tqdm"),
+            settings={"preset": "fine", "lookahead": True},
+            benchmark_only=True,
+        ),
     ]
     for entry in entries:
         register(entry, overwrite=True)
