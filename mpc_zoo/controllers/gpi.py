@@ -1,0 +1,165 @@
+"""The GPI controller: a solved error-state MDP (:mod:`mpc_zoo.gpi`) used in closed loop.
+
+Two ways to turn the grid solution into a control for a continuous error state:
+
+- ``lookahead=False``: the policy's control at the nearest grid point (heading wrapped).
+- ``lookahead=True``: a one-step lookahead on the value function over a finer control
+  set, ``argmin_u l(e, u) + gamma E[V_{t+1}(e')]``, where the expectation over the noise
+  uses the MDP's own 1-D kernels at the continuous mean ``error_step(t, e, u)``. For the
+  default "smoothed" kernel that is the exact Gaussian expectation of the multilinearly
+  interpolated value function (heading wrapped), so the lookahead is the MDP's Bellman
+  operator evaluated off the grid.
+"""
+
+from __future__ import annotations
+
+import time
+import tracemalloc
+from typing import Any
+
+import numpy as np
+
+from mpc_zoo.controllers.base import Controller, Status, StepResult
+from mpc_zoo.gpi import (
+    GPISettings,
+    SolvedMDP,
+    axis_weights,
+    load_or_solve,
+    nearest_index,
+    resolve_settings,
+)
+from mpc_zoo.model import FloatArray, Problem, control_cost, error_state, error_step
+
+
+class GPIController(Controller):
+    """Control from the solved time-periodic error-state MDP."""
+
+    name = "gpi"
+
+    def __init__(
+        self,
+        problem: Problem | None = None,
+        preset: str | GPISettings = "seed",
+        lookahead: bool = False,
+        lookahead_controls: tuple[int, int] = (11, 21),
+        cache: bool = True,
+        progress: bool | None = None,
+        **settings: Any,
+    ) -> None:
+        super().__init__(problem)
+        self.settings = resolve_settings(preset, **settings)
+        if not isinstance(lookahead, bool | np.bool_):
+            raise ValueError(f"lookahead must be a bool, got {lookahead!r}")
+        try:
+            n_v, n_w = (int(n) for n in lookahead_controls)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(
+                f"lookahead_controls must be two integers, got {lookahead_controls!r}"
+            ) from exc
+        if n_v < 2 or n_w < 2:
+            raise ValueError(f"lookahead_controls must be >= 2 each, got {lookahead_controls!r}")
+        self.lookahead = bool(lookahead)
+        self.lookahead_controls = (n_v, n_w)
+        self.cache = bool(cache)
+        self.progress = progress
+        self._setup()
+
+    # -- set-up --------------------------------------------------------------------------
+    def _setup(self) -> None:
+        start = time.perf_counter()
+        tracing = tracemalloc.is_tracing()
+        if not tracing:
+            tracemalloc.start()
+        tracemalloc.reset_peak()
+        try:
+            self.mdp: SolvedMDP = load_or_solve(
+                self.problem, self.settings, cache=self.cache, progress=self.progress
+            )
+            _, peak = tracemalloc.get_traced_memory()
+        finally:
+            if not tracing:
+                tracemalloc.stop()
+        mdp = self.mdp
+        lo, hi = self.problem.u_lower, self.problem.u_upper
+        v = np.linspace(lo[0], hi[0], self.lookahead_controls[0])
+        w = np.linspace(lo[1], hi[1], self.lookahead_controls[1])
+        # The grid controls are included so the lookahead never has fewer options.
+        v = np.union1d(v, mdp.tables.grids.v)
+        w = np.union1d(w, mdp.tables.grids.omega)
+        vv, ww = np.meshgrid(v, w, indexing="ij")
+        self._candidates = np.stack([vv.ravel(), ww.ravel()], axis=-1)
+        self._candidate_cost = control_cost(mdp.problem, self._candidates)
+        self.setup_info = {
+            "setup_time": time.perf_counter() - start,
+            "build_time": mdp.build_time,
+            "solve_time": mdp.solve_time,
+            "load_time": mdp.load_time,
+            "peak_memory": float(peak),
+            "iterations": float(mdp.solution.iterations),
+            "eval_sweeps": float(mdp.solution.eval_sweeps),
+            "bellman_residual": float(mdp.solution.residuals[-1]),
+            "tables_cached": float(mdp.tables_cached),
+            "solution_cached": float(mdp.solution_cached),
+            "table_bytes": float(mdp.tables.nbytes),
+            "n_states": float(np.prod(mdp.tables.shape)),
+        }
+
+    def rebind(self, problem: Problem) -> None:
+        """A new problem means a new MDP: rebuild (or load) it."""
+        self.problem = problem
+        self._setup()
+
+    # -- control -------------------------------------------------------------------------
+    def compute(self, t: int, x: FloatArray) -> StepResult:
+        start = time.perf_counter()
+        e = error_state(self.problem, t, x)
+        if self.lookahead:
+            u, expected = self._lookahead(t, e)
+        else:
+            u, expected = self._nearest(t, e)
+        elapsed = time.perf_counter() - start
+        return StepResult(
+            control=u,
+            status=Status.OK,
+            solve_time=elapsed,
+            iterations=0,
+            solver_status="lookahead" if self.lookahead else "nearest",
+            info={"value": expected},
+        )
+
+    def _nearest(self, t: int, e: FloatArray) -> tuple[FloatArray, float]:
+        grids = self.mdp.tables.grids
+        sol = self.mdp.solution
+        k = t % self.mdp.tables.n_t
+        ix = int(nearest_index(grids.x, e[0], False))
+        iy = int(nearest_index(grids.y, e[1], False))
+        ith = int(nearest_index(grids.theta, e[2], True))
+        iv = int(sol.policy_v[k, ix, iy, ith])
+        iw = int(sol.policy_w[k, ix, iy, ith])
+        u = np.array([grids.v[iv], grids.omega[iw]])
+        return u, float(sol.value[k, ix, iy, ith])
+
+    def _lookahead(self, t: int, e: FloatArray) -> tuple[FloatArray, float]:
+        tables = self.mdp.tables
+        settings = self.mdp.settings
+        grids = tables.grids
+        sigma = self.problem.sigma
+        kx, ky, kth = settings.stencil
+        k_next = (t + 1) % tables.n_t
+        means = error_step(self.problem, t, e, self._candidates)
+        ix, wx = axis_weights(grids.x, means[:, 0], sigma[0], kx, False, settings.kernel)
+        iy, wy = axis_weights(grids.y, means[:, 1], sigma[1], ky, False, settings.kernel)
+        ith, wth = axis_weights(grids.theta, means[:, 2], sigma[2], kth, True, settings.kernel)
+        jx = ix[:, :, None, None]
+        jy = iy[:, None, :, None]
+        prob = wx[:, :, None, None] * wy[:, None, :, None] * wth[:, None, None, :]
+        values = self.mdp.solution.value[k_next][jx, jy, ith[:, None, None, :]]
+        if tables.forbid:
+            safe = ~tables.unsafe[k_next][jx, jy]
+            kept = np.where(safe, prob, 0.0)
+            mass = kept.sum(axis=(1, 2, 3), keepdims=True)
+            prob = np.where(mass > 1e-12, kept / np.where(mass > 1e-12, mass, 1.0), prob)
+        expected = np.einsum("mijk,mijk->m", prob, values)
+        q = self._candidate_cost + tables.gamma * expected
+        best = int(np.argmin(q))
+        return self._candidates[best].copy(), float(q[best])
