@@ -65,26 +65,26 @@ def register_builtin() -> None:
         ControllerSpec(
             name="gpi",
             factory="mpc_zoo.controllers.gpi:GPIController",
-            description="policy iteration on the seed grid (100x21x21x10, 6x11 controls); "
-            "the policy's control at the nearest grid point",
+            description="policy iteration on the seed grid (100x21x21x10, 6x11 controls), "
+            "tuned weights; the policy's control at the nearest grid point",
             family="gpi",
             requires=("scipy", "tqdm"),
-            settings={"preset": "seed", "lookahead": False},
+            settings={"preset": "tuned", "lookahead": False},
         ),
         ControllerSpec(
             name="gpi-lookahead",
             factory="mpc_zoo.controllers.gpi:GPIController",
-            description="policy iteration on the seed grid; one-step lookahead on the "
-            "interpolated value over 11x21 controls",
+            description="policy iteration on the seed grid, tuned weights; one-step "
+            "lookahead on the interpolated value over 11x21 controls",
             family="gpi",
             requires=("scipy", "tqdm"),
-            settings={"preset": "seed", "lookahead": True},
+            settings={"preset": "tuned", "lookahead": True},
         ),
         ControllerSpec(
             name="gpi-fine",
             factory="mpc_zoo.controllers.gpi:GPIController",
-            description="policy iteration on the fine grid (100x31x31x21, 11x21 controls) "
-            "with one-step lookahead",
+            description="value iteration on the fine grid (100x31x31x21, 11x21 controls), "
+            "tuned weights, one-step lookahead",
             family="gpi",
             requires=("scipy", "tqdm"),
             settings={"preset": "fine", "lookahead": True},
