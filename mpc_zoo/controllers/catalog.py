@@ -21,7 +21,65 @@ def register_builtin() -> None:
         # -- CEC as a full NLP (mpc_zoo.controllers.nlp) ---------------------------------
         # (nlp block)
         # -- CEC by successive linearisation (mpc_zoo.controllers.sqp) ------------------
-        # (sqp block)
+        ControllerSpec(
+            name="rti-osqp",
+            factory="mpc_zoo.controllers.sqp:SQPController",
+            description="real-time iteration: one sparse QP per step (Gauss-Newton, "
+            "linearised about the shifted plan), OSQP with warm start",
+            family="sqp",
+            requires=("osqp",),
+            settings={"mode": "rti", "backend": "osqp"},
+            install_hint="pip install osqp",
+        ),
+        ControllerSpec(
+            name="rti-clarabel",
+            factory="mpc_zoo.controllers.sqp:SQPController",
+            description="real-time iteration: one sparse QP per step, Clarabel (interior "
+            "point) with in-place data updates",
+            family="sqp",
+            requires=("clarabel",),
+            settings={"mode": "rti", "backend": "clarabel"},
+            install_hint="pip install clarabel",
+        ),
+        ControllerSpec(
+            name="sqp-osqp",
+            factory="mpc_zoo.controllers.sqp:SQPController",
+            description="full SQP to convergence (L1-merit line search), OSQP QPs",
+            family="sqp",
+            requires=("osqp",),
+            settings={"mode": "sqp", "backend": "osqp"},
+            install_hint="pip install osqp",
+        ),
+        ControllerSpec(
+            name="sqp-clarabel",
+            factory="mpc_zoo.controllers.sqp:SQPController",
+            description="full SQP to convergence (L1-merit line search), Clarabel QPs",
+            family="sqp",
+            requires=("clarabel",),
+            settings={"mode": "sqp", "backend": "clarabel"},
+            install_hint="pip install clarabel",
+        ),
+        *(
+            ControllerSpec(
+                name=f"rti-{solver}",
+                factory="mpc_zoo.controllers.sqp:SQPController",
+                description=f"real-time iteration, QPs solved by {solver} through qpsolvers",
+                family="sqp",
+                requires=("qpsolvers", module),
+                settings={"mode": "rti", "backend": solver},
+                install_hint="pip install mpc_zoo[qp]",
+            )
+            # ecos is left out: through qpsolvers' SOCP reformulation it agrees with the
+            # other backends only to ~1e-4 on the controls of the fixed test QP.
+            for solver, module in (
+                ("daqp", "daqp"),
+                ("piqp", "piqp"),
+                ("proxqp", "proxsuite"),
+                ("highs", "highspy"),
+                ("quadprog", "quadprog"),
+                ("scs", "scs"),
+            )
+        ),
         # -- CEC as cvxpy LTV-MPC (mpc_zoo.controllers.ltv_cvxpy) -----------------------
         ControllerSpec(
             name="ltv-osqp",

@@ -38,10 +38,12 @@ IntArray = NDArray[np.int64]
 
 NATIVE_BACKENDS: tuple[str, ...] = ("osqp", "clarabel")
 
-# Dense active-set solvers that need a positive definite P (the slack columns of the CEC QP
-# have no curvature): they get this proximal term on the diagonal, small enough that the
-# solution moves far less than the tolerance the backends are compared at.
-PD_REGULARISATION: dict[str, float] = {"quadprog": 1e-9, "daqp": 1e-9}
+# Solvers that need a positive definite P (the slack columns of the CEC QP have no
+# curvature, the heading none where it is aligned): diagonal entries below this floor are
+# raised to it. P is block diagonal with positive definite 2x2 blocks, so that makes it
+# positive definite while the solution moves far less than the backends' agreement
+# tolerance (a much smaller floor leaves daqp and quadprog ill-conditioned: measured).
+PD_REGULARISATION: dict[str, float] = {"quadprog": 1e-5, "daqp": 1e-5, "ecos": 1e-5}
 
 # How each qpsolvers backend takes a tolerance (solvers absent here run at their defaults;
 # the active-set ones, daqp and quadprog, solve to machine precision anyway).
@@ -219,9 +221,13 @@ class OSQPBackend(QPBackend):
         self,
         structure: QPStructure,
         tol: float = 1e-4,
-        max_iter: int = 4000,
+        max_iter: int | None = None,
         polish: bool | None = None,
     ) -> None:
+        # ADMM needs many more iterations for tight tolerances when slacks are active
+        # (measured: 1e-8 took ~15000 on a penetrating start where 1e-4 took ~750).
+        if max_iter is None:
+            max_iter = 4000 if tol > 1e-6 else 50000
         super().__init__(structure, tol, max_iter)
         import osqp
 
@@ -329,11 +335,16 @@ class ClarabelBackend(QPBackend):
         n_upper = int(np.count_nonzero(structure.upper_finite & ~structure.equality))
         self._ub_rows = g_source_rows[:n_upper]
         self._lb_rows = g_source_rows[n_upper:]
-        self._cones = [clarabel.ZeroConeT(int(n_eq)), clarabel.NonnegativeConeT(int(g_source_rows.size))]
+        self._cones = [
+            clarabel.ZeroConeT(int(n_eq)),
+            clarabel.NonnegativeConeT(int(g_source_rows.size)),
+        ]
         self._solver: Any = None
 
     def _b(self, data: QPData) -> FloatArray:
-        return np.concatenate([data.u[self._eq_rows], data.u[self._ub_rows], -data.l[self._lb_rows]])
+        return np.concatenate(
+            [data.u[self._eq_rows], data.u[self._ub_rows], -data.l[self._lb_rows]]
+        )
 
     def solve(self, data: QPData) -> QPResult:
         start = time.perf_counter()
@@ -425,8 +436,16 @@ class QPSolversBackend(QPBackend):
         self._lb_rows = g_source_rows[n_upper:]
         keys = _QPSOLVERS_TOLERANCE.get(solver, ())
         self._kwargs: dict[str, Any] = {key: self.tol for key in keys}
-        if solver in ("osqp", "scs", "proxqp", "piqp", "ecos", "clarabel"):
-            self._kwargs["max_iter" if solver != "ecos" else "max_iters"] = self.max_iter
+        iteration_key = {
+            "osqp": "max_iter",
+            "proxqp": "max_iter",
+            "piqp": "max_iter",
+            "clarabel": "max_iter",
+            "scs": "max_iters",
+            "ecos": "max_iters",
+        }.get(solver)
+        if iteration_key is not None:
+            self._kwargs[iteration_key] = self.max_iter
         if solver == "osqp":
             self._kwargs["polishing"] = self.tol <= 1e-6
 
@@ -435,7 +454,8 @@ class QPSolversBackend(QPBackend):
         P_vals = np.concatenate([data.P_vals, [0.0]])  # index -1 reads the added zero
         self._P.data[:] = P_vals[self._P_src]
         if self._reg:
-            self._P.data[self._P_diag] += self._reg
+            diag = self._P.data[self._P_diag]
+            self._P.data[self._P_diag] = np.maximum(diag, self._reg)
         self._Aeq.data[:] = data.A_vals[self._Aeq_src]
         self._G.data[:] = data.A_vals[self._G_src] * self._G_sign
         h = np.concatenate([data.u[self._ub_rows], -data.l[self._lb_rows]])

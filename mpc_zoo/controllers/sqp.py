@@ -65,7 +65,7 @@ B_PATTERN: tuple[tuple[int, int], ...] = ((0, 0), (1, 0), (2, 1))
 # norm can converge below ``tol``.
 DEFAULT_QP_TOL: dict[tuple[str, str], float] = {
     ("rti", "osqp"): 1e-4,
-    ("sqp", "osqp"): 1e-7,
+    ("sqp", "osqp"): 1e-9,
 }
 DEFAULT_QP_TOL_OTHER: dict[str, float] = {"rti": 1e-7, "sqp": 1e-9}
 
@@ -414,9 +414,7 @@ class SQPController(Controller):
         z[lay.X] = nominal_states[1:]
         p = nominal_states[1:, :2]
         normals = self._A_vals[lay.A_obs].reshape(self._T, self._n_obs, 2)
-        z[lay.S] = np.maximum(
-            0.0, self._l[lay.O] - np.einsum("toi,ti->to", normals, p)
-        )
+        z[lay.S] = np.maximum(0.0, self._l[lay.O] - np.einsum("toi,ti->to", normals, p))
         lo = np.asarray(self.problem.map_min) + self.settings.map_margin
         hi = np.asarray(self.problem.map_max) - self.settings.map_margin
         z[lay.M] = np.maximum(0.0, np.maximum(lo - p, p - hi))
@@ -552,10 +550,13 @@ class SQPController(Controller):
             if math.isnan(merit):
                 merit = self.merit(t, x, controls)
             z_nominal = self._nominal_z(states, controls)
-            predicted = self._qp_objective(z_nominal) - self._qp_objective(res.x)
+            qp_value = self._qp_objective(res.x)
+            predicted = self._qp_objective(z_nominal) - qp_value
             du = new_controls - controls
             step_norm = float(np.max(np.abs(du)))
-            if step_norm <= self.tol or predicted <= 1e-12 * (1.0 + abs(merit)):
+            # Below the QP's own accuracy the predicted decrease is noise: the model cannot
+            # improve the nominal any further, which is convergence to that accuracy.
+            if step_norm <= self.tol or predicted <= self.qp_tol * (1.0 + abs(qp_value)):
                 outcome = "converged"
                 if step_norm > 0:
                     controls = new_controls
@@ -593,7 +594,9 @@ class SQPController(Controller):
             "accepted_steps": float(accepted),
         }
         if last is not None and last.x is not None:
-            info["max_slack"] = float(np.max(last.x[self._layout.S], initial=0.0))
+            slacks = last.x[self._layout.S]
+            info["max_slack"] = float(np.max(slacks, initial=0.0))
+            info["first_stage_slack"] = float(np.max(slacks[0], initial=0.0))
         if failed and accepted == 0:
             if previous is None:
                 self._plan_controls = None
