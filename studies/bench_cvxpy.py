@@ -50,9 +50,9 @@ TRICKS: dict[str, dict[str, Any]] = {
     },
     "eps 1e-5": {"solver_options": {"eps_abs": 1e-5, "eps_rel": 1e-5}},
     "polishing": {"solver_options": {"polishing": True}},
+    "canon cvxpy default": {"canon_backend": None},
     "canon SCIPY": {"canon_backend": "SCIPY"},
     "canon CPP": {"canon_backend": "CPP"},
-    "canon COO": {"canon_backend": "COO"},
 }
 
 

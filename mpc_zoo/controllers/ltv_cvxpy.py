@@ -18,8 +18,17 @@ the course's proportional law rolled out along the reference.
 
 The cvxpy problem is built once with Parameters and is DPP, so cvxpy compiles it at the
 first solve and each later step only writes parameter values. Expressions are stacked over
-the horizon: only the Jacobian entries that vary with the nominal become (T,) parameters
-multiplied elementwise into the state columns, which keeps the compiled parameter map small.
+the horizon: only the Jacobian entries that vary with the nominal become (T,) parameter
+columns multiplied elementwise into the state columns, which keeps the compiled parameter
+map small. All per-step data (state, affine offsets, Jacobian columns, weighted reference,
+heading model, half-space normals and offsets) live in one flat packed Parameter.
+The heading is recentred by a multiple of 2*pi before the QP is filled (dynamics and cost
+are periodic in it), so the QP data stay small however far the robot has turned.
+
+Timings: ``solve_time`` is the solver's own reported time, ``info["cvxpy_overhead"]`` the
+rest of ``problem.solve`` (parameter map, data hand-over, unpacking), ``info["cvxpy_compile"]``
+cvxpy's compilation time of that call; the first call's compile is also
+``setup_info["setup_time"]`` and is included in that step's ``build_time``.
 """
 
 from __future__ import annotations
@@ -151,8 +160,9 @@ class LTVController(Controller):
     solver_options:
         Keyword options passed to the solver through ``problem.solve``.
     canon_backend:
-        cvxpy's canonicalisation backend (``None`` lets cvxpy choose, or "SCIPY", "CPP",
-        "COO"); it only affects the one-off compile.
+        cvxpy's canonicalisation backend ("COO", "CPP", "SCIPY", or ``None`` for cvxpy's
+        choice); it only affects the one-off compile. "COO" compiled this QP fastest
+        (median 48 ms against 67 ms for cvxpy's default on a loaded 2-core machine).
     """
 
     name: ClassVar[str] = "ltv"
@@ -163,7 +173,7 @@ class LTVController(Controller):
         preset: str | CECSettings = "tuned",
         solver: str = "OSQP",
         solver_options: dict[str, Any] | None = None,
-        canon_backend: str | None = None,
+        canon_backend: str | None = "COO",
         **cec_overrides: Any,
     ) -> None:
         super().__init__(problem)
