@@ -208,3 +208,12 @@ def test_shorter_horizon_and_rebind(problem):
     ctrl.reset(problem=other)
     result = ctrl.step(0, np.array(other.x0))
     assert result.status == Status.OK and ctrl.structure.n == 5 * (2 + 3 + 1 + 2)
+
+
+def test_an_episode_does_not_depend_on_the_one_before(problem):
+    ctrl = SQPController(problem)
+    first = simulate(ctrl, seed=3, n_steps=10)
+    simulate(ctrl, seed=4, n_steps=10)
+    again = simulate(ctrl, seed=3, n_steps=10)
+    # equal to round-off: OSQP's factorisation is redone after a reset
+    np.testing.assert_allclose(first.controls, again.controls, rtol=0, atol=1e-9)

@@ -203,9 +203,18 @@ class QPBackend(ABC):
         self.warm_y: FloatArray | None = None
 
     def set_warm_start(self, x: FloatArray | None, y: FloatArray | None = None) -> None:
-        """Primal (and dual) guess for the next solve; backends that cannot use it ignore it."""
+        """Primal (and dual) guess for the next solve; backends that cannot use it ignore it.
+        Zeros for both make the next solve a cold start."""
         self.warm_x = x
         self.warm_y = y
+
+    def reset(self) -> None:
+        """Forget everything carried from earlier solves (warm starts, adapted step sizes)."""
+        self.warm_x = self.warm_y = None
+
+    def prepare(self, data: QPData) -> None:  # noqa: B027 - optional, empty by default
+        """One-off set-up with representative values (factorisation structures, solver
+        objects), so that the first control step is timed like every other one."""
 
     @abstractmethod
     def solve(self, data: QPData) -> QPResult:
@@ -241,10 +250,22 @@ class OSQPBackend(QPBackend):
         self.polish = bool(polish) if polish is not None else self.tol <= 1e-6
         self._solved = getattr(osqp, "SolverStatus", None)
 
+    def prepare(self, data: QPData) -> None:
+        self._setup(data)
+
+    def reset(self) -> None:
+        super().reset()
+        if self._solver is not None:
+            # Cold start with the initial ADMM step size: OSQP adapts rho across solves.
+            self._solver.update_settings(rho=self._initial_rho)
+            n, m = self.structure.n, self.structure.m
+            self._solver.warm_start(x=np.zeros(n), y=np.zeros(m))
+
     def _setup(self, data: QPData) -> None:
         self._P.data[:] = data.P_vals[self._P_order]
         self._A.data[:] = data.A_vals[self._A_order]
         solver = self._osqp.OSQP()
+        self._initial_rho = 0.1  # OSQP's default, set explicitly so that reset restores it
         solver.setup(
             self._P,
             data.q,
@@ -263,6 +284,7 @@ class OSQPBackend(QPBackend):
             # Checking convergence every 5 ADMM iterations (default 25) stops a warm-started
             # solve soon after it has converged; the residual check is cheap at this size.
             check_termination=5,
+            rho=self._initial_rho,
         )
         self._solver = solver
 
@@ -283,6 +305,9 @@ class OSQPBackend(QPBackend):
                 self._solver.warm_start(x=self.warm_x, y=self.warm_y)
             else:
                 self._solver.warm_start(x=self.warm_x)
+            # A warm start applies to the next solve only; later solves continue from
+            # OSQP's own last iterate unless given a new one.
+            self.warm_x = self.warm_y = None
         prep = time.perf_counter() - start
         result = self._solver.solve(raise_error=False)
         info = result.info
@@ -352,25 +377,33 @@ class ClarabelBackend(QPBackend):
         A_data = data.A_vals[self._A_src] * self._A_sign
         b = self._b(data)
         if self._solver is None:
-            settings = self._clarabel.DefaultSettings()
-            settings.verbose = False
-            # Data updates are refused when presolve may have removed rows or when
-            # structural zeros were dropped; both stay off so the pattern is fixed.
-            settings.presolve_enable = False
-            settings.input_sparse_dropzeros = False
-            settings.max_iter = self.max_iter
-            settings.tol_gap_abs = self.tol
-            settings.tol_gap_rel = self.tol
-            settings.tol_feas = self.tol
-            settings.tol_ktratio = min(1e-6, self.tol)
-            self._P.data[:] = P_data
-            self._A.data[:] = A_data
-            self._solver = self._clarabel.DefaultSolver(
-                self._P, data.q, self._A, b, self._cones, settings
-            )
+            self._create(P_data, data.q, A_data, b)
         else:
             self._solver.update(P=P_data, q=data.q, A=A_data, b=b)
         prep = time.perf_counter() - start
+        return self._run(prep)
+
+    def prepare(self, data: QPData) -> None:
+        A_data = data.A_vals[self._A_src] * self._A_sign
+        self._create(data.P_vals[self._P_order], data.q, A_data, self._b(data))
+
+    def _create(self, P_data: FloatArray, q: FloatArray, A_data: FloatArray, b: FloatArray) -> None:
+        settings = self._clarabel.DefaultSettings()
+        settings.verbose = False
+        # Data updates are refused when presolve may have removed rows or when structural
+        # zeros were dropped; both stay off so that the pattern is fixed.
+        settings.presolve_enable = False
+        settings.input_sparse_dropzeros = False
+        settings.max_iter = self.max_iter
+        settings.tol_gap_abs = self.tol
+        settings.tol_gap_rel = self.tol
+        settings.tol_feas = self.tol
+        settings.tol_ktratio = min(1e-6, self.tol)
+        self._P.data[:] = P_data
+        self._A.data[:] = A_data
+        self._solver = self._clarabel.DefaultSolver(self._P, q, self._A, b, self._cones, settings)
+
+    def _run(self, prep: float) -> QPResult:
         solution = self._solver.solve()
         status = str(solution.status)
         ok = status in ("Solved", "AlmostSolved")

@@ -309,6 +309,11 @@ class SQPController(Controller):
         self._backend: QPBackend = make_backend(
             self.backend_name, self.structure, tol=self.qp_tol, max_iter=self.qp_max_iter
         )
+        # Solver set-up (OSQP's setup and factorisation, Clarabel's solver object) on a
+        # representative instance, so that it is a one-off cost and not the first step's.
+        x0 = problem.x0_array
+        guess_states, guess_controls = cec.feasible_guess(problem, settings, 0, x0)
+        self._backend.prepare(self._fill(0, x0, guess_states, guess_controls))
         self._plan_controls: FloatArray | None = None
         self._last_z: FloatArray | None = None
         self._last_y: FloatArray | None = None
@@ -340,7 +345,8 @@ class SQPController(Controller):
         self._plan_controls = None
         self._last_z = None
         self._last_y = None
-        self._backend.set_warm_start(None, None)
+        # Cold start, so that an episode does not depend on the one before.
+        self._backend.reset()
 
     # -- the QP ------------------------------------------------------------------------
     def _fill(
