@@ -38,8 +38,8 @@ Collision rule (``collision_rule``)
     on top of the stage cost.
 ``"forbid"``
     joint transitions into unsafe grid points are removed and the rest renormalised; if
-    every point of the stencil is unsafe the transition is kept as it is (the state is
-    then charged ``collision_cost`` as under ``"cost"``).
+    no safe point of the stencil carries probability the transition is kept as it is
+    (the unsafe state is then charged ``collision_cost`` as under ``"cost"``).
 
 Solving
 -------
@@ -73,6 +73,7 @@ from numpy.typing import NDArray
 from scipy.special import ndtr
 from tqdm.auto import tqdm
 
+from mpc_zoo.cec import PRESETS as CEC_PRESETS
 from mpc_zoo.model import (
     FloatArray,
     Problem,
@@ -233,13 +234,34 @@ def _check_choice(settings: GPISettings, name: str, choices: tuple[str, ...]) ->
         raise ValueError(f"{name} must be one of {choices}, got {value!r}")
 
 
+_TUNED = CEC_PRESETS["tuned"]
+TUNED_WEIGHTS: dict[str, Any] = {"Q": _TUNED.Q, "R": _TUNED.R, "q": _TUNED.q}
+"""The CEC controllers' tuned weights (mpc_zoo.cec, "tuned"): position error weighs more
+than effort, so the policy keeps pace with the reference instead of trading lag for
+speed cost. With the seed's Q = R = I the optimal policy lags by design."""
+
 PRESETS: dict[str, GPISettings] = {
-    # The seed report's grid: (100, 21, 21, 10) states, (6, 11) controls.
+    # The seed report's configuration: (100, 21, 21, 10) states, (6, 11) controls and the
+    # problem's (seed) weights.
     "seed": GPISettings(),
-    # About 11x the states and 3.5x the controls of the seed grid.
-    "fine": GPISettings(n_x=31, n_y=31, n_theta=21, n_v=11, n_omega=21),
-    # For tests: small enough to build and solve in well under a second.
-    "tiny": GPISettings(n_x=7, n_y=7, n_theta=6, n_v=3, n_omega=5, stencil=(3, 3, 2)),
+    # The seed grid with the tuned weights.
+    "tuned": GPISettings(**TUNED_WEIGHTS),
+    # About 11x the states and 3.5x the controls of the seed grid, tuned weights. Value
+    # iteration: it reaches the same policy as policy iteration (tests) in a third of
+    # the sweeps, because each backward sweep contracts by gamma ** n_t.
+    "fine": GPISettings(
+        n_x=31,
+        n_y=31,
+        n_theta=21,
+        n_v=11,
+        n_omega=21,
+        algorithm="value_iteration",
+        **TUNED_WEIGHTS,
+    ),
+    # For tests: small enough to build and solve in about a second.
+    "tiny": GPISettings(
+        n_x=7, n_y=7, n_theta=6, n_v=3, n_omega=5, stencil=(3, 3, 2), algorithm="value_iteration"
+    ),
 }
 
 
@@ -664,7 +686,7 @@ def _greedy_sweep(
     """One Bellman backup of every state: new values, greedy policy and residual."""
     n_t = tables.n_t
     new = value.copy() if gauss_seidel else np.empty_like(value)
-    pol = np.empty(value.shape + (2,), dtype=np.intp)
+    pol = np.empty((*value.shape, 2), dtype=np.intp)
     nv, nw = tables.control_cost.shape
     for t in range(n_t - 1, -1, -1):
         source = new if gauss_seidel else value
