@@ -240,7 +240,7 @@ def scenario(name: str) -> Scenario:
 
 
 # -- config ------------------------------------------------------------------------------
-def _freeze_settings(settings: Mapping[str, Any]) -> tuple[tuple[str, Any], ...]:
+def freeze_settings(settings: Mapping[str, Any]) -> tuple[tuple[str, Any], ...]:
     return tuple(sorted((str(k), v) for k, v in settings.items()))
 
 
@@ -573,6 +573,14 @@ def import_distributed() -> Any:
     return distributed
 
 
+def dask_available() -> bool:
+    try:
+        import_distributed()
+    except ImportError:
+        return False
+    return True
+
+
 @contextlib.contextmanager
 def dask_client(scheduler: str | None, jobs: int, connect_timeout_s: float = 60.0) -> Iterator[Any]:
     """A client on ``scheduler``, or on a LocalCluster of ``jobs`` one-thread processes."""
@@ -588,7 +596,13 @@ def dask_client(scheduler: str | None, jobs: int, connect_timeout_s: float = 60.
         return
     # Our own retry rule applies (retry once, then a failed row): the scheduler must not
     # quietly reschedule a task that killed its worker three times first.
-    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+    # worker-saturation 1.0: a worker holds only the runs it is running, so a worker that
+    # dies takes no queued innocent runs with it.
+    local_config = {
+        "distributed.scheduler.allowed-failures": 0,
+        "distributed.scheduler.worker-saturation": 1.0,
+    }
+    with dask.config.set(local_config):
         cluster = distributed.LocalCluster(
             n_workers=jobs,
             threads_per_worker=1,
@@ -617,8 +631,9 @@ def execute_dask(
 
     In flight are at most as many runs as the cluster has worker threads, so a run's time
     since submission is its running time and ``run_timeout_s`` can be enforced without
-    counting queueing. A run whose worker died (an error other than one raised inside
-    ``run_one``, which never raises) is submitted again up to ``retries`` times."""
+    counting queueing (a run past it is cancelled and recorded failed). A run whose worker
+    died (any error from the future: ``run_one`` itself never raises) is submitted again,
+    alone, up to ``retries`` times, then recorded failed."""
     distributed = import_distributed()
     queue = list(reversed(tasks))
     attempts: dict[int, int] = {}
@@ -647,13 +662,16 @@ def execute_dask(
             )
 
     while queue or pending_index or owner:
-        while (pending_index or queue) and len(owner) < slots:
-            if pending_index:
-                position, task = pending_index.pop(0)
-            else:
-                position, task = index, queue.pop()
+        if pending_index:
+            # A retry runs alone, once everything else has finished: a worker that dies
+            # takes every run queued on it, so only alone does a run's fate say whether it
+            # was the one that killed it (the process executor's rule too).
+            if not owner:
+                submit(*pending_index.pop(0))
+        else:
+            while queue and len(owner) < slots:
+                submit(index, queue.pop())
                 index += 1
-            submit(position, task)
         batch = completed.next_batch(block=False)
         if not batch:
             if run_timeout_s is not None:
@@ -865,7 +883,7 @@ def study_tasks(config: StudyConfig) -> list[RunTask]:
     return [
         RunTask(
             spec=controllers.spec(name),
-            settings=_freeze_settings(config.controller_settings(name)),
+            settings=freeze_settings(config.controller_settings(name)),
             scenario=scen.name,
             problem=scen.problem,
             noise_mode=noise_mode,
@@ -986,6 +1004,11 @@ def run_tasks(
         steps = coerce(pd.concat(step_frames, ignore_index=True), sschema)
     else:
         steps = empty_table(sschema)
+    if not steps.empty:
+        position = [order.get(k, math.inf) for k in steps[key].itertuples(index=False, name=None)]
+        steps = coerce(
+            steps.assign(_order=position).sort_values(["_order", "t"], kind="stable"), sschema
+        )
     if store is not None:
         store.rewrite_runs(runs)  # same rows, now in study order
     return runs, steps, info, len(todo)

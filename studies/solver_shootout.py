@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
-import importlib.util
 import os
 import sys
 import time
@@ -37,6 +36,7 @@ from studies.runner import (
     RunStore,
     StudyConfig,
     StudyResult,
+    dask_available,
     run_study,
     scenario,
 )
@@ -204,7 +204,7 @@ def config_from_args(args: argparse.Namespace) -> StudyConfig:
     executor = args.executor
     if executor == "auto":
         executor = "process" if args.jobs > 1 else "serial"
-    if executor == "dask" and importlib.util.find_spec("distributed") is None:
+    if executor == "dask" and not dask_available():
         raise UsageError(f"--executor dask needs dask.distributed: `{DASK_INSTALL_HINT}`")
     if args.preset is not None:
         from mpc_zoo.cec import PRESETS

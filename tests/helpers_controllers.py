@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -72,4 +73,18 @@ class WorkerKillerController(ProportionalController):
                 if marker is not None:
                     marker.touch()
                 os.kill(os.getpid(), signal.SIGKILL)
+        return super().compute(t, x)
+
+
+class SlowController(ProportionalController):
+    """The baseline, sleeping ``delay`` seconds a step (for run timeouts)."""
+
+    name = "test-slow"
+
+    def __init__(self, problem: Problem | None = None, delay: float = 0.2) -> None:
+        super().__init__(problem)
+        self.delay = float(delay)
+
+    def compute(self, t: int, x: FloatArray) -> StepResult:
+        time.sleep(self.delay)
         return super().compute(t, x)

@@ -1,0 +1,384 @@
+"""Parameter sweeps: the cartesian product of named settings, over seeds.
+
+    python -m studies.sweep --controllers rti-osqp --grid horizon=5,10,15,20,30 --seeds 0-4
+    python -m studies.sweep --controllers rti-osqp ltv-osqp \\
+        --grid horizon=5,10,20 --grid noise_scale=0,1,2 --executor dask
+    python -m studies.sweep --controllers nlp-ipopt --grid preset=seed,tuned --steps 120
+
+Each ``--grid KEY=V1,V2,...`` names one setting and its values (Python literals; commas
+inside brackets stay together, so ``--grid "Q=[[1,0],[0,1]],[[10,0],[0,10]]"`` works).
+Every combination of the grids is run for every controller and seed. Keys:
+
+* ``noise_scale``: scales the plant noise (0 = noise off, 2 = doubled), on top of the
+  scenario's own scale; controllers keep their model's sigma;
+* ``preset``: the CEC settings preset (``seed`` or ``tuned``);
+* anything else: a keyword setting of the controllers (for CEC controllers any
+  ``mpc_zoo.cec.CECSettings`` field, e.g. ``horizon``, ``terminal_weight``, ``margin``).
+  A setting a controller does not take makes its runs failed rows naming the setting.
+
+Writes ``<out>/sweep_<name>_runs.csv`` (one row per run, with a ``variant`` column and one
+column per swept setting, appended as runs finish), ``<out>/sweep_<name>_summary.csv``
+and the figure ``<out>/sweep_<name>.png`` / ``.pdf``: aligned error and step time
+against each swept setting. ``--resume`` runs only the missing runs. The executors are
+the shootout's (serial, process, dask; ``--dask-scheduler tcp://host:port`` for an
+existing cluster). Exit codes: 0 done, 2 bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import itertools
+import os
+import re
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo.simulate import NOISE_MODES
+from studies import plots
+from studies.runner import (
+    DASK_INSTALL_HINT,
+    EXECUTORS,
+    RUN_SCHEMA,
+    SCENARIOS,
+    RunStore,
+    RunTask,
+    StudyConfig,
+    dask_available,
+    freeze_settings,
+    run_tasks,
+    scenario,
+    summarise,
+)
+from studies.solver_shootout import (
+    DEFAULT_RUN_TIMEOUT_S,
+    UsageError,
+    check_controllers,
+    parse_controller_settings,
+    split_names,
+)
+from studies.tracking import parse_seeds
+
+SCENARIO_KEYS = ("noise_scale",)
+"""Grid keys that change the scenario rather than the controller."""
+
+
+def split_values(text: str) -> list[str]:
+    """Split on commas outside brackets and quotes."""
+    parts: list[str] = []
+    depth = 0
+    quote = ""
+    current: list[str] = []
+    for char in text:
+        if quote:
+            quote = "" if char == quote else quote
+        elif char in "'\"":
+            quote = char
+        elif char in "([{":
+            depth += 1
+        elif char in ")]}":
+            depth -= 1
+        elif char == "," and depth == 0:
+            parts.append("".join(current))
+            current = []
+            continue
+        current.append(char)
+    parts.append("".join(current))
+    return [p.strip() for p in parts]
+
+
+def _literal(text: str) -> Any:
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def parse_grid(specs: Sequence[str]) -> dict[str, list[Any]]:
+    """``["horizon=5,10", "noise_scale=0,1"]`` to ``{"horizon": [5, 10], ...}``."""
+    grid: dict[str, list[Any]] = {}
+    for spec in specs:
+        key, equals, values = spec.partition("=")
+        key = key.strip()
+        if not equals or not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", key):
+            raise UsageError(f"--grid takes KEY=V1,V2,..., got {spec!r}")
+        if key in grid:
+            raise UsageError(f"--grid {key} given twice")
+        if key in RUN_SCHEMA and key not in SCENARIO_KEYS:
+            raise UsageError(f"--grid {key}: the name clashes with a column of the run table")
+        parsed = [_literal(v) for v in split_values(values) if v != ""]
+        if not parsed:
+            raise UsageError(f"--grid {key} has no values")
+        if len({repr(v) for v in parsed}) != len(parsed):
+            raise UsageError(f"--grid {key} repeats a value: {values}")
+        if key == "noise_scale":
+            bad = [v for v in parsed if not isinstance(v, int | float) or v < 0]
+            if bad:
+                raise UsageError(f"--grid noise_scale values must be numbers >= 0, got {bad}")
+        grid[key] = parsed
+    if not grid:
+        raise UsageError("give at least one --grid KEY=V1,V2,...")
+    return grid
+
+
+def column_dtype(values: Sequence[Any]) -> str:
+    """The run-table dtype of a swept setting's column."""
+    if all(isinstance(v, bool) for v in values):
+        return "str"  # booleans read back from CSV as text; keep them text throughout
+    if all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        return "int64"
+    if all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+        return "float64"
+    return "str"
+
+
+def _cell(value: Any, dtype: str) -> Any:
+    return repr(value) if dtype == "str" and not isinstance(value, str) else value
+
+
+def variant_label(point: Mapping[str, Any]) -> str:
+    return ",".join(f"{k}={v}" if isinstance(v, str) else f"{k}={v!r}" for k, v in point.items())
+
+
+def sweep_tasks(
+    config: StudyConfig, grid: Mapping[str, Sequence[Any]]
+) -> tuple[list[RunTask], dict[str, str]]:
+    """Every (controller, grid point, seed) run, and the tag columns' schema."""
+    scen = scenario(config.scenario)
+    noise_mode = scen.noise_mode or config.noise_mode
+    dtypes = {k: column_dtype(v) for k, v in grid.items()}
+    tag_schema = {"variant": "str", **{k: d for k, d in dtypes.items() if k not in SCENARIO_KEYS}}
+    tasks = []
+    for name in config.controller_names():
+        for values in itertools.product(*grid.values()):
+            point = dict(zip(grid, values, strict=True))
+            settings = config.controller_settings(name)
+            settings.update({k: v for k, v in point.items() if k not in SCENARIO_KEYS})
+            noise_scale = scen.noise_scale * float(point.get("noise_scale", 1.0))
+            swept = [(k, _cell(v, dtypes[k])) for k, v in point.items() if k not in SCENARIO_KEYS]
+            tags = (("variant", variant_label(point)), *swept)
+            tasks.extend(
+                RunTask(
+                    spec=controllers.spec(name),
+                    settings=freeze_settings(settings),
+                    scenario=scen.name,
+                    problem=scen.problem,
+                    noise_mode=noise_mode,
+                    noise_scale=noise_scale,
+                    seed=seed,
+                    n_steps=config.n_steps,
+                    tags=tags,
+                    with_steps=False,
+                )
+                for seed in config.seeds
+            )
+    return tasks, tag_schema
+
+
+def sweep_summary(runs: pd.DataFrame, grid: Mapping[str, Sequence[Any]]) -> pd.DataFrame:
+    return summarise(runs, by=["controller", *grid])
+
+
+def plot_sweep(
+    summary: pd.DataFrame, grid: Mapping[str, Sequence[Any]], out_dir: Path, stem: str
+) -> list[Path]:
+    """Per swept setting: aligned error (mean +/- std over seeds) and median step time.
+
+    One line per controller and combination of the other swept settings."""
+    table = summary.reset_index()
+    keys = list(grid)
+    names = list(dict.fromkeys(table["controller"]))
+    with plt_context():
+        import matplotlib.pyplot as plt
+        from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+        fig, axes = plt.subplots(2, len(keys), figsize=(4.2 * len(keys), 6.0), squeeze=False)
+        for column, key in enumerate(keys):
+            values = list(grid[key])
+            numeric = all(isinstance(v, int | float) and not isinstance(v, bool) for v in values)
+            others = [k for k in keys if k != key]
+            groups = table.groupby(["controller", *others], sort=False) if others else None
+            iterator = groups if groups is not None else table.groupby("controller", sort=False)
+            cmap = plt.get_cmap("tab10")
+            for index, (group_key, group) in enumerate(iterator):
+                group_key = group_key if isinstance(group_key, tuple) else (group_key,)
+                if group["aligned_error_trans_mean"].isna().all():
+                    continue  # every run of this line failed: the summary CSV says why
+                label = group_key[0] + "".join(
+                    f", {k}={v}" for k, v in zip(others, group_key[1:], strict=True)
+                )
+                order = [values.index(v) for v in group[key]]
+                group = group.assign(_pos=order).sort_values("_pos")
+                x = group[key].to_numpy(dtype=float) if numeric else group["_pos"].to_numpy()
+                color = cmap(index % cmap.N)
+                marker = "os^Dv<>"[names.index(group_key[0]) % 7]
+                axes[0, column].errorbar(
+                    x,
+                    group["aligned_error_trans_mean"],
+                    yerr=group["aligned_error_trans_std"],
+                    marker=marker,
+                    ms=4,
+                    capsize=3,
+                    color=color,
+                    label=label,
+                )
+                axes[1, column].plot(
+                    x,
+                    group["step_time_median"] * 1e3,
+                    marker=marker,
+                    ms=4,
+                    color=color,
+                    label=label,
+                )
+                solve = group["solve_time_median"].to_numpy(dtype=float) * 1e3
+                if np.any(solve > plots.TIME_FLOOR_S * 1e3):
+                    axes[1, column].plot(x, solve, ls=":", marker=marker, ms=3, color=color)
+            for row in range(2):
+                ax = axes[row, column]
+                ax.set_xlabel(key)
+                if not numeric:
+                    ax.set_xticks(range(len(values)), [str(v) for v in values])
+            axes[0, column].set_ylabel("aligned position error, sum [m]")
+            axes[0, column].set_title(f"error against {key} (bars: std over seeds)")
+            axes[1, column].set_ylabel("time per step [ms]")
+            axes[1, column].set_yscale("log")
+            axes[1, column].yaxis.set_major_formatter(ScalarFormatter())
+            axes[1, column].yaxis.set_minor_formatter(NullFormatter())
+            axes[1, column].set_title(f"median step time (solid), solve time (dotted) vs {key}")
+            axes[0, column].legend(fontsize=7)
+        fig.tight_layout()
+        return plots.save(fig, out_dir, stem)
+
+
+def plt_context() -> Any:
+    import matplotlib.pyplot as plt
+
+    return plt.rc_context(plots.STYLE)
+
+
+def default_name(names: Sequence[str], grid: Mapping[str, Any]) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", "-".join(names) + "_" + "-".join(grid))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m studies.sweep",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--controllers", nargs="+", required=True, metavar="NAME", help="controllers to sweep"
+    )
+    parser.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        metavar="KEY=V1,V2,...",
+        help="a swept setting and its values (repeat for a cartesian product)",
+    )
+    parser.add_argument("--seeds", default="0-4", help="seeds, e.g. 0-4 or 3,5 (default 0-4)")
+    parser.add_argument("--scenario", default="course", help=f"one of {', '.join(SCENARIOS)}")
+    parser.add_argument("--noise", default="crn", choices=NOISE_MODES, help="noise mode")
+    parser.add_argument("--steps", type=int, default=None, help="episode length (default 240)")
+    parser.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="CONTROLLER:KEY=VALUE",
+        help="fixed settings for one controller",
+    )
+    parser.add_argument("--preset", default=None, help="fixed CEC preset (unless swept)")
+    parser.add_argument("--out", type=Path, default=Path("results"), help="output folder")
+    parser.add_argument("--name", default=None, help="file stem: sweep_<name>_runs.csv")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel runs")
+    parser.add_argument(
+        "--executor",
+        default="auto",
+        choices=("auto", *EXECUTORS),
+        help=f"auto: process when --jobs > 1; dask needs `{DASK_INSTALL_HINT}`",
+    )
+    parser.add_argument("--dask-scheduler", default=None, metavar="ADDRESS")
+    parser.add_argument("--run-timeout", type=float, default=DEFAULT_RUN_TIMEOUT_S)
+    parser.add_argument("--resume", action="store_true", help="run only missing runs")
+    parser.add_argument("--no-plots", action="store_true")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        names = split_names(args.controllers) or []
+        check_controllers(names)
+        grid = parse_grid(args.grid)
+        try:
+            seeds = parse_seeds(args.seeds)
+        except ValueError as exc:
+            raise UsageError(f"--seeds: cannot read {args.seeds!r} ({exc})") from exc
+        if args.jobs < 1:
+            raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
+        executor = args.executor
+        if executor == "auto":
+            executor = "process" if args.jobs > 1 else "serial"
+        if executor == "dask" and not dask_available():
+            raise UsageError(f"--executor dask needs dask.distributed: `{DASK_INSTALL_HINT}`")
+        settings = parse_controller_settings(args.set)
+        stray = [n for n in settings if n not in names]
+        if stray:
+            raise UsageError(f"--set names controller(s) not in this sweep: {', '.join(stray)}")
+        name = args.name or default_name(names, grid)
+        config = StudyConfig(
+            controllers=tuple(names),
+            seeds=tuple(seeds),
+            scenario=args.scenario,
+            noise_mode=args.noise,
+            n_steps=args.steps,
+            settings=settings,
+            preset=args.preset,
+            executor=executor,
+            jobs=args.jobs,
+            out_dir=args.out,
+            name=f"sweep_{name}",
+            write_steps=False,
+            run_timeout_s=args.run_timeout,
+            dask_scheduler=args.dask_scheduler,
+        )
+        tasks, tag_schema = sweep_tasks(config, grid)
+    except (UsageError, ValueError) as exc:
+        parser.error(str(exc))
+    start = time.perf_counter()
+    store = RunStore(config.out_dir, config.name, tags=tag_schema, write_steps=False)
+    runs, _, _, n_new = run_tasks(
+        tasks, config, store=store, resume=args.resume, progress=True, schema_tags=tag_schema
+    )
+    summary = sweep_summary(runs, grid)
+    summary_path = config.out_dir / f"{config.name}_summary.csv"
+    summary.to_csv(summary_path)
+    figure = None
+    if not args.no_plots and summary["aligned_error_trans_mean"].notna().any():
+        figure = plot_sweep(summary, grid, config.out_dir, config.name)[0]
+    failed = runs[runs["status"] == "failed"]
+    columns = ["aligned_error_trans_mean", "aligned_error_trans_std", "step_time_median"]
+    columns += ["solve_time_median", "collision_steps_total", "failed_runs"]
+    with pd.option_context("display.width", 200, "display.max_columns", 20):
+        print(summary[columns].to_string(float_format=lambda v: f"{v:.4g}"))
+    if not failed.empty:
+        print(f"{len(failed)} failed run(s); first error: {failed['error'].iloc[0]}")
+    elapsed = time.perf_counter() - start
+    print(
+        f"{len(runs)} runs ({n_new} new) in {elapsed:.1f} s with executor {executor}; "
+        f"table {store.runs_path}; summary {summary_path}"
+        + (f"; figure {figure}" if figure else "")
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
