@@ -19,7 +19,34 @@ def register_builtin() -> None:
             family="baseline",
         ),
         # -- CEC as a full NLP (mpc_zoo.controllers.nlp) ---------------------------------
-        # (nlp block)
+        ControllerSpec(
+            name="nlp-ipopt",
+            factory="mpc_zoo.controllers.nlp:NLPController",
+            description="CEC as the full NLP (multiple shooting), IPOPT, built once, warm-started",
+            family="cec-nlp",
+            requires=("casadi",),
+            settings={"solver": "ipopt"},
+            install_hint="pip install casadi",
+        ),
+        ControllerSpec(
+            name="nlp-fatrop",
+            factory="mpc_zoo.controllers.nlp:NLPController",
+            description="CEC as the full NLP (multiple shooting), FATROP (structure-exploiting)",
+            family="cec-nlp",
+            requires=("casadi",),
+            settings={"solver": "fatrop"},
+            install_hint="pip install casadi",
+        ),
+        ControllerSpec(
+            name="nlp-ipopt-rebuild",
+            factory="mpc_zoo.controllers.nlp:NLPController",
+            description="the NLP rebuilt every step from a zero guess, as the course solutions did",
+            family="cec-nlp",
+            requires=("casadi",),
+            settings={"solver": "ipopt", "rebuild_each_step": True},
+            install_hint="pip install casadi",
+            benchmark_only=True,
+        ),
         # -- CEC by successive linearisation (mpc_zoo.controllers.sqp) ------------------
         ControllerSpec(
             name="rti-osqp",
@@ -69,13 +96,13 @@ def register_builtin() -> None:
                 settings={"mode": "rti", "backend": solver},
                 install_hint="pip install mpc_zoo[qp]",
             )
-            # ecos is left out: through qpsolvers' SOCP reformulation it agrees with the
-            # other backends only to ~1e-4 on the controls of the fixed test QP.
+            # Left out (still usable as SQPController(backend=...)): ecos agrees with the
+            # others only to ~1e-4 through qpsolvers' SOCP reformulation; over the seed-10
+            # episode proxqp reported 4 of 240 of these always-feasible QPs primal
+            # infeasible and highs returned no solution for 7.
             for solver, module in (
                 ("daqp", "daqp"),
                 ("piqp", "piqp"),
-                ("proxqp", "proxsuite"),
-                ("highs", "highspy"),
                 ("quadprog", "quadprog"),
                 ("scs", "scs"),
             )

@@ -65,7 +65,10 @@ B_PATTERN: tuple[tuple[int, int], ...] = ((0, 0), (1, 0), (2, 1))
 # norm can converge below ``tol``.
 DEFAULT_QP_TOL: dict[tuple[str, str], float] = {
     ("rti", "osqp"): 1e-4,
-    ("sqp", "osqp"): 1e-9,
+    # 1e-7, not tighter: at 1e-8 and 1e-9 ADMM hit its iteration cap in 1-2 of 240 steps
+    # of the seed-10 episode; SQP stops once the predicted decrease is below the QP's
+    # accuracy (measured controls within ~1e-4 of IPOPT's).
+    ("sqp", "osqp"): 1e-7,
 }
 DEFAULT_QP_TOL_OTHER: dict[str, float] = {"rti": 1e-7, "sqp": 1e-9}
 

@@ -1,0 +1,99 @@
+"""Time per control step of the successive-linearisation CEC on every QP backend.
+
+One full episode (240 steps, seed 10, common random numbers) per controller of the
+``sqp`` family that is installed here: RTI on every backend, full SQP on OSQP and
+Clarabel. Per step it reports the median / p95 / max of the whole step as the controller
+interface measured it (``step``), of the QP build (filling the numeric arrays and handing
+them to the solver: ``build``) and of the solver's own time (``solve``), in milliseconds,
+plus the episode total. The solver set-up is done when the controller is built and shown
+apart (``setup``)::
+
+    python -m studies.bench_qp
+    python -m studies.bench_qp rti-osqp rti-clarabel --seed 10
+
+Timings on a shared 2-core machine are noisy and inflated; compare backends run in the
+same invocation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+import pandas as pd
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo.controllers.registry import spec
+from mpc_zoo.metrics import percentiles
+from mpc_zoo.simulate import simulate
+
+# Targets of the issue (ms, whole step including the build), checked in the printout.
+TARGETS: dict[str, dict[str, float]] = {
+    "rti-osqp": {"median": 0.4, "p95": 0.8},
+    "rti-clarabel": {"median": 1.2},
+}
+
+
+def sqp_family() -> list[str]:
+    """Every installed controller of the successive-linearisation family."""
+    return [n for n in controllers.available(include_benchmark=True) if spec(n).family == "sqp"]
+
+
+def bench(name: str, seed: int = 10) -> dict[str, float | str]:
+    """One episode of ``name``; per-step timing percentiles in milliseconds."""
+    controller = controllers.make(name)
+    rollout = simulate(controller, seed=seed)
+    frame = rollout.to_frame()
+    metrics = rollout.metrics()
+    row: dict[str, float | str] = {"controller": name}
+    for column, label in (("step_time", "step"), ("build_time", "build"), ("solve_time", "solve")):
+        stats = percentiles(frame[column].to_numpy() * 1e3)
+        for key in ("median", "p95", "max"):
+            row[f"{label}_{key}"] = stats[key]
+    row["total_s"] = float(frame["step_time"].sum())
+    row["setup_ms"] = 1e3 * float(controller.setup_info.get("setup_time", np.nan))
+    row["qp_iter_median"] = float(frame["iterations"].median())
+    row["sqp_iter_median"] = float(
+        np.median([r.info.get("sqp_iterations", np.nan) for r in rollout.results])
+    )
+    row["fallbacks"] = float(metrics["n_fallback"] + metrics["n_failed"])
+    row["collisions"] = float(metrics["collision_steps"])
+    row["aligned_err"] = float(metrics["aligned_error_trans"])
+    return row
+
+
+def _verdict(row: pd.Series) -> str:
+    target = TARGETS.get(str(row.name))
+    if not target:
+        return ""
+    parts = []
+    for key, limit in target.items():
+        value = float(row[f"step_{key}"])
+        parts.append(f"{key} {value:.3f} {'<=' if value <= limit else '>'} {limit}")
+    return "; ".join(parts)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("controllers", nargs="*", help="default: the whole sqp family")
+    parser.add_argument("--seed", type=int, default=10)
+    args = parser.parse_args(argv)
+    names = args.controllers or sqp_family()
+    rows = []
+    for name in names:
+        rows.append(bench(name, args.seed))
+        print(f"  {name}: done", file=sys.stderr, flush=True)
+    table = pd.DataFrame(rows).set_index("controller")
+    with pd.option_context("display.width", 250, "display.max_columns", 40):
+        print(f"time per step in ms over one episode (seed {args.seed}); total_s = sum of steps")
+        print(table.to_string(float_format=lambda v: f"{v:.3f}"))
+    verdicts = {name: _verdict(row) for name, row in table.iterrows()}
+    for name, text in verdicts.items():
+        if text:
+            print(f"target {name}: {text}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
