@@ -108,8 +108,9 @@ class CECSettings:
 PRESETS: dict[str, CECSettings] = {
     # The seed report's values: Q = R = I, q = 1, gamma = 0.95, T = 15, no terminal cost.
     "seed": CECSettings(),
-    # Tuned (see README, "Tuned weights"): position error weighs more than effort, so the
-    # robot keeps pace with the reference instead of trading lag for speed cost.
+    # Tuned (see README, "Tuned weights"): position error weighs 100x the control effort,
+    # so the robot keeps pace with the reference instead of trading lag for speed cost
+    # (nlp-ipopt, seeds 0-19, crn noise: aligned 21.4 vs 57.5 for "seed", no collision).
     "tuned": CECSettings(
         Q=((10.0, 0.0), (0.0, 10.0)),
         R=((0.1, 0.0), (0.0, 0.1)),

@@ -1,0 +1,508 @@
+"""CEC as the full nonlinear program, solved by IPOPT or FATROP through CasADi.
+
+This is the reference CEC controller: it solves exactly the finite-horizon problem of
+:mod:`mpc_zoo.cec` (same cost, discounting, terminal term, noise-aware margins, exact-L1
+slacks on the obstacle constraints and soft map bounds) without any linearisation.
+
+Transcription: multiple shooting, the decision variables ordered stage by stage::
+
+    w = [x_0, u_0 | x_1, u_1, s_1 | ... | x_{T-1}, u_{T-1}, s_{T-1} | x_T, s_T]
+
+where ``s_k`` holds one slack per obstacle and one for the map bounds of ``x_k``. The
+stage ordering is what FATROP's structure detection needs (every constraint touches one
+stage, or two neighbouring ones for the dynamics), and it costs IPOPT nothing. The
+current state and the reference window ``r_{t+1} .. r_{t+T}`` are parameters, so the
+solver is built once (``nlpsol`` on an SX expansion) and only re-evaluated each step.
+
+The heading term ``q (1 - cos(theta - alpha))^2`` is smooth and 2 pi periodic, so the
+predicted heading needs no wrapping. Each step is warm-started from the previous
+solution shifted by one stage (primal for both solvers, multipliers for IPOPT too); the
+first step starts from :func:`mpc_zoo.cec.feasible_guess`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from mpc_zoo import cec
+from mpc_zoo.controllers.base import Controller, Status, StepResult, shifted_plan
+from mpc_zoo.model import (
+    CONTROL_DIM,
+    STATE_DIM,
+    FloatArray,
+    Problem,
+    rollout_nominal,
+    step_casadi,
+)
+
+SOLVERS: tuple[str, ...] = ("ipopt", "fatrop")
+
+# Options that make a warm-started interior-point method start close to the boundary
+# instead of pushing the previous (already good) iterate back into the interior.
+_IPOPT_DEFAULTS: dict[str, Any] = {
+    "print_level": 0,
+    "sb": "yes",
+    "tol": 1e-6,
+    "acceptable_tol": 1e-4,
+    "acceptable_iter": 5,
+    "mu_strategy": "adaptive",
+}
+_IPOPT_WARM: dict[str, Any] = {
+    "warm_start_init_point": "yes",
+    "warm_start_bound_push": 1e-6,
+    "warm_start_bound_frac": 1e-6,
+    "warm_start_slack_bound_push": 1e-6,
+    "warm_start_slack_bound_frac": 1e-6,
+    "warm_start_mult_bound_push": 1e-6,
+    "mu_init": 1e-3,
+}
+_FATROP_DEFAULTS: dict[str, Any] = {
+    "print_level": 0,
+    "tol": 1e-6,
+}
+# FATROP 1.1.8 (CasADi 3.8) takes no multipliers and no warm_start_* options: a warm
+# start is the primal guess with a small initial barrier and bound push.
+_FATROP_WARM: dict[str, Any] = {
+    "bound_push": 1e-6,
+    "mu_init": 1e-3,
+}
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where each stage's variables and constraints sit in the flat NLP vectors."""
+
+    horizon: int
+    n_slack: int
+    x_index: np.ndarray  # (T+1, 3) indices of x_k in w
+    u_index: np.ndarray  # (T, 2) indices of u_k in w
+    s_index: np.ndarray  # (T, n_slack) indices of s_k (k = 1..T) in w
+    n_w: int
+    n_g: int
+    dyn_g_index: np.ndarray  # (T+1, 3) rows of g: x_0 = x (row 0), x_{k+1} = f(x_k, u_k)
+    path_g_index: np.ndarray  # (T, n_path) rows of the path constraints of x_1 .. x_T
+
+
+@dataclass
+class _BuiltNLP:
+    solver: Any
+    layout: _Layout
+    lbw: Any
+    ubw: Any
+    lbg: Any
+    ubg: Any
+    build_time: float
+
+
+def _layout(horizon: int, n_obs: int) -> _Layout:
+    n_slack = n_obs + 1
+    n_path = n_obs + 4
+    x_index = np.zeros((horizon + 1, STATE_DIM), dtype=np.int64)
+    u_index = np.zeros((horizon, CONTROL_DIM), dtype=np.int64)
+    s_index = np.zeros((horizon, n_slack), dtype=np.int64)
+    w = 0
+    for k in range(horizon + 1):
+        x_index[k] = np.arange(w, w + STATE_DIM)
+        w += STATE_DIM
+        if k < horizon:
+            u_index[k] = np.arange(w, w + CONTROL_DIM)
+            w += CONTROL_DIM
+        if k >= 1:
+            s_index[k - 1] = np.arange(w, w + n_slack)
+            w += n_slack
+    # Constraints, stage by stage, the dynamics first: for k = 0..T the gap
+    # x_{k+1} - f(x_k, u_k) (k < T), then the path constraints of stage k (x_0 - x for
+    # k = 0, obstacles and map for k >= 1). FATROP's structure detection rejects the
+    # problem when a stage's path constraints come before its dynamics.
+    dyn = np.zeros((horizon + 1, STATE_DIM), dtype=np.int64)
+    path = np.zeros((horizon, n_path), dtype=np.int64)
+    g = 0
+    for k in range(horizon + 1):
+        if k < horizon:
+            dyn[k + 1] = np.arange(g, g + STATE_DIM)
+            g += STATE_DIM
+        if k == 0:
+            dyn[0] = np.arange(g, g + STATE_DIM)
+            g += STATE_DIM
+        else:
+            path[k - 1] = np.arange(g, g + n_path)
+            g += n_path
+    return _Layout(horizon, n_slack, x_index, u_index, s_index, w, g, dyn, path)
+
+
+def build_nlp(
+    problem: Problem,
+    settings: cec.CECSettings,
+    solver: str,
+    plugin_options: dict[str, Any],
+) -> _BuiltNLP:
+    """Build the parametric CEC NLP and its ``nlpsol`` (the one-off, expensive part)."""
+    import casadi as ca
+
+    start = time.perf_counter()
+    w_cec = cec.weights(problem, settings)
+    T = settings.horizon
+    n_obs = len(problem.obstacles)
+    lay = _layout(T, n_obs)
+    margins = cec.margins(problem, settings)
+    centers = problem.obstacle_centers
+    radii = problem.obstacle_radii
+    map_lo = np.asarray(problem.map_min) + settings.map_margin
+    map_hi = np.asarray(problem.map_max) - settings.map_margin
+
+    w = ca.SX.sym("w", lay.n_w)
+    # p = [x (3), r_{t+1} .. r_{t+T} (3T)]: the state and the reference window
+    p = ca.SX.sym("p", STATE_DIM + STATE_DIM * T)
+    x_now = p[:STATE_DIM]
+    refs = ca.reshape(p[STATE_DIM:], STATE_DIM, T)  # column i is r_{t+i+1}
+
+    def xs(k: int) -> Any:
+        return w[int(lay.x_index[k, 0]) : int(lay.x_index[k, 0]) + STATE_DIM]
+
+    def us(k: int) -> Any:
+        return w[int(lay.u_index[k, 0]) : int(lay.u_index[k, 0]) + CONTROL_DIM]
+
+    def ss(k: int) -> Any:  # slacks of x_k, k = 1..T
+        return w[int(lay.s_index[k - 1, 0]) : int(lay.s_index[k - 1, 0]) + lay.n_slack]
+
+    Q = ca.DM(w_cec.Q)
+    R = ca.DM(w_cec.R)
+
+    def state_cost(x: Any, r: Any) -> Any:
+        dp = x[:2] - r[:2]
+        return ca.bilin(Q, dp, dp) + w_cec.q * (1.0 - ca.cos(x[2] - r[2])) ** 2
+
+    cost = 0
+    g_parts: list[Any] = []
+    for k in range(T + 1):
+        if k < T:
+            u_k = us(k)
+            cost += w_cec.gamma**k * ca.bilin(R, u_k, u_k)
+            g_parts.append(xs(k + 1) - step_casadi(problem, xs(k), u_k))
+        if k == 0:
+            g_parts.append(xs(0) - x_now)
+            continue
+        x_k, s_k = xs(k), ss(k)
+        disc = w_cec.gamma ** (k - 1)
+        r_k = refs[:, k - 1]
+        cost += disc * (state_cost(x_k, r_k) + w_cec.slack_penalty * ca.sum1(s_k))
+        if k == T and w_cec.terminal_discount > 0.0:
+            cost += w_cec.terminal_discount * state_cost(x_k, r_k)
+        path = []
+        for j in range(n_obs):
+            dist = ca.sqrt((x_k[0] - centers[j, 0]) ** 2 + (x_k[1] - centers[j, 1]) ** 2)
+            # dist + s >= r + margin, written as ">= 0"
+            path.append(dist + s_k[j] - (radii[j] + margins[k - 1]))
+        s_map = s_k[n_obs]  # one slack for the four map bounds of x_k
+        path += [
+            x_k[0] - map_lo[0] + s_map,
+            x_k[1] - map_lo[1] + s_map,
+            map_hi[0] - x_k[0] + s_map,
+            map_hi[1] - x_k[1] + s_map,
+        ]
+        g_parts.append(ca.vertcat(*path))
+    g_all = ca.vertcat(*g_parts)
+    assert g_all.shape[0] == lay.n_g
+
+    lbw = np.full(lay.n_w, -np.inf)
+    ubw = np.full(lay.n_w, np.inf)
+    lbw[lay.u_index] = problem.u_lower
+    ubw[lay.u_index] = problem.u_upper
+    lbw[lay.s_index] = 0.0
+    lbg = np.zeros(lay.n_g)
+    ubg = np.zeros(lay.n_g)
+    ubg[lay.path_g_index] = np.inf
+    equality = [True] * lay.n_g
+    for row in lay.path_g_index.ravel():
+        equality[int(row)] = False
+
+    opts: dict[str, Any] = {"print_time": False, "expand": True, "error_on_fail": False}
+    if solver == "ipopt":
+        opts["ipopt"] = plugin_options
+    else:
+        opts.update({"structure_detection": "auto", "debug": False, "equality": equality})
+        opts["fatrop"] = plugin_options
+    nlp = {"x": w, "p": p, "f": cost, "g": g_all}
+    function = ca.nlpsol(f"cec_{solver}", solver, nlp, opts)
+    return _BuiltNLP(
+        solver=function,
+        layout=lay,
+        lbw=ca.DM(lbw),
+        ubw=ca.DM(ubw),
+        lbg=ca.DM(lbg),
+        ubg=ca.DM(ubg),
+        build_time=time.perf_counter() - start,
+    )
+
+
+class NLPController(Controller):
+    """Receding-horizon CEC as the full NLP (multiple shooting) with IPOPT or FATROP.
+
+    Parameters
+    ----------
+    problem:
+        The tracking problem (default: the course).
+    preset:
+        A :data:`mpc_zoo.cec.PRESETS` name or a :class:`~mpc_zoo.cec.CECSettings`.
+    solver:
+        ``"ipopt"`` or ``"fatrop"`` (both CasADi plugins).
+    rebuild_each_step:
+        Rebuild the symbolic problem and the ``nlpsol`` every step and start from zeros,
+        as the public course solutions did; for benchmarks only.
+    solver_options:
+        Plugin options passed through (``{"tol": 1e-8}`` for IPOPT's ``ipopt.tol`` ...);
+        they override this module's defaults.
+    max_iter:
+        The solver's iteration limit; reaching it counts as a failure (fallback).
+    **cec_overrides:
+        :class:`~mpc_zoo.cec.CECSettings` fields (horizon, Q, R, q, margin, ...).
+    """
+
+    name: ClassVar[str] = "nlp"
+
+    def __init__(
+        self,
+        problem: Problem | None = None,
+        preset: str | cec.CECSettings = cec.DEFAULT_PRESET,
+        solver: str = "ipopt",
+        rebuild_each_step: bool = False,
+        solver_options: dict[str, Any] | None = None,
+        max_iter: int = 100,
+        **cec_overrides: Any,
+    ) -> None:
+        super().__init__(problem)
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+        if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1:
+            raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+        if solver_options is not None and not isinstance(solver_options, dict):
+            raise ValueError(f"solver_options must be a dict, got {type(solver_options).__name__}")
+        self.settings = cec.resolve_settings(preset, **cec_overrides)
+        self.solver_name = solver
+        self.rebuild_each_step = bool(rebuild_each_step)
+        self.max_iter = int(max_iter)
+        self.solver_options = dict(solver_options or {})
+        self.name = f"nlp-{solver}" + ("-rebuild" if self.rebuild_each_step else "")
+        self.registry_name = self.name
+        self._built: _BuiltNLP | None = None
+        self._prev_w: FloatArray | None = None
+        self._prev_lam_w: FloatArray | None = None
+        self._prev_lam_g: FloatArray | None = None
+        self._prev_plan_states: FloatArray | None = None
+        self._prev_plan_controls: FloatArray | None = None
+        self._build()
+        if self.solver_name == "fatrop" and self.solver_options:
+            self._probe_options()
+
+    # -- building ----------------------------------------------------------------------
+    def _plugin_options(self, warm: bool) -> dict[str, Any]:
+        if self.solver_name == "ipopt":
+            base = {**_IPOPT_DEFAULTS, **(_IPOPT_WARM if warm else {})}
+        else:
+            base = {**_FATROP_DEFAULTS, **(_FATROP_WARM if warm else {})}
+        return {**base, "max_iter": self.max_iter, **self.solver_options}
+
+    def _build(self) -> None:
+        warm = not self.rebuild_each_step
+        try:
+            built = build_nlp(
+                self.problem, self.settings, self.solver_name, self._plugin_options(warm)
+            )
+        except RuntimeError as exc:  # CasADi rejects an unknown plugin option here
+            raise ValueError(f"solver_options rejected by {self.solver_name}: {exc}") from exc
+        self._built = built
+        self.setup_info["setup_time"] = built.build_time
+        self.setup_info["n_variables"] = float(built.layout.n_w)
+        self.setup_info["n_constraints"] = float(built.layout.n_g)
+
+    def _probe_options(self) -> None:
+        """FATROP checks its options only when called: solve once so that a bad option
+        fails here, as a settings error, rather than as a failed step later."""
+        assert self._built is not None
+        built = self._built
+        x = self.problem.x0_array
+        T = built.layout.horizon
+        params = np.concatenate([x, cec.horizon_references(self.problem, 0, T)[1:].ravel()])
+        try:
+            built.solver(
+                x0=self._initial_guess(0, x),
+                p=params,
+                lbx=built.lbw,
+                ubx=built.ubw,
+                lbg=built.lbg,
+                ubg=built.ubg,
+            )
+        except RuntimeError as exc:
+            raise ValueError(f"solver_options rejected by fatrop: {exc}") from exc
+
+    @property
+    def solver_function(self) -> Any:
+        """The CasADi ``nlpsol`` Function in use (built once unless rebuilding)."""
+        assert self._built is not None
+        return self._built.solver
+
+    def rebind(self, problem: Problem) -> None:
+        self.problem = problem
+        self._build()
+
+    def on_reset(self) -> None:
+        self._prev_w = None
+        self._prev_lam_w = None
+        self._prev_lam_g = None
+        self._prev_plan_states = None
+        self._prev_plan_controls = None
+
+    # -- warm start --------------------------------------------------------------------
+    def _shift_vector(self, values: FloatArray, lay: _Layout, kind: str) -> FloatArray:
+        """Shift a primal (or bound-multiplier) vector one stage, repeating the last."""
+        out = values.copy()
+        T = lay.horizon
+        for index in (lay.x_index, lay.u_index, lay.s_index):
+            block = values[index]
+            shifted = np.concatenate([block[1:], block[-1:]], axis=0)
+            out[index] = shifted
+        if kind == "primal":
+            # The last control is repeated; roll the last state forward under it so the
+            # guess stays dynamically consistent at the end of the horizon.
+            x_last = values[lay.x_index[T]]
+            u_last = values[lay.u_index[T - 1]]
+            th = x_last[2]
+            dt = self.problem.dt
+            out[lay.x_index[T]] = x_last + dt * np.array(
+                [u_last[0] * math.cos(th), u_last[0] * math.sin(th), u_last[1]]
+            )
+        return out
+
+    def _shift_lam_g(self, lam_g: FloatArray, lay: _Layout) -> FloatArray:
+        out = lam_g.copy()
+        for index in (lay.dyn_g_index, lay.path_g_index):
+            block = lam_g[index]
+            out[index] = np.concatenate([block[1:], block[-1:]], axis=0)
+        return out
+
+    def _initial_guess(self, t: int, x: FloatArray) -> FloatArray:
+        assert self._built is not None
+        lay = self._built.layout
+        if self.rebuild_each_step:
+            return np.zeros(lay.n_w)
+        if self._prev_w is not None:
+            guess = self._shift_vector(self._prev_w, lay, "primal")
+            guess[lay.x_index[0]] = x
+            return guess
+        states, controls = cec.feasible_guess(self.problem, self.settings, t, x)
+        return self._guess_from_plan(states, controls)
+
+    # -- one step ----------------------------------------------------------------------
+    def compute(self, t: int, x: FloatArray) -> StepResult:
+        build_time = 0.0
+        if self.rebuild_each_step:
+            self._build()
+            assert self._built is not None
+            build_time = self._built.build_time
+        built = self._built
+        assert built is not None
+        lay = built.layout
+        T = lay.horizon
+        refs = cec.horizon_references(self.problem, t, T)[1:]
+        params = np.concatenate([x, refs.ravel()])
+        w0 = self._initial_guess(t, x)
+        args: dict[str, Any] = {
+            "x0": w0,
+            "p": params,
+            "lbx": built.lbw,
+            "ubx": built.ubw,
+            "lbg": built.lbg,
+            "ubg": built.ubg,
+        }
+        if (
+            self.solver_name == "ipopt"
+            and not self.rebuild_each_step
+            and self._prev_lam_g is not None
+            and self._prev_lam_w is not None
+        ):
+            args["lam_x0"] = self._shift_vector(self._prev_lam_w, lay, "dual")
+            args["lam_g0"] = self._shift_lam_g(self._prev_lam_g, lay)
+        start = time.perf_counter()
+        solution = built.solver(**args)
+        wall = time.perf_counter() - start
+        stats = built.solver.stats()
+        solve_time = float(stats.get("t_wall_total", wall)) if "t_wall_total" in stats else wall
+        iterations = int(stats.get("iter_count", -1))
+        solver_status = str(stats.get("return_status", ""))
+        success = bool(stats.get("success", False))
+        w_opt = np.asarray(solution["x"], dtype=float).ravel()
+        if success and np.all(np.isfinite(w_opt)):
+            self._prev_w = w_opt
+            self._prev_lam_w = np.asarray(solution["lam_x"], dtype=float).ravel()
+            self._prev_lam_g = np.asarray(solution["lam_g"], dtype=float).ravel()
+            plan_states = w_opt[lay.x_index]
+            plan_controls = w_opt[lay.u_index]
+            self._prev_plan_states = plan_states
+            self._prev_plan_controls = plan_controls
+            slack = w_opt[lay.s_index]
+            return StepResult(
+                control=plan_controls[0].copy(),
+                status=Status.OK,
+                solve_time=solve_time,
+                build_time=build_time,
+                iterations=iterations,
+                plan_states=plan_states,
+                plan_controls=plan_controls,
+                solver_status=solver_status,
+                info={"cost": float(solution["f"]), "max_slack": float(slack.max())},
+            )
+        return self._fallback(x, solve_time, build_time, iterations, solver_status)
+
+    def _guess_from_plan(self, states: FloatArray, controls: FloatArray) -> FloatArray:
+        assert self._built is not None
+        lay = self._built.layout
+        guess = np.zeros(lay.n_w)
+        guess[lay.x_index] = states
+        guess[lay.u_index] = controls
+        guess[lay.s_index[:, :-1]] = cec.constraint_violation(self.problem, self.settings, states)
+        return guess
+
+    def _fallback(
+        self,
+        x: FloatArray,
+        solve_time: float,
+        build_time: float,
+        iterations: int,
+        solver_status: str,
+    ) -> StepResult:
+        controls = shifted_plan(self._prev_plan_controls)
+        # Forget the warm start: a failed solve's iterate is no better than the shifted plan.
+        self._prev_lam_w = None
+        self._prev_lam_g = None
+        if controls is None or self._prev_plan_states is None:
+            self._prev_w = None
+            return StepResult(
+                control=self.problem.safe_control,
+                status=Status.FAILED,
+                solve_time=solve_time,
+                build_time=build_time,
+                iterations=iterations,
+                solver_status=solver_status,
+                message=f"{self.solver_name} failed ({solver_status}) and no previous plan",
+            )
+        states = rollout_nominal(self.problem, x, controls)
+        self._prev_plan_controls = controls
+        self._prev_plan_states = states
+        # The next warm start shifts this plan once more, as it would a solution.
+        self._prev_w = self._guess_from_plan(states, controls)
+        return StepResult(
+            control=controls[0].copy(),
+            status=Status.FALLBACK,
+            solve_time=solve_time,
+            build_time=build_time,
+            iterations=iterations,
+            plan_states=states,
+            plan_controls=controls,
+            solver_status=solver_status,
+            message=f"{self.solver_name} failed ({solver_status}); shifted previous plan",
+        )

@@ -1,0 +1,180 @@
+"""The full-NLP CEC controller (IPOPT and FATROP through CasADi)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("casadi")
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo import cec
+from mpc_zoo.controllers.base import Status
+from mpc_zoo.controllers.nlp import NLPController
+from mpc_zoo.model import Problem, obstacle_distances, rollout_nominal, step
+
+# The reference runs through obstacle C1 at t = 55 .. 60: planning from the reference at
+# t = 50, the plan has to bend around the inflated circle.
+NEAR_OBSTACLE_T = 50
+
+
+def _state_near_obstacle(problem: Problem) -> np.ndarray:
+    ref = np.asarray(cec.horizon_references(problem, NEAR_OBSTACLE_T, 1)[0])
+    return np.array(ref, dtype=float)
+
+
+def _instance() -> tuple[Problem, int, np.ndarray]:
+    problem = Problem()
+    return problem, NEAR_OBSTACLE_T, _state_near_obstacle(problem)
+
+
+def test_instance_is_one_where_an_obstacle_matters():
+    problem, t, _ = _instance()
+    refs = cec.horizon_references(problem, t, 15)
+    assert obstacle_distances(problem, refs[:, :2]).min() < 0.0
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
+def test_plan_honours_bounds_dynamics_and_margins(solver):
+    problem, t, x = _instance()
+    ctrl = NLPController(problem, solver=solver)
+    result = ctrl.step(t, x)
+    assert result.status == Status.OK, result.solver_status
+    assert result.iterations > 0
+    u = result.plan_controls
+    assert u.shape == (ctrl.settings.horizon, 2)
+    assert result.plan_states.shape == (ctrl.settings.horizon + 1, 3)
+    assert np.all(u >= problem.u_lower - 1e-7) and np.all(u <= problem.u_upper + 1e-7)
+    # Multiple shooting: the plan's states are the model's rollout of its controls.
+    np.testing.assert_allclose(result.plan_states, rollout_nominal(problem, x, u), atol=1e-6)
+    # Feasible instance: the slack is zero and every predicted state clears its margin.
+    assert result.info["max_slack"] < 1e-5
+    clearance = (
+        obstacle_distances(problem, result.plan_states[1:])
+        - cec.margins(problem, ctrl.settings)[:, None]
+    )
+    assert clearance.min() > -1e-5
+    # The obstacle constraint is active somewhere, or the instance would test nothing.
+    assert clearance.min() < 1e-3
+
+
+def test_ipopt_and_fatrop_reach_the_same_optimum():
+    problem, t, x = _instance()
+    ipopt = NLPController(problem, solver="ipopt", solver_options={"tol": 1e-9})
+    fatrop = NLPController(problem, solver="fatrop", solver_options={"tol": 1e-9})
+    a, b = ipopt.step(t, x), fatrop.step(t, x)
+    assert a.status == Status.OK and b.status == Status.OK
+    settings = ipopt.settings
+    # Tolerance: the objective to 1e-6 relative, the plans to 1e-4 (both solvers stop at
+    # a KKT tolerance of 1e-9 on a problem whose optimum is unique here).
+    fa = cec.objective(problem, settings, t, x, a.plan_controls)
+    fb = cec.objective(problem, settings, t, x, b.plan_controls)
+    assert fa == pytest.approx(fb, rel=1e-6)
+    np.testing.assert_allclose(a.plan_controls, b.plan_controls, atol=1e-4)
+    # ... and it is the objective of mpc_zoo.cec, the one every CEC variant solves.
+    assert a.info["cost"] == pytest.approx(fa, rel=1e-6)
+
+
+def test_slack_keeps_the_problem_feasible_inside_the_margin():
+    problem = Problem()
+    center = problem.obstacle_centers[0]
+    radius = problem.obstacle_radii[0]
+    # 5 cm inside the margin (but outside the obstacle), heading into it.
+    x = np.array([center[0] + radius + 0.05, center[1], np.pi])
+    ctrl = NLPController(problem, solver="ipopt")
+    result = ctrl.step(0, x)
+    assert result.status == Status.OK
+    assert np.all(np.isfinite(result.control))
+    assert result.info["max_slack"] > 1e-3
+
+
+def test_solver_is_built_once_and_warm_started():
+    problem = Problem()
+    ctrl = NLPController(problem, solver="ipopt")
+    function = ctrl.solver_function
+    x = problem.x0_array
+    iterations = []
+    for t in range(4):
+        result = ctrl.step(t, x)
+        assert result.status == Status.OK
+        assert result.build_time == 0.0
+        iterations.append(result.iterations)
+        x = step(problem, x, result.control)
+    assert ctrl.solver_function is function
+    # The warm start pays off: later steps need fewer iterations than the first.
+    assert max(iterations[1:]) < iterations[0]
+
+
+def test_rebuild_entry_builds_every_step():
+    ctrl = controllers.make("nlp-ipopt-rebuild")
+    first = ctrl.solver_function
+    result = ctrl.step(0, ctrl.problem.x0_array)
+    assert result.status == Status.OK
+    assert result.build_time > 0.0
+    assert ctrl.solver_function is not first
+
+
+def test_injected_failure_falls_back_then_fails_never_nan():
+    problem = Problem()
+    ctrl = NLPController(problem, solver="ipopt")
+    x = problem.x0_array
+    good = ctrl.step(0, x)
+    assert good.status == Status.OK
+    x1 = step(problem, x, good.control)
+    # An iteration limit of one cannot converge: the shifted previous plan is used.
+    ctrl.max_iter = 1
+    ctrl._build()
+    fallback = ctrl.step(1, x1)
+    assert fallback.status == Status.FALLBACK
+    assert "Maximum_Iterations_Exceeded" in fallback.solver_status
+    np.testing.assert_allclose(fallback.control, good.plan_controls[1])
+    np.testing.assert_allclose(fallback.plan_controls[:-1], good.plan_controls[1:])
+    assert np.all(np.isfinite(fallback.plan_states))
+    # No plan at all (a fresh episode) -> the safe control, status FAILED.
+    ctrl.reset()
+    failed = ctrl.step(0, x)
+    assert failed.status == Status.FAILED
+    np.testing.assert_array_equal(failed.control, problem.safe_control)
+
+
+def test_solver_exception_is_a_failed_step_not_a_crash(monkeypatch):
+    problem = Problem()
+    ctrl = NLPController(problem, solver="fatrop")
+
+    def broken(**_: object) -> None:
+        raise RuntimeError("injected solver crash")
+
+    monkeypatch.setattr(ctrl._built, "solver", broken)
+    result = ctrl.step(0, problem.x0_array)
+    assert result.status == Status.FAILED
+    assert np.all(np.isfinite(result.control))
+
+
+@pytest.mark.parametrize(
+    ("settings", "field"),
+    [
+        ({"solver": "snopt"}, "solver"),
+        ({"horizon": 0}, "horizon"),
+        ({"margin": -0.1}, "margin"),
+        ({"no_such_setting": 1}, "no_such_setting"),
+        ({"max_iter": 0}, "max_iter"),
+        ({"solver_options": {"no_such_option": 1}}, "no_such_option"),
+    ],
+)
+def test_bad_settings_raise_value_error_naming_the_field(settings, field):
+    with pytest.raises(ValueError, match=field):
+        NLPController(Problem(), **settings)
+
+
+def test_fatrop_rejects_an_unknown_option_at_construction():
+    with pytest.raises(ValueError, match="no_such_option"):
+        NLPController(Problem(), solver="fatrop", solver_options={"no_such_option": 1})
+
+
+def test_seed_preset_and_registered_names():
+    assert {"nlp-ipopt", "nlp-fatrop"} <= set(controllers.available())
+    assert "nlp-ipopt-rebuild" not in controllers.available()
+    ctrl = controllers.make("nlp-fatrop", preset="seed")
+    assert ctrl.settings == cec.PRESETS["seed"]
+    result = ctrl.step(0, ctrl.problem.x0_array)
+    assert result.status == Status.OK
