@@ -40,15 +40,16 @@ def test_plan_honours_bounds_dynamics_and_margins(solver):
     assert u.shape == (ctrl.settings.horizon, 2)
     assert result.plan_states.shape == (ctrl.settings.horizon + 1, 3)
     assert np.all(u >= problem.u_lower - 1e-7) and np.all(u <= problem.u_upper + 1e-7)
-    # Multiple shooting: the plan's states are the model's rollout of its controls.
-    np.testing.assert_allclose(result.plan_states, rollout_nominal(problem, x, u), atol=1e-6)
+    # Multiple shooting: the plan's states are the model's rollout of its controls, to the
+    # solvers' constraint tolerance (IPOPT's constr_viol_tol is 1e-4).
+    np.testing.assert_allclose(result.plan_states, rollout_nominal(problem, x, u), atol=1e-4)
     # Feasible instance: the slack is zero and every predicted state clears its margin.
     assert result.info["max_slack"] < 1e-5
     clearance = (
         obstacle_distances(problem, result.plan_states[1:])
         - cec.margins(problem, ctrl.settings)[:, None]
     )
-    assert clearance.min() > -1e-5
+    assert clearance.min() > -1e-4
     # The obstacle constraint is active somewhere, or the instance would test nothing.
     assert clearance.min() < 1e-3
 

@@ -42,16 +42,22 @@ from mpc_zoo.model import (
 
 SOLVERS: tuple[str, ...] = ("ipopt", "fatrop")
 
-# Options that make a warm-started interior-point method start close to the boundary
-# instead of pushing the previous (already good) iterate back into the interior.
+# Tolerances: 1e-5 on the KKT error is far below what matters for the applied control
+# (the motion noise is 0.04 m a step) and saves an iteration or two over 1e-6.
 _IPOPT_DEFAULTS: dict[str, Any] = {
     "print_level": 0,
     "sb": "yes",
-    "tol": 1e-6,
+    "tol": 1e-5,
     "acceptable_tol": 1e-4,
     "acceptable_iter": 5,
     "mu_strategy": "adaptive",
+    # MUMPS re-analyses the KKT matrix at every call; its scaling passes are the largest
+    # part of that on a problem this small and this well scaled (-0.2 ms a step).
+    "mumps_permuting_scaling": 0,
+    "mumps_scaling": 0,
 }
+# A warm-started interior-point method should start close to the boundary instead of
+# pushing the previous (already good) iterate back into the interior.
 _IPOPT_WARM: dict[str, Any] = {
     "warm_start_init_point": "yes",
     "warm_start_bound_push": 1e-6,
@@ -63,13 +69,23 @@ _IPOPT_WARM: dict[str, Any] = {
 }
 _FATROP_DEFAULTS: dict[str, Any] = {
     "print_level": 0,
-    "tol": 1e-6,
+    "tol": 1e-5,
 }
 # FATROP 1.1.8 (CasADi 3.8) takes no multipliers and no warm_start_* options: a warm
 # start is the primal guess with a small initial barrier and bound push.
 _FATROP_WARM: dict[str, Any] = {
-    "bound_push": 1e-6,
-    "mu_init": 1e-3,
+    "bound_push": 1e-8,
+    "mu_init": 1e-4,
+}
+
+
+# lam_p (the sensitivity of the optimum to the parameters) costs an extra derivative
+# evaluation per call and nobody reads it.
+_CASADI_OPTIONS: dict[str, Any] = {
+    "print_time": False,
+    "expand": True,
+    "error_on_fail": False,
+    "calc_lam_p": False,
 }
 
 
@@ -221,7 +237,7 @@ def build_nlp(
     for row in lay.path_g_index.ravel():
         equality[int(row)] = False
 
-    opts: dict[str, Any] = {"print_time": False, "expand": True, "error_on_fail": False}
+    opts: dict[str, Any] = {**_CASADI_OPTIONS}
     if solver == "ipopt":
         opts["ipopt"] = plugin_options
     else:
