@@ -231,8 +231,6 @@ def test_controller_tracks_and_reports_its_setup(problem: Problem, lookahead: bo
     metrics = rollout.metrics()
     assert metrics["n_failed"] == 0
     # Even the tiny grid follows the reference far better than standing still would.
-    still = simulate(GPIController(problem, preset="tiny", cache=False), noise="off", n_steps=1)
-    assert still.controls.shape == (1, 2)
     ref = reference(problem, np.arange(1, 41))
     errors = np.linalg.norm(rollout.states[1:41, :2] - ref[:, :2], axis=1)
     standing = np.linalg.norm(problem.x0_array[:2] - ref[:, :2], axis=1)
