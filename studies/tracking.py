@@ -4,7 +4,7 @@ The acceptance figure of every controller issue ("mean aligned error over seeds 
 zero steps inside an obstacle") comes from here::
 
     python -m studies.tracking nlp-ipopt rti-osqp --seeds 0-19
-    python -m studies.tracking gpi --seeds 0-19 --set grid=fine
+    python -m studies.tracking gpi-lookahead --seeds 0-19 --set preset=fine
 """
 
 from __future__ import annotations
