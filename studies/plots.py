@@ -20,7 +20,7 @@ import pandas as pd
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
-from matplotlib.ticker import NullFormatter, ScalarFormatter
+from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
 
 from mpc_zoo.model import Problem, noise_floor, reference
 
@@ -41,9 +41,21 @@ TIME_FLOOR_S = 1e-7
 """Times at or below this (a controller with no solver reports 0) are left off log axes."""
 
 
+def _palette() -> list[tuple[float, ...]]:
+    # saturated qualitative colours only: tab20's pale half vanishes on white
+    colors: list[tuple[float, ...]] = []
+    for name in ("tab10", "Dark2", "Set1"):
+        cmap = plt.get_cmap(name)
+        colors.extend(cmap(i) for i in range(cmap.N))
+    return colors
+
+
+MARKERS = "osD^v<>ph*"
+
+
 def _colors(names: Sequence[str]) -> dict[str, tuple[float, ...]]:
-    cmap = plt.get_cmap("tab10" if len(names) <= 10 else "tab20")
-    return {name: cmap(i % cmap.N) for i, name in enumerate(names)}
+    palette = _palette()
+    return {name: palette[i % len(palette)] for i, name in enumerate(names)}
 
 
 def save(fig: Figure, out_dir: Path, stem: str, formats: Sequence[str] = FORMATS) -> list[Path]:
@@ -120,7 +132,7 @@ def plot_trajectories(
             draw_scene(ax, problem)
             path_x = np.concatenate([run["x"].to_numpy()[:1], run["next_x"].to_numpy()])
             path_y = np.concatenate([run["y"].to_numpy()[:1], run["next_y"].to_numpy()])
-            ax.plot(path_x, path_y, lw=1.1, color=colors[name], zorder=4, label="robot")
+            ax.plot(path_x, path_y, lw=1.3, color=colors[name], zorder=4, label="robot")
             ax.plot(path_x[0], path_y[0], "o", ms=4, color="k", zorder=5, label="start")
             hit = run["clearance"].to_numpy() < 0
             ax.plot(
@@ -172,7 +184,7 @@ def plot_position_error(
             t = by_t.mean().index.to_numpy() * problem.dt
             n_seeds = int(by_t.count().max())
             ax.plot(t, by_t.mean().to_numpy(), lw=1.1, color=colors[name], label=f"{name}")
-            if n_seeds > 1:
+            if n_seeds > 1 and len(names) <= 4:  # more bands than that hide each other
                 ax.fill_between(
                     t, by_t.min().to_numpy(), by_t.max().to_numpy(), color=colors[name], alpha=0.15
                 )
@@ -189,7 +201,8 @@ def plot_position_error(
         ax.set_ylabel("position error [m]")
         ax.set_yscale("log")
         n_seeds_total = steps["seed"].nunique()
-        ax.set_title(f"Aligned position error (mean over {n_seeds_total} seed(s), band: min-max)")
+        band = ", band: min-max over seeds" if len(names) <= 4 else ""
+        ax.set_title(f"Aligned position error (mean over {n_seeds_total} seed(s){band})")
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
         fig.tight_layout()
         return save(fig, out_dir, stem)
@@ -266,6 +279,7 @@ def plot_error_vs_time(
     """Aligned error (mean +/- std over seeds) against median step time, one point each."""
     names = [n for n in summary.index if np.isfinite(summary.loc[n, "aligned_error_trans_mean"])]
     colors = _colors(list(summary.index))
+    markers = {n: MARKERS[i % len(MARKERS)] for i, n in enumerate(summary.index)}
     with plt.rc_context(STYLE):
         fig, ax = plt.subplots(figsize=(6.0, 4.0))
         for name in names:
@@ -276,15 +290,24 @@ def plot_error_vs_time(
             y = float(summary.loc[name, "aligned_error_trans_mean"])
             yerr = float(summary.loc[name, "aligned_error_trans_std"])
             ax.errorbar(
-                x, y, yerr=yerr, xerr=xerr, fmt="o", ms=5, capsize=3, color=colors[name], label=name
+                x,
+                y,
+                yerr=yerr,
+                xerr=xerr,
+                fmt=markers[name],
+                ms=5,
+                capsize=3,
+                color=colors[name],
+                label=name,
             )
-            # staggered so that controllers with near-equal figures stay readable
-            offset = (6, 5 - 10 * (names.index(name) % 3))
-            ax.annotate(name, (x, y), textcoords="offset points", xytext=offset, fontsize=7)
+            if len(names) <= 6:  # beyond that, labels collide: the legend names them
+                offset = (6, 5 - 10 * (names.index(name) % 3))
+                ax.annotate(name, (x, y), textcoords="offset points", xytext=offset, fontsize=7)
         if floor is not None and floor > 0:
             ax.axhline(floor, color="k", ls=":", lw=1.0, label=f"noise floor {floor:.1f} m")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.yaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
         ax.yaxis.set_major_formatter(ScalarFormatter())
         ax.yaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("median controller step time [ms] (bar: range over seeds)")

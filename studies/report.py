@@ -229,6 +229,27 @@ def _settings_rows(controller_info: Mapping[str, Mapping[str, Any]]) -> list[lis
     return rows
 
 
+def _setup_section(controller_info: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """What controllers reported about their one-off setup (GPI: MDP build and solve)."""
+    rows = []
+    for name, info in controller_info.items():
+        setup = {k: v for k, v in dict(info.get("setup_info") or {}).items() if v}
+        if setup:
+            items = ", ".join(
+                f"{k} = {v / 2**20:.1f} MB" if "memory" in k else f"{k} = {_fmt(float(v), 3)}"
+                for k, v in setup.items()
+            )
+            rows.append([f"`{name}`", items])
+    if not rows:
+        return []
+    return [
+        "### Setup details (first run of each controller, as it reported them; times in s)",
+        "",
+        markdown_table(["controller", "setup_info"], rows),
+        "",
+    ]
+
+
 def write_report(
     path: Path,
     title: str,
@@ -314,6 +335,7 @@ def write_report(
         "",
         comp,
         "",
+        *_setup_section(controller_info),
         "## Reliability",
         "",
         rel,

@@ -742,7 +742,8 @@ class RunStore:
 
     Rows are appended to the CSV (one flushed write a row) as runs finish; each run's steps
     go to their own part file, merged into one table by :meth:`finalize`. Parquet needs
-    pyarrow; without it the steps are gzip-compressed CSV."""
+    pyarrow; without it the steps are gzip-compressed CSV. Step floats are stored in
+    single precision."""
 
     def __init__(
         self,
@@ -834,10 +835,16 @@ class RunStore:
             os.replace(tmp, part)
 
     def _write_steps_file(self, steps: pd.DataFrame, path: Path) -> None:
+        # Stored as float32 (7 significant digits: 0.1 um in position, 0.1 us in time)
+        # to halve the committed table; read back as the schema's float64. Metrics are
+        # computed in float64 from the rollout, never from this file.
+        compact = steps.astype(
+            {c: "float32" for c, d in self.step_schema.items() if d == "float64"}
+        )
         if self._suffix == ".parquet":
-            steps.to_parquet(path, index=False, compression="zstd")
+            compact.to_parquet(path, index=False, compression="zstd", compression_level=15)
         else:
-            steps.to_csv(path, index=False, compression="gzip")
+            compact.to_csv(path, index=False, compression="gzip", float_format="%.7g")
 
     def finalize(self, keep_keys: pd.DataFrame | None = None) -> pd.DataFrame:
         """Merge the step parts into one table (only runs in ``keep_keys``), drop the parts."""

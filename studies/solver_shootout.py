@@ -248,7 +248,7 @@ def config_lines(config: StudyConfig, result: StudyResult) -> list[str]:
         f"noise mode `{noise_mode}` (crn: every controller meets the same noise per seed)",
         f"seeds {', '.join(str(s) for s in config.seeds)}; {config.steps()} steps per episode "
         f"(dt = {scen.problem.dt:g} s)",
-        f"controllers: {', '.join(f'`{n}`' for n in config.controller_names())}",
+        f"controllers: {', '.join(f'`{n}`' for n in dict.fromkeys(result.runs['controller']))}",
         f"preset: `{config.preset}`" if config.preset else "preset: each controller's default",
         f"executor `{config.executor}` with {config.jobs} job(s); {result.new_runs} run(s) "
         f"computed now, {len(result.runs) - result.new_runs} kept from an earlier run (--resume)",

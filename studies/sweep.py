@@ -197,7 +197,7 @@ def plot_sweep(
     names = list(dict.fromkeys(table["controller"]))
     with plt_context():
         import matplotlib.pyplot as plt
-        from matplotlib.ticker import NullFormatter, ScalarFormatter
+        from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
 
         fig, axes = plt.subplots(2, len(keys), figsize=(4.2 * len(keys), 6.0), squeeze=False)
         for column, key in enumerate(keys):
@@ -249,9 +249,12 @@ def plot_sweep(
             axes[0, column].set_title(f"error against {key} (bars: std over seeds)")
             axes[1, column].set_ylabel("time per step [ms]")
             axes[1, column].set_yscale("log")
+            axes[1, column].yaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
             axes[1, column].yaxis.set_major_formatter(ScalarFormatter())
             axes[1, column].yaxis.set_minor_formatter(NullFormatter())
-            axes[1, column].set_title(f"median step time (solid), solve time (dotted) vs {key}")
+            axes[1, column].set_title(
+                f"step (solid) and solve (dotted) time vs {key}\n(median over seeds of run medians)"
+            )
             axes[0, column].legend(fontsize=7)
         fig.tight_layout()
         return plots.save(fig, out_dir, stem)

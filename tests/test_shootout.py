@@ -319,3 +319,17 @@ def test_scenarios_change_the_noise() -> None:
     assert off["aligned_error_trans"].iloc[0] == pytest.approx(off["aligned_error_trans"].iloc[1])
     assert (doubled["noise_scale"] == 2.0).all()
     assert doubled["noise_floor"].iloc[0] == pytest.approx(2 * course["noise_floor"].iloc[0])
+
+
+def test_steps_fall_back_to_compressed_csv_without_pyarrow(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("studies.runner.has_parquet", lambda: False)
+    store = RunStore(tmp_path, "nopyarrow")
+    assert store.steps_path.name == "nopyarrow_steps.csv.gz"
+    result = run_study(StudyConfig(**TINY), store=store)
+    assert store.steps_path.exists()
+    steps = store.load_steps()
+    check_schema(steps, STEP_SCHEMA)
+    pd.testing.assert_frame_equal(steps, result.steps)
+    assert len(steps) == 40
