@@ -108,17 +108,14 @@ class CECSettings:
 PRESETS: dict[str, CECSettings] = {
     # The seed report's values: Q = R = I, q = 1, gamma = 0.95, T = 15, no terminal cost.
     "seed": CECSettings(),
-    # Tuned (see README, "Tuned weights"): position error weighs 500x the control effort,
-    # so the robot keeps pace with the reference instead of trading lag for speed cost;
-    # the margin covers two steps of noise beyond x_1 (4 sigma sqrt(2) = 0.23 m), because
-    # a robot pushed inside the one-step margin while heading at an obstacle can only
-    # stop. nlp-fatrop, seeds 0-19: aligned 21.5 (crn) / 21.7 (course), no collision.
+    # Tuned (see README, "Tuned weights"): position error weighs 100x the control effort,
+    # so the robot keeps pace with the reference instead of trading lag for speed cost
+    # (nlp-ipopt, seeds 0-19, crn noise: aligned 21.4 vs 57.5 for "seed", no collision).
     "tuned": CECSettings(
         Q=((10.0, 0.0), (0.0, 10.0)),
-        R=((0.02, 0.0), (0.0, 0.02)),
-        q=2.0,
+        R=((0.1, 0.0), (0.0, 0.1)),
+        q=5.0,
         terminal_weight=5.0,
-        margin_growth_steps=2,
     ),
 }
 DEFAULT_PRESET = "tuned"
