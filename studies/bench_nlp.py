@@ -5,6 +5,7 @@ One full episode (240 steps, seed 10, crn noise) per controller::
 
     python -m studies.bench_nlp
     python -m studies.bench_nlp --seed 10 --controllers nlp-ipopt nlp-fatrop nlp-ipopt-rebuild
+    python -m studies.bench_nlp --no-jit     # without the rows compiled to C (jit=True)
 
 Per controller it prints the controller time per step (the interface's ``step_time``:
 solve, warm start and Python overhead) as median / p95 / max and the first step apart,
@@ -17,6 +18,7 @@ median. Targets (2-core machine): IPOPT median <= 2 ms, p95 <= 5 ms; FATROP medi
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 
 import numpy as np
@@ -29,9 +31,9 @@ DEFAULT_CONTROLLERS = ("nlp-ipopt", "nlp-fatrop", "nlp-ipopt-rebuild")
 REBUILD = "nlp-ipopt-rebuild"
 
 
-def bench(name: str, seed: int, noise: str) -> dict[str, float | str]:
+def bench(name: str, seed: int, noise: str, jit: bool = False) -> dict[str, float | str]:
     """One episode of ``name``; timings in milliseconds."""
-    ctrl = controllers.make(name)
+    ctrl = controllers.make(name, jit=True) if jit else controllers.make(name)
     setup_ms = 1e3 * ctrl.setup_info.get("setup_time", float("nan"))
     rollout = simulate(ctrl, seed=seed, noise=noise)
     frame = rollout.to_frame()
@@ -41,7 +43,7 @@ def bench(name: str, seed: int, noise: str) -> dict[str, float | str]:
     metrics = rollout.metrics()
     rest = step_ms[1:]  # the first step starts cold; it is reported apart
     return {
-        "controller": name,
+        "controller": name + (" (jit)" if jit else ""),
         "first_ms": float(step_ms[0]),
         "median_ms": float(np.median(rest)),
         "p95_ms": float(np.percentile(rest, 95)),
@@ -63,8 +65,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--controllers", nargs="+", default=list(DEFAULT_CONTROLLERS))
     parser.add_argument("--seed", type=int, default=10)
     parser.add_argument("--noise", default="crn")
+    parser.add_argument(
+        "--no-jit",
+        action="store_true",
+        help="skip the extra rows with the NLP compiled to C (jit=True, needs gcc)",
+    )
     args = parser.parse_args(argv)
     rows = [bench(name, args.seed, args.noise) for name in args.controllers]
+    if not args.no_jit and shutil.which("gcc") is not None:
+        rows += [
+            bench(name, args.seed, args.noise, jit=True)
+            for name in args.controllers
+            if name != REBUILD
+        ]
     table = pd.DataFrame(rows).set_index("controller")
     if REBUILD in table.index:
         table["rebuild_over_this"] = table.loc[REBUILD, "median_ms"] / table["median_ms"]

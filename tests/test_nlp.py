@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 
@@ -139,17 +141,30 @@ def test_injected_failure_falls_back_then_fails_never_nan():
     np.testing.assert_array_equal(failed.control, problem.safe_control)
 
 
-def test_solver_exception_is_a_failed_step_not_a_crash(monkeypatch):
+def test_solver_exception_falls_back_like_a_failed_solve(monkeypatch):
     problem = Problem()
     ctrl = NLPController(problem, solver="fatrop")
+    x = problem.x0_array
+    good = ctrl.step(0, x)
+    assert good.status == Status.OK
 
-    def broken(**_: object) -> None:
-        raise RuntimeError("injected solver crash")
+    class CrashingSolver:
+        calls = 0
 
-    monkeypatch.setattr(ctrl._built, "solver", broken)
-    result = ctrl.step(0, problem.x0_array)
-    assert result.status == Status.FAILED
-    assert np.all(np.isfinite(result.control))
+        def call(self, inputs: list[object]) -> list[object]:
+            CrashingSolver.calls += 1
+            raise RuntimeError("injected solver crash")
+
+    monkeypatch.setattr(ctrl._built, "solver", CrashingSolver())
+    fallback = ctrl.step(1, step(problem, x, good.control))
+    assert CrashingSolver.calls == 1
+    assert fallback.status == Status.FALLBACK
+    assert "injected solver crash" in fallback.solver_status
+    np.testing.assert_allclose(fallback.control, good.plan_controls[1])
+    ctrl.on_reset()
+    failed = ctrl.step(0, x)
+    assert failed.status == Status.FAILED
+    np.testing.assert_array_equal(failed.control, problem.safe_control)
 
 
 @pytest.mark.parametrize(
@@ -160,6 +175,7 @@ def test_solver_exception_is_a_failed_step_not_a_crash(monkeypatch):
         ({"margin": -0.1}, "margin"),
         ({"no_such_setting": 1}, "no_such_setting"),
         ({"max_iter": 0}, "max_iter"),
+        ({"jit": "yes"}, "jit"),
         ({"solver_options": {"no_such_option": 1}}, "no_such_option"),
     ],
 )
@@ -171,6 +187,15 @@ def test_bad_settings_raise_value_error_naming_the_field(settings, field):
 def test_fatrop_rejects_an_unknown_option_at_construction():
     with pytest.raises(ValueError, match="no_such_option"):
         NLPController(Problem(), solver="fatrop", solver_options={"no_such_option": 1})
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="jit needs gcc")
+def test_jit_compiled_nlp_gives_the_same_plan():
+    problem, t, x = _instance()
+    plain = NLPController(problem, solver="fatrop").step(t, x)
+    compiled = NLPController(problem, solver="fatrop", jit=True).step(t, x)
+    assert compiled.status == Status.OK
+    np.testing.assert_allclose(compiled.plan_controls, plain.plan_controls, atol=1e-8)
 
 
 def test_seed_preset_and_registered_names():

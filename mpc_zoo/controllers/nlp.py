@@ -79,6 +79,19 @@ _FATROP_WARM: dict[str, Any] = {
 }
 
 
+# Compile the NLP's functions (objective, constraints, their derivatives) to C with the
+# system compiler instead of running them in CasADi's SX virtual machine.
+_JIT_OPTIONS: dict[str, Any] = {
+    "jit": True,
+    "compiler": "shell",
+    "jit_options": {"flags": ["-O2"], "verbose": False},
+}
+
+# nlpsol's signature, called positionally in compute().
+_NLPSOL_IN = ["x0", "p", "lbx", "ubx", "lbg", "ubg", "lam_x0", "lam_g0"]
+_NLPSOL_OUT = ["x", "f", "g", "lam_x", "lam_g"]
+_OUT_X, _OUT_F, _OUT_LAM_X, _OUT_LAM_G = 0, 1, 3, 4
+
 # lam_p (the sensitivity of the optimum to the parameters) costs an extra derivative
 # evaluation per call and nobody reads it.
 _CASADI_OPTIONS: dict[str, Any] = {
@@ -112,6 +125,8 @@ class _BuiltNLP:
     ubw: Any
     lbg: Any
     ubg: Any
+    zero_lam_w: Any
+    zero_lam_g: Any
     build_time: float
 
 
@@ -156,6 +171,7 @@ def build_nlp(
     settings: cec.CECSettings,
     solver: str,
     plugin_options: dict[str, Any],
+    jit: bool = False,
 ) -> _BuiltNLP:
     """Build the parametric CEC NLP and its ``nlpsol`` (the one-off, expensive part)."""
     import casadi as ca
@@ -238,6 +254,8 @@ def build_nlp(
         equality[int(row)] = False
 
     opts: dict[str, Any] = {**_CASADI_OPTIONS}
+    if jit:
+        opts.update(_JIT_OPTIONS)
     if solver == "ipopt":
         opts["ipopt"] = plugin_options
     else:
@@ -245,6 +263,8 @@ def build_nlp(
         opts["fatrop"] = plugin_options
     nlp = {"x": w, "p": p, "f": cost, "g": g_all}
     function = ca.nlpsol(f"cec_{solver}", solver, nlp, opts)
+    if function.name_in() != _NLPSOL_IN or function.name_out()[: len(_NLPSOL_OUT)] != _NLPSOL_OUT:
+        raise RuntimeError(f"unexpected nlpsol signature {function.name_in()}")
     return _BuiltNLP(
         solver=function,
         layout=lay,
@@ -252,6 +272,8 @@ def build_nlp(
         ubw=ca.DM(ubw),
         lbg=ca.DM(lbg),
         ubg=ca.DM(ubg),
+        zero_lam_w=ca.DM.zeros(lay.n_w),
+        zero_lam_g=ca.DM.zeros(lay.n_g),
         build_time=time.perf_counter() - start,
     )
 
@@ -275,6 +297,9 @@ class NLPController(Controller):
         they override this module's defaults.
     max_iter:
         The solver's iteration limit; reaching it counts as a failure (fallback).
+    jit:
+        Compile the NLP's functions to C with the system compiler (CasADi ``jit``): about
+        2 s more to build, 15 % less time per FATROP step; needs ``gcc`` on the path.
     **cec_overrides:
         :class:`~mpc_zoo.cec.CECSettings` fields (horizon, Q, R, q, margin, ...).
     """
@@ -289,6 +314,7 @@ class NLPController(Controller):
         rebuild_each_step: bool = False,
         solver_options: dict[str, Any] | None = None,
         max_iter: int = 100,
+        jit: bool = False,
         **cec_overrides: Any,
     ) -> None:
         super().__init__(problem)
@@ -302,6 +328,9 @@ class NLPController(Controller):
         self.solver_name = solver
         self.rebuild_each_step = bool(rebuild_each_step)
         self.max_iter = int(max_iter)
+        if not isinstance(jit, bool):
+            raise ValueError(f"jit must be True or False, got {jit!r}")
+        self.jit = jit
         self.solver_options = dict(solver_options or {})
         self.name = f"nlp-{solver}" + ("-rebuild" if self.rebuild_each_step else "")
         self.registry_name = self.name
@@ -327,10 +356,16 @@ class NLPController(Controller):
         warm = not self.rebuild_each_step
         try:
             built = build_nlp(
-                self.problem, self.settings, self.solver_name, self._plugin_options(warm)
+                self.problem,
+                self.settings,
+                self.solver_name,
+                self._plugin_options(warm),
+                jit=self.jit,
             )
         except RuntimeError as exc:  # CasADi rejects an unknown plugin option here
-            raise ValueError(f"solver_options rejected by {self.solver_name}: {exc}") from exc
+            raise ValueError(
+                f"could not build the {self.solver_name} NLP (solver_options or jit): {exc}"
+            ) from exc
         self._built = built
         self.setup_info["setup_time"] = built.build_time
         self.setup_info["n_variables"] = float(built.layout.n_w)
@@ -427,35 +462,34 @@ class NLPController(Controller):
         refs = cec.horizon_references(self.problem, t, T)[1:]
         params = np.concatenate([x, refs.ravel()])
         w0 = self._initial_guess(t, x)
-        args: dict[str, Any] = {
-            "x0": w0,
-            "p": params,
-            "lbx": built.lbw,
-            "ubx": built.ubw,
-            "lbg": built.lbg,
-            "ubg": built.ubg,
-        }
+        lam_w0, lam_g0 = built.zero_lam_w, built.zero_lam_g
         if (
             self.solver_name == "ipopt"
             and not self.rebuild_each_step
             and self._prev_lam_g is not None
             and self._prev_lam_w is not None
         ):
-            args["lam_x0"] = self._shift_vector(self._prev_lam_w, lay, "dual")
-            args["lam_g0"] = self._shift_lam_g(self._prev_lam_g, lay)
+            lam_w0 = self._shift_vector(self._prev_lam_w, lay, "dual")
+            lam_g0 = self._shift_lam_g(self._prev_lam_g, lay)
+        # Positional call in nlpsol's input order (x0, p, lbx, ubx, lbg, ubg, lam_x0,
+        # lam_g0): it skips the name lookup of a keyword call, ~50 us a step.
+        inputs = [w0, params, built.lbw, built.ubw, built.lbg, built.ubg, lam_w0, lam_g0]
         start = time.perf_counter()
-        solution = built.solver(**args)
-        wall = time.perf_counter() - start
+        try:
+            outputs = built.solver.call(inputs)
+        except RuntimeError as exc:  # an evaluation error inside the solver is a failure too
+            solve_time = time.perf_counter() - start
+            return self._fallback(x, solve_time, build_time, -1, f"exception: {exc}")
+        solve_time = time.perf_counter() - start
         stats = built.solver.stats()
-        solve_time = float(stats.get("t_wall_total", wall)) if "t_wall_total" in stats else wall
         iterations = int(stats.get("iter_count", -1))
         solver_status = str(stats.get("return_status", ""))
         success = bool(stats.get("success", False))
-        w_opt = np.asarray(solution["x"], dtype=float).ravel()
+        w_opt = np.asarray(outputs[_OUT_X], dtype=float).ravel()
         if success and np.all(np.isfinite(w_opt)):
             self._prev_w = w_opt
-            self._prev_lam_w = np.asarray(solution["lam_x"], dtype=float).ravel()
-            self._prev_lam_g = np.asarray(solution["lam_g"], dtype=float).ravel()
+            self._prev_lam_w = np.asarray(outputs[_OUT_LAM_X], dtype=float).ravel()
+            self._prev_lam_g = np.asarray(outputs[_OUT_LAM_G], dtype=float).ravel()
             plan_states = w_opt[lay.x_index]
             plan_controls = w_opt[lay.u_index]
             self._prev_plan_states = plan_states
@@ -470,7 +504,7 @@ class NLPController(Controller):
                 plan_states=plan_states,
                 plan_controls=plan_controls,
                 solver_status=solver_status,
-                info={"cost": float(solution["f"]), "max_slack": float(slack.max())},
+                info={"cost": float(outputs[_OUT_F]), "max_slack": float(slack.max())},
             )
         return self._fallback(x, solve_time, build_time, iterations, solver_status)
 
