@@ -118,9 +118,10 @@ def test_rebuild_entry_builds_every_step():
     assert ctrl.solver_function is not first
 
 
-def test_injected_failure_falls_back_then_fails_never_nan():
+@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
+def test_injected_failure_falls_back_then_fails_never_nan(solver):
     problem = Problem()
-    ctrl = NLPController(problem, solver="ipopt")
+    ctrl = NLPController(problem, solver=solver)
     x = problem.x0_array
     good = ctrl.step(0, x)
     assert good.status == Status.OK
@@ -130,7 +131,8 @@ def test_injected_failure_falls_back_then_fails_never_nan():
     ctrl._build()
     fallback = ctrl.step(1, x1)
     assert fallback.status == Status.FALLBACK
-    assert "Maximum_Iterations_Exceeded" in fallback.solver_status
+    expected = "Maximum_Iterations_Exceeded" if solver == "ipopt" else "fatrop flag 1"
+    assert expected in fallback.solver_status
     np.testing.assert_allclose(fallback.control, good.plan_controls[1])
     np.testing.assert_allclose(fallback.plan_controls[:-1], good.plan_controls[1:])
     assert np.all(np.isfinite(fallback.plan_states))

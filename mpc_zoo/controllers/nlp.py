@@ -484,6 +484,8 @@ class NLPController(Controller):
         stats = built.solver.stats()
         iterations = int(stats.get("iter_count", -1))
         solver_status = str(stats.get("return_status", ""))
+        if self.solver_name == "fatrop":  # FATROP's own status is a bare integer flag
+            solver_status = f"fatrop flag {solver_status} ({stats.get('unified_return_status')})"
         success = bool(stats.get("success", False))
         w_opt = np.asarray(outputs[_OUT_X], dtype=float).ravel()
         if success and np.all(np.isfinite(w_opt)):
