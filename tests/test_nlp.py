@@ -207,3 +207,10 @@ def test_seed_preset_and_registered_names():
     assert ctrl.settings == cec.PRESETS["seed"]
     result = ctrl.step(0, ctrl.problem.x0_array)
     assert result.status == Status.OK
+
+
+def test_reference_parameters_are_the_shared_horizon_window():
+    ctrl = NLPController(Problem(), solver="fatrop", horizon=7)
+    for t in (0, 93, 99, 100, 239, 1001):
+        expected = cec.horizon_references(ctrl.problem, t, 7)[1:].ravel()
+        np.testing.assert_array_equal(ctrl._reference_params(t), expected)

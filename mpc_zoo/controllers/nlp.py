@@ -367,6 +367,12 @@ class NLPController(Controller):
                 f"could not build the {self.solver_name} NLP (solver_options or jit): {exc}"
             ) from exc
         self._built = built
+        # The reference is periodic: one period (plus a horizon) of it, flattened, gives
+        # every step's parameter window by slicing.
+        T = self.settings.horizon
+        period = self.problem.reference.period
+        table = cec.horizon_references(self.problem, 0, period + T)
+        self._reference_table = np.ascontiguousarray(table.ravel())
         self.setup_info["setup_time"] = built.build_time
         self.setup_info["n_variables"] = float(built.layout.n_w)
         self.setup_info["n_constraints"] = float(built.layout.n_g)
@@ -377,8 +383,7 @@ class NLPController(Controller):
         assert self._built is not None
         built = self._built
         x = self.problem.x0_array
-        T = built.layout.horizon
-        params = np.concatenate([x, cec.horizon_references(self.problem, 0, T)[1:].ravel()])
+        params = np.concatenate([x, self._reference_params(0)])
         try:
             built.solver(
                 x0=self._initial_guess(0, x),
@@ -390,6 +395,11 @@ class NLPController(Controller):
             )
         except RuntimeError as exc:
             raise ValueError(f"solver_options rejected by fatrop: {exc}") from exc
+
+    def _reference_params(self, t: int) -> FloatArray:
+        """r_{t+1} .. r_{t+T}, flattened: the same values as cec.horizon_references."""
+        start = STATE_DIM * (t % self.problem.reference.period + 1)
+        return self._reference_table[start : start + STATE_DIM * self.settings.horizon]
 
     @property
     def solver_function(self) -> Any:
@@ -458,9 +468,7 @@ class NLPController(Controller):
         built = self._built
         assert built is not None
         lay = built.layout
-        T = lay.horizon
-        refs = cec.horizon_references(self.problem, t, T)[1:]
-        params = np.concatenate([x, refs.ravel()])
+        params = np.concatenate([x, self._reference_params(t)])
         w0 = self._initial_guess(t, x)
         lam_w0, lam_g0 = built.zero_lam_w, built.zero_lam_g
         if (
