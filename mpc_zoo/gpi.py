@@ -58,12 +58,14 @@ Tables and solutions are cached on disk (``MPC_ZOO_CACHE``, default
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
 import os
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -921,6 +923,24 @@ class SolvedMDP:
     load_time: float
 
 
+@contextlib.contextmanager
+def _exclusive(lock_path: Path) -> Iterator[None]:
+    """An inter-process lock, so that workers that start together build a table once:
+    the first builds and stores it, the others wait and then read it from the cache."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: concurrent builders merely duplicate the work
+        yield
+        return
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def load_or_solve(
     problem: Problem,
     settings: GPISettings,
@@ -928,6 +948,19 @@ def load_or_solve(
     progress: bool | None = None,
 ) -> SolvedMDP:
     """The solved MDP, from the cache when both keys match, else built and stored."""
+    if not cache:
+        return _load_or_solve(problem, settings, cache, progress)
+    solution_key = cache_key(problem, bind(problem, settings)[1], "solution")
+    with _exclusive(cache_dir() / f"gpi-{solution_key}.lock"):
+        return _load_or_solve(problem, settings, cache, progress)
+
+
+def _load_or_solve(
+    problem: Problem,
+    settings: GPISettings,
+    cache: bool,
+    progress: bool | None,
+) -> SolvedMDP:
     cost_problem, bound = bind(problem, settings)
     directory = cache_dir()
     tables_key = cache_key(problem, bound, "tables")

@@ -150,7 +150,7 @@ def test_cache_is_reused_and_rebuilt(problem, tmp_path, monkeypatch) -> None:
     settings = gpi.resolve_settings("tiny")
     first = gpi.load_or_solve(problem, settings, progress=False)
     assert not first.tables_cached and not first.solution_cached
-    files = sorted(p.name for p in tmp_path.iterdir())
+    files = sorted(p.name for p in tmp_path.iterdir() if not p.name.endswith(".lock"))
     assert len(files) == 2 and not any(name.endswith(".tmp") for name in files)
     again = gpi.load_or_solve(problem, settings, progress=False)
     assert again.tables_cached and again.solution_cached and again.build_time == 0.0
@@ -165,7 +165,20 @@ def test_cache_is_reused_and_rebuilt(problem, tmp_path, monkeypatch) -> None:
     # So does the problem.
     other = gpi.load_or_solve(replace(problem, sigma=(0.05, 0.05, 0.005)), settings)
     assert not other.tables_cached and not other.solution_cached
-    assert len(list(tmp_path.iterdir())) == 7
+    assert len(list(tmp_path.glob("*.npz"))) == 7
+
+
+def test_concurrent_builders_build_once(problem, tmp_path, monkeypatch) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    monkeypatch.setenv("MPC_ZOO_CACHE", str(tmp_path))
+    settings = gpi.resolve_settings("tiny")
+    with ThreadPoolExecutor(2) as pool:
+        results = list(
+            pool.map(lambda _: gpi.load_or_solve(problem, settings, progress=False), range(2))
+        )
+    assert sorted(r.solution_cached for r in results) == [False, True]
+    np.testing.assert_array_equal(results[0].solution.value, results[1].solution.value)
 
 
 def test_a_corrupt_cache_file_is_rebuilt(problem, tmp_path, monkeypatch) -> None:
