@@ -26,6 +26,11 @@ BACKENDS = installed_backends()
 # registered as a controller); every other backend is held to 1e-5.
 BACKEND_TOL = {"ecos": 5e-4}
 DEFAULT_BACKEND_TOL = 1e-5
+# The fixed QP of the backend comparison: explicit weights, so the instance does not move
+# when the default preset is retuned.
+FIXED_QP_SETTINGS = cec.CECSettings(
+    Q=((10.0, 0.0), (0.0, 10.0)), R=((0.1, 0.0), (0.0, 0.1)), q=5.0, terminal_weight=5.0
+)
 
 
 @pytest.fixture(scope="module")
@@ -40,12 +45,12 @@ def _nominal(problem: Problem, settings: cec.CECSettings, t: int, x: np.ndarray)
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_every_backend_solves_the_fixed_qp_alike(problem, backend):
     t, x = NEAR_OBSTACLE
-    reference = SQPController(problem, backend="clarabel", qp_tol=1e-10)
+    reference = SQPController(problem, preset=FIXED_QP_SETTINGS, backend="clarabel", qp_tol=1e-10)
     states, controls = _nominal(problem, reference.settings, t, x)
     expected = reference.solve_linearised(t, x, states, controls)
     assert expected.status == Status.OK
 
-    ctrl = SQPController(problem, backend=backend, qp_tol=1e-9)
+    ctrl = SQPController(problem, preset=FIXED_QP_SETTINGS, backend=backend, qp_tol=1e-9)
     got = ctrl.solve_linearised(t, x, states, controls)
     assert got.status == Status.OK, got.solver_status
     tol = BACKEND_TOL.get(backend, DEFAULT_BACKEND_TOL)
@@ -111,7 +116,10 @@ def ipopt_optima(problem):
 @pytest.mark.parametrize("instance", [NEAR_OBSTACLE, FREE_SPACE], ids=["obstacle", "free"])
 def test_full_sqp_converges_to_the_ipopt_optimum(problem, ipopt_optima, backend, instance):
     t, x = instance
-    ctrl = SQPController(problem, mode="sqp", backend=backend, tol=1e-9, max_sqp_iter=100)
+    # Controls to 1e-3 need QPs solved well below that: polished OSQP (qp_tol <= 1e-6).
+    ctrl = SQPController(
+        problem, mode="sqp", backend=backend, tol=1e-9, max_sqp_iter=100, qp_tol=1e-9
+    )
     result = ctrl.step(t, x)
     assert result.status == Status.OK
     assert "converged" in result.solver_status
@@ -119,7 +127,7 @@ def test_full_sqp_converges_to_the_ipopt_optimum(problem, ipopt_optima, backend,
     settings = ctrl.settings
     sqp_value = cec.objective(problem, settings, t, x, result.plan_controls)
     ipopt_value = cec.objective(problem, settings, t, x, ipopt_optima[t])
-    # SQP stops once the predicted decrease is below the QP's accuracy (OSQP: 1e-7)
+    # SQP stops once the predicted decrease is below the QP's accuracy (here 1e-9)
     assert sqp_value == pytest.approx(ipopt_value, rel=1e-4)
 
 

@@ -16,7 +16,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mpc_zoo.model import CONTROL_DIM, STATE_DIM, FloatArray, Problem
+from mpc_zoo.model import CONTROL_DIM, STATE_DIM, FloatArray, Problem, rollout_nominal
 
 CLIP_TOLERANCE = 1e-6
 """Controls this far outside U (solver round-off) are clipped without being flagged."""
@@ -154,6 +154,49 @@ class Controller(ABC):
             )
         result.control = clipped
         return result
+
+
+def fallback_result(
+    problem: Problem,
+    x: FloatArray,
+    previous_controls: FloatArray | None,
+    reason: str,
+    *,
+    plan_states: FloatArray | None = None,
+    solve_time: float = 0.0,
+    build_time: float = 0.0,
+    iterations: int = -1,
+    solver_status: str = "",
+    info: dict[str, float] | None = None,
+) -> StepResult:
+    """The failure policy every planning controller shares: when its solver fails, apply
+    ``previous_controls`` (the previous plan, already shifted to this step) with status
+    FALLBACK; without one, the problem's safe control with status FAILED. ``plan_states``
+    defaults to the noise-free rollout of the controls from ``x``."""
+    common: dict[str, Any] = {
+        "solve_time": solve_time,
+        "build_time": build_time,
+        "iterations": iterations,
+        "solver_status": solver_status,
+        "info": dict(info or {}),
+    }
+    if previous_controls is None:
+        return StepResult(
+            control=problem.safe_control,
+            status=Status.FAILED,
+            message=f"{reason}; no previous plan, safe control applied",
+            **common,
+        )
+    if plan_states is None:
+        plan_states = rollout_nominal(problem, x, previous_controls)
+    return StepResult(
+        control=previous_controls[0].copy(),
+        status=Status.FALLBACK,
+        plan_states=plan_states,
+        plan_controls=previous_controls,
+        message=f"{reason}; shifted previous plan applied",
+        **common,
+    )
 
 
 def shifted_plan(plan_controls: FloatArray | None, shift: int = 1) -> FloatArray | None:

@@ -51,7 +51,7 @@ from mpc_zoo.cec import (
     resolve_settings,
     weights,
 )
-from mpc_zoo.controllers.base import Controller, Status, StepResult, shifted_plan
+from mpc_zoo.controllers.base import Controller, Status, StepResult, fallback_result, shifted_plan
 from mpc_zoo.model import FloatArray, Problem, jacobians, rollout_nominal, step
 
 # Solvers cvxpy can hand this QP to but that are not meant for it: ECOS_BB is the
@@ -481,26 +481,14 @@ class LTVController(Controller):
                 previous = shifted_plan(self._plan_controls, shift)
             elif shift == 0:
                 previous = self._plan_controls.copy()
-        if previous is None:
-            return StepResult(
-                control=self.problem.safe_control,
-                status=Status.FAILED,
-                solve_time=solver_time,
-                build_time=build_time,
-                iterations=iterations,
-                solver_status=status,
-                message=f"{reason}; no previous plan, safe control applied",
-                info=info,
-            )
-        return StepResult(
-            control=previous[0].copy(),
-            status=Status.FALLBACK,
+        return fallback_result(
+            self.problem,
+            x,
+            previous,
+            reason,
             solve_time=solver_time,
             build_time=build_time,
             iterations=iterations,
-            plan_states=rollout_nominal(self.problem, x, previous),
-            plan_controls=previous,
             solver_status=status,
-            message=f"{reason}; previous plan shifted",
             info=info,
         )

@@ -30,13 +30,12 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_zoo import cec
-from mpc_zoo.controllers.base import Controller, Status, StepResult, shifted_plan
+from mpc_zoo.controllers.base import Controller, Status, StepResult, fallback_result, shifted_plan
 from mpc_zoo.model import (
     CONTROL_DIM,
     STATE_DIM,
     FloatArray,
     Problem,
-    rollout_nominal,
     step_casadi,
 )
 
@@ -541,28 +540,20 @@ class NLPController(Controller):
         self._prev_lam_g = None
         if controls is None or self._prev_plan_states is None:
             self._prev_w = None
-            return StepResult(
-                control=self.problem.safe_control,
-                status=Status.FAILED,
-                solve_time=solve_time,
-                build_time=build_time,
-                iterations=iterations,
-                solver_status=solver_status,
-                message=f"{self.solver_name} failed ({solver_status}) and no previous plan",
-            )
-        states = rollout_nominal(self.problem, x, controls)
-        self._prev_plan_controls = controls
-        self._prev_plan_states = states
-        # The next warm start shifts this plan once more, as it would a solution.
-        self._prev_w = self._guess_from_plan(states, controls)
-        return StepResult(
-            control=controls[0].copy(),
-            status=Status.FALLBACK,
+            controls = None
+        result = fallback_result(
+            self.problem,
+            x,
+            controls,
+            f"{self.solver_name} failed ({solver_status})",
             solve_time=solve_time,
             build_time=build_time,
             iterations=iterations,
-            plan_states=states,
-            plan_controls=controls,
             solver_status=solver_status,
-            message=f"{self.solver_name} failed ({solver_status}); shifted previous plan",
         )
+        if controls is not None:
+            self._prev_plan_controls = controls
+            self._prev_plan_states = result.plan_states
+            # The next warm start shifts this plan once more, as it would a solution.
+            self._prev_w = self._guess_from_plan(result.plan_states, controls)
+        return result

@@ -43,7 +43,14 @@ from typing import Any
 import numpy as np
 
 from mpc_zoo import cec
-from mpc_zoo.controllers.base import Controller, ControllerError, Status, StepResult, shifted_plan
+from mpc_zoo.controllers.base import (
+    Controller,
+    ControllerError,
+    Status,
+    StepResult,
+    fallback_result,
+    shifted_plan,
+)
 from mpc_zoo.controllers.qp_backends import (
     QPBackend,
     QPData,
@@ -607,30 +614,18 @@ class SQPController(Controller):
             info["max_slack"] = float(np.max(slacks, initial=0.0))
             info["first_stage_slack"] = float(np.max(slacks[0], initial=0.0))
         if failed and accepted == 0:
-            if previous is None:
-                self._plan_controls = None
-                return StepResult(
-                    control=self.problem.safe_control,
-                    status=Status.FAILED,
-                    solve_time=solve_time,
-                    build_time=build_time,
-                    iterations=qp_iterations,
-                    solver_status=status_text,
-                    message="QP failed with no previous plan: safe control",
-                    info=info,
-                )
-            # The nominal is the shifted previous plan: apply it.
+            # The nominal is the shifted previous plan (or nothing): apply it.
             self._plan_controls = previous
-            return StepResult(
-                control=previous[0].copy(),
-                status=Status.FALLBACK,
+            return fallback_result(
+                self.problem,
+                x,
+                previous,
+                "QP failed",
+                plan_states=states if previous is not None else None,
                 solve_time=solve_time,
                 build_time=build_time,
                 iterations=qp_iterations,
-                plan_states=states,
-                plan_controls=previous,
                 solver_status=status_text,
-                message="QP failed: shifted previous plan applied",
                 info=info,
             )
         self._plan_controls = controls
