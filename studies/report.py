@@ -212,21 +212,31 @@ def summary_tables(summary: pd.DataFrame) -> tuple[str, str, str]:
     return acc, comp, rel
 
 
-def _settings_rows(controller_info: Mapping[str, Mapping[str, Any]]) -> list[list[str]]:
+def _settings_rows(
+    controller_info: Mapping[str, Mapping[str, Any]],
+) -> tuple[list[list[str]], list[str]]:
+    """One row per controller; the resolved settings, long and shared by whole families,
+    are named once (S1, S2, ...) and listed below the table."""
     rows = []
+    labels: dict[str, str] = {}
     for name, info in controller_info.items():
         passed = {**dict(info.get("registered_settings", {})), **dict(info.get("settings", {}))}
         resolved = info.get("controller_settings") or {}
+        label = ""
+        if resolved:
+            text = json.dumps(resolved, default=repr)
+            label = labels.setdefault(text, f"S{len(labels) + 1}")
         rows.append(
             [
                 f"`{name}`",
                 str(info.get("family", "")),
                 str(info.get("description", "")).replace("|", "/"),
                 "`" + json.dumps(passed, default=repr) + "`" if passed else "defaults",
-                "`" + json.dumps(resolved, default=repr) + "`" if resolved else "",
+                label,
             ]
         )
-    return rows
+    legend = [f"- **{label}**: `{text}`" for text, label in labels.items()]
+    return rows, legend
 
 
 def _setup_section(controller_info: Mapping[str, Mapping[str, Any]]) -> list[str]:
@@ -284,13 +294,16 @@ def write_report(
     if elapsed_s is not None:
         lines.append(f"| Study wall time | {elapsed_s:.1f} s |")
     lines += ["", "## Settings", "", *(f"- {line}" for line in config_lines), ""]
+    settings_rows, settings_legend = _settings_rows(controller_info)
     lines += [
         markdown_table(
             ["controller", "family", "description", "settings passed", "resolved settings"],
-            _settings_rows(controller_info),
+            settings_rows,
         ),
         "",
     ]
+    if settings_legend:
+        lines += ["Resolved settings:", "", *settings_legend, ""]
     acc, comp, rel = summary_tables(summary)
     lines += [
         "## Accuracy and safety",
