@@ -94,6 +94,10 @@ class GPIController(Controller):
             "build_time": mdp.build_time,
             "solve_time": mdp.solve_time,
             "load_time": mdp.load_time,
+            # What building and solving took when it was done, cached or not: the figures
+            # a comparison wants even when this run only read the cache.
+            "cold_build_time": float(mdp.tables.build_time),
+            "cold_solve_time": float(mdp.solution.solve_time),
             "peak_memory": float(peak),
             "iterations": float(mdp.solution.iterations),
             "eval_sweeps": float(mdp.solution.eval_sweeps),
