@@ -186,6 +186,12 @@ def test_bad_settings_raise_value_error_naming_the_field(settings, field):
         NLPController(Problem(), **settings)
 
 
+def test_ipopt_rejects_an_unusable_option_value_at_construction():
+    # IPOPT validates option values only when it is called.
+    with pytest.raises(ValueError, match="linear_solver"):
+        NLPController(Problem(), solver="ipopt", solver_options={"linear_solver": "no_such_solver"})
+
+
 def test_fatrop_rejects_an_unknown_option_at_construction():
     with pytest.raises(ValueError, match="no_such_option"):
         NLPController(Problem(), solver="fatrop", solver_options={"no_such_option": 1})

@@ -340,7 +340,7 @@ class NLPController(Controller):
         self._prev_plan_states: FloatArray | None = None
         self._prev_plan_controls: FloatArray | None = None
         self._build()
-        if self.solver_name == "fatrop" and self.solver_options:
+        if self.solver_options:
             self._probe_options()
 
     # -- building ----------------------------------------------------------------------
@@ -377,8 +377,9 @@ class NLPController(Controller):
         self.setup_info["n_constraints"] = float(built.layout.n_g)
 
     def _probe_options(self) -> None:
-        """FATROP checks its options only when called: solve once so that a bad option
-        fails here, as a settings error, rather than as a failed step later."""
+        """FATROP checks its options only when called, and IPOPT checks option values
+        (say an HSL linear solver that is not installed) only then too: solve once so that
+        a bad option fails here, as a settings error, rather than as failed steps later."""
         assert self._built is not None
         built = self._built
         x = self.problem.x0_array
@@ -393,7 +394,12 @@ class NLPController(Controller):
                 ubg=built.ubg,
             )
         except RuntimeError as exc:
-            raise ValueError(f"solver_options rejected by fatrop: {exc}") from exc
+            raise ValueError(f"solver_options rejected by {self.solver_name}: {exc}") from exc
+        status = str(built.solver.stats().get("return_status", ""))
+        if status == "Invalid_Option":
+            raise ValueError(
+                f"solver_options rejected by {self.solver_name} ({status}): {self.solver_options}"
+            )
 
     def _reference_params(self, t: int) -> FloatArray:
         """r_{t+1} .. r_{t+T}, flattened: the same values as cec.horizon_references."""
