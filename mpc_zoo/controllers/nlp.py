@@ -363,7 +363,8 @@ class NLPController(Controller):
             )
         except RuntimeError as exc:  # CasADi rejects an unknown plugin option here
             raise ValueError(
-                f"could not build the {self.solver_name} NLP (solver_options or jit): {exc}"
+                f"could not build the {self.solver_name} NLP with solver_options="
+                f"{self.solver_options} and jit={self.jit}: {exc}"
             ) from exc
         self._built = built
         # The reference is periodic: one period (plus a horizon) of it, flattened, gives
