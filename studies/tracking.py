@@ -12,13 +12,12 @@ from __future__ import annotations
 import argparse
 import ast
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import pandas as pd
 
-import mpc_zoo.controllers as controllers
-from mpc_zoo.simulate import NOISE_MODES, simulate
+from mpc_zoo.simulate import NOISE_MODES
+from studies.runner import StudyConfig, run_study
 
 REPORTED = [
     "aligned_error_trans",
@@ -59,11 +58,6 @@ def parse_settings(pairs: list[str]) -> dict[str, Any]:
     return settings
 
 
-def _one_run(name: str, seed: int, noise: str, settings: dict[str, Any]) -> dict[str, Any]:
-    rollout = simulate(controllers.make(name, **settings), seed=seed, noise=noise)
-    return {"controller": name, "seed": seed, **rollout.metrics()}
-
-
 def evaluate(
     names: list[str],
     seeds: list[int],
@@ -71,19 +65,26 @@ def evaluate(
     settings: dict[str, Any] | None = None,
     jobs: int = 1,
 ) -> pd.DataFrame:
-    """One row per (controller, seed) with every metric of the core."""
-    settings = settings or {}
-    tasks = [(n, s, noise, settings) for n in names for s in seeds]
-    if jobs > 1:
-        with ProcessPoolExecutor(jobs) as pool:
-            rows = list(pool.map(_one_run, *zip(*tasks, strict=True)))
-    else:
-        rows = [_one_run(*task) for task in tasks]
-    return pd.DataFrame(rows)
+    """One row per (controller, seed) with every metric of the core: the study runner's
+    run table, so a run that fails is a failed row and the others still count."""
+    config = StudyConfig(
+        controllers=tuple(names),
+        seeds=tuple(seeds),
+        noise_mode=noise,
+        settings={name: dict(settings or {}) for name in names},
+        executor="process" if jobs > 1 else "serial",
+        jobs=jobs,
+        write_steps=False,
+    )
+    runs = run_study(config).runs
+    failed = runs[runs["status"] != "ok"]
+    for row in failed.itertuples():
+        print(f"failed: {row.controller} seed {row.seed}: {row.error}", file=sys.stderr)
+    return runs
 
 
 def summarise(table: pd.DataFrame) -> pd.DataFrame:
-    grouped = table.groupby("controller", sort=False)
+    grouped = table[table["status"] == "ok"].groupby("controller", sort=False)
     summary = grouped[REPORTED].mean()
     summary["collision_steps"] = grouped["collision_steps"].sum()
     summary["min_clearance"] = grouped["min_clearance"].min()
