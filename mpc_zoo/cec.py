@@ -10,7 +10,7 @@ with ``e_i`` the error state of the predicted ``x_i`` against ``r_{t+i}``::
          + slack_penalty * sum_i gamma^i sum_j s_{i,j}                (exact L1)
     s.t. x_0 = x,  x_{i+1} = f(x_i, u_i),  u_min <= u_i <= u_max,
          ||p_{i+1} - c_j|| >= r_j + margin_{i+1} - s_{i,j},  s >= 0,
-         map_min + map_margin <= p_{i+1} <= map_max - map_margin   (soft as well)
+         map_lower(x) <= p_{i+1} <= map_upper(x)
 
 The state cost is charged on the *predicted* states ``x_1 .. x_T`` (the cost of ``x_0``
 is a constant). ``margin_i`` is noise-aware by default: ``margin_sigmas`` standard
@@ -18,6 +18,13 @@ deviations of the position noise accumulated over ``min(i, margin_growth_steps)`
 steps, so that a one-step noise excursion toward an obstacle stays outside it with high
 probability. The slack keeps every instance feasible when noise has already pushed the
 robot inside the margin.
+
+The map bounds are hard bounds on the predicted positions, ``map_min + map_margin`` and
+``map_max - map_margin``, widened where needed to contain the current position
+(:func:`map_bounds`): standing still is then always admissible, so a robot that noise
+has pushed out of the map still has a feasible problem, and the bounds are the map's own
+whenever the robot is inside it. Being simple variable bounds, they cost the solvers
+next to nothing (no rows, no slacks).
 """
 
 from __future__ import annotations
@@ -193,6 +200,17 @@ def margins(problem: Problem, settings: CECSettings) -> FloatArray:
         return np.full(settings.horizon, float(settings.margin))
     sigma_xy = 0.5 * (problem.sigma[0] + problem.sigma[1])
     return settings.margin_sigmas * sigma_xy * np.sqrt(steps)
+
+
+def map_bounds(
+    problem: Problem, settings: CECSettings, x: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Lower and upper bounds (each shape (2,)) on every predicted position x_1 .. x_T:
+    the map shrunk by ``map_margin``, widened to contain the current position ``x``."""
+    position = np.asarray(x, dtype=float)[:2]
+    lower = np.asarray(problem.map_min, dtype=float) + settings.map_margin
+    upper = np.asarray(problem.map_max, dtype=float) - settings.map_margin
+    return np.minimum(lower, position), np.maximum(upper, position)
 
 
 def horizon_references(problem: Problem, t: int, horizon: int) -> FloatArray:
