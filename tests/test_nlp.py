@@ -73,10 +73,63 @@ def test_ipopt_and_fatrop_reach_the_same_optimum():
     np.testing.assert_allclose(a.control, b.control, atol=1e-5)
     np.testing.assert_allclose(a.plan_controls, b.plan_controls, atol=2e-3)
     # ... and it is the objective of mpc_zoo.cec, the one every CEC variant solves, up to
-    # the solvers' bound relaxation: each of the 45 slacks may sit at -1e-8, times the
-    # penalty of 1000.
-    assert a.info["cost"] == pytest.approx(fa, abs=45 * 1e-8 * settings.slack_penalty)
-    assert b.info["cost"] == pytest.approx(fb, abs=45 * 1e-8 * settings.slack_penalty)
+    # the solvers' bound relaxation: each of the T * n_obs = 30 obstacle slacks may sit at
+    # -1e-8, times the penalty of 1000.
+    n_slacks = settings.horizon * len(problem.obstacles)
+    assert a.info["cost"] == pytest.approx(fa, abs=n_slacks * 1e-8 * settings.slack_penalty)
+    assert b.info["cost"] == pytest.approx(fb, abs=n_slacks * 1e-8 * settings.slack_penalty)
+
+
+def test_layout_has_obstacle_slacks_only_and_no_map_rows():
+    problem = Problem()
+    ctrl = NLPController(problem, solver="fatrop")
+    T, n_obs = ctrl.settings.horizon, len(problem.obstacles)
+    lay = ctrl._built.layout
+    assert lay.s_index.shape == (T, n_obs)
+    assert lay.path_g_index.shape == (T, n_obs)
+    assert lay.n_w == 3 * (T + 1) + 2 * T + n_obs * T
+    assert lay.n_g == 3 * (T + 1) + n_obs * T
+    np.testing.assert_array_equal(lay.pos_index, lay.x_index[1:, :2])
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
+def test_map_bounds_are_hard_bounds_on_the_plan(solver):
+    # The reference passes (2, 2) early in the first horizon; a map shrunk to
+    # [-1.7, 1.7]^2 cuts it off, so the bounds are active on the plan, and they hold to
+    # the solvers' bound relaxation (no slack, no penalty).
+    problem, t, x = _instance()
+    ctrl = NLPController(problem, solver=solver, map_margin=1.3)
+    lower, upper = cec.map_bounds(problem, ctrl.settings, x)
+    np.testing.assert_allclose(upper, [1.7, 1.7])
+    free = NLPController(problem, solver=solver).step(t, x)
+    assert free.plan_states[1:, :2].max() > upper[0] + 0.1  # the map_margin=0 plan leaves it
+    result = ctrl.step(t, x)
+    assert result.status == Status.OK, result.solver_status
+    positions = result.plan_states[1:, :2]
+    assert np.all(positions >= lower - 1e-6) and np.all(positions <= upper + 1e-6)
+    assert positions.max(axis=0) == pytest.approx(upper, abs=1e-4)  # active on both axes
+    # The bounds follow the state each step (warm-started second step).
+    x1 = step(problem, x, result.control)
+    second = ctrl.step(t + 1, x1)
+    assert second.status == Status.OK, second.solver_status
+    _, upper1 = cec.map_bounds(problem, ctrl.settings, x1)
+    assert np.all(second.plan_states[1:, :2] <= upper1 + 1e-6)
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
+def test_state_outside_the_map_is_feasible_within_the_widened_bounds(solver):
+    # Noise has pushed the robot 5 cm past the right edge, heading further out: the
+    # bounds widen to contain it (standing still is feasible) and the plan stays inside.
+    problem = Problem()
+    x = np.array([problem.map_max[0] + 0.05, 0.0, 0.0])
+    ctrl = NLPController(problem, solver=solver)
+    lower, upper = cec.map_bounds(problem, ctrl.settings, x)
+    assert upper[0] == pytest.approx(x[0])
+    result = ctrl.step(0, x)
+    assert result.status == Status.OK, result.solver_status
+    assert np.all(np.isfinite(result.control))
+    positions = result.plan_states[1:, :2]
+    assert np.all(positions >= lower - 1e-6) and np.all(positions <= upper + 1e-6)
 
 
 def test_slack_keeps_the_problem_feasible_inside_the_margin():

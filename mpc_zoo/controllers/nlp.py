@@ -2,17 +2,23 @@
 
 This is the reference CEC controller: it solves exactly the finite-horizon problem of
 :mod:`mpc_zoo.cec` (same cost, discounting, terminal term, noise-aware margins, exact-L1
-slacks on the obstacle constraints and soft map bounds) without any linearisation.
+slacks on the obstacle constraints, hard map bounds) without any linearisation.
 
 Transcription: multiple shooting, the decision variables ordered stage by stage::
 
     w = [x_0, u_0 | x_1, u_1, s_1 | ... | x_{T-1}, u_{T-1}, s_{T-1} | x_T, s_T]
 
-where ``s_k`` holds one slack per obstacle and one for the map bounds of ``x_k``. The
-stage ordering is what FATROP's structure detection needs (every constraint touches one
-stage, or two neighbouring ones for the dynamics), and it costs IPOPT nothing. The
-current state and the reference window ``r_{t+1} .. r_{t+T}`` are parameters, so the
-solver is built once (``nlpsol`` on an SX expansion) and only re-evaluated each step.
+where ``s_k`` holds one slack per obstacle for ``x_k``. The stage ordering is what
+FATROP's structure detection needs (every constraint touches one stage, or two
+neighbouring ones for the dynamics), and it costs IPOPT nothing. The current state and
+the reference window ``r_{t+1} .. r_{t+T}`` are parameters, so the solver is built once
+(``nlpsol`` on an SX expansion) and only re-evaluated each step.
+
+The map bounds are hard bounds on the positions of ``x_1 .. x_T``, given as simple
+variable bounds (``lbx``/``ubx``, no constraint rows and no slack): they depend on the
+current state (:func:`mpc_zoo.cec.map_bounds` widens the map to contain the current
+position), and being solver inputs rather than parameters they are filled in each step
+without rebuilding anything.
 
 The heading term ``q (1 - cos(theta - alpha))^2`` is smooth and 2 pi periodic, so the
 predicted heading needs no wrapping. Each step is warm-started from the previous
@@ -110,6 +116,7 @@ class _Layout:
     x_index: np.ndarray  # (T+1, 3) indices of x_k in w
     u_index: np.ndarray  # (T, 2) indices of u_k in w
     s_index: np.ndarray  # (T, n_slack) indices of s_k (k = 1..T) in w
+    pos_index: np.ndarray  # (T, 2) indices of the positions of x_1 .. x_T in w
     n_w: int
     n_g: int
     dyn_g_index: np.ndarray  # (T+1, 3) rows of g: x_0 = x (row 0), x_{k+1} = f(x_k, u_k)
@@ -120,8 +127,8 @@ class _Layout:
 class _BuiltNLP:
     solver: Any
     layout: _Layout
-    lbw: Any
-    ubw: Any
+    lbw: FloatArray  # variable bounds without the map bounds (filled in each step)
+    ubw: FloatArray
     lbg: Any
     ubg: Any
     zero_lam_w: Any
@@ -130,8 +137,8 @@ class _BuiltNLP:
 
 
 def _layout(horizon: int, n_obs: int) -> _Layout:
-    n_slack = n_obs + 1
-    n_path = n_obs + 4
+    n_slack = n_obs  # one slack per obstacle constraint
+    n_path = n_obs  # one row per obstacle; the map bounds are variable bounds
     x_index = np.zeros((horizon + 1, STATE_DIM), dtype=np.int64)
     u_index = np.zeros((horizon, CONTROL_DIM), dtype=np.int64)
     s_index = np.zeros((horizon, n_slack), dtype=np.int64)
@@ -147,7 +154,7 @@ def _layout(horizon: int, n_obs: int) -> _Layout:
             w += n_slack
     # Constraints, stage by stage, the dynamics first: for k = 0..T the gap
     # x_{k+1} - f(x_k, u_k) (k < T), then the path constraints of stage k (x_0 - x for
-    # k = 0, obstacles and map for k >= 1). FATROP's structure detection rejects the
+    # k = 0, the obstacles for k >= 1). FATROP's structure detection rejects the
     # problem when a stage's path constraints come before its dynamics.
     dyn = np.zeros((horizon + 1, STATE_DIM), dtype=np.int64)
     path = np.zeros((horizon, n_path), dtype=np.int64)
@@ -162,7 +169,8 @@ def _layout(horizon: int, n_obs: int) -> _Layout:
         else:
             path[k - 1] = np.arange(g, g + n_path)
             g += n_path
-    return _Layout(horizon, n_slack, x_index, u_index, s_index, w, g, dyn, path)
+    pos_index = x_index[1:, :2].copy()
+    return _Layout(horizon, n_slack, x_index, u_index, s_index, pos_index, w, g, dyn, path)
 
 
 def build_nlp(
@@ -183,8 +191,6 @@ def build_nlp(
     margins = cec.margins(problem, settings)
     centers = problem.obstacle_centers
     radii = problem.obstacle_radii
-    map_lo = np.asarray(problem.map_min) + settings.map_margin
-    map_hi = np.asarray(problem.map_max) - settings.map_margin
 
     w = ca.SX.sym("w", lay.n_w)
     # p = [x (3), r_{t+1} .. r_{t+T} (3T)]: the state and the reference window
@@ -229,14 +235,8 @@ def build_nlp(
             dist = ca.sqrt((x_k[0] - centers[j, 0]) ** 2 + (x_k[1] - centers[j, 1]) ** 2)
             # dist + s >= r + margin, written as ">= 0"
             path.append(dist + s_k[j] - (radii[j] + margins[k - 1]))
-        s_map = s_k[n_obs]  # one slack for the four map bounds of x_k
-        path += [
-            x_k[0] - map_lo[0] + s_map,
-            x_k[1] - map_lo[1] + s_map,
-            map_hi[0] - x_k[0] + s_map,
-            map_hi[1] - x_k[1] + s_map,
-        ]
-        g_parts.append(ca.vertcat(*path))
+        if path:  # the map bounds of x_k are variable bounds, set per step
+            g_parts.append(ca.vertcat(*path))
     g_all = ca.vertcat(*g_parts)
     assert g_all.shape[0] == lay.n_g
 
@@ -267,8 +267,8 @@ def build_nlp(
     return _BuiltNLP(
         solver=function,
         layout=lay,
-        lbw=ca.DM(lbw),
-        ubw=ca.DM(ubw),
+        lbw=lbw,
+        ubw=ubw,
         lbg=ca.DM(lbg),
         ubg=ca.DM(ubg),
         zero_lam_w=ca.DM.zeros(lay.n_w),
@@ -385,12 +385,13 @@ class NLPController(Controller):
         built = self._built
         x = self.problem.x0_array
         params = np.concatenate([x, self._reference_params(0)])
+        lbw, ubw = self._variable_bounds(x)
         try:
             built.solver(
                 x0=self._initial_guess(0, x),
                 p=params,
-                lbx=built.lbw,
-                ubx=built.ubw,
+                lbx=lbw,
+                ubx=ubw,
                 lbg=built.lbg,
                 ubg=built.ubg,
             )
@@ -401,6 +402,18 @@ class NLPController(Controller):
             raise ValueError(
                 f"solver_options rejected by {self.solver_name} ({status}): {self.solver_options}"
             )
+
+    def _variable_bounds(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """lbx/ubx for the step from ``x``: the built bounds (controls, slacks) with the
+        hard map bounds of :func:`mpc_zoo.cec.map_bounds` on the positions of x_1 .. x_T."""
+        assert self._built is not None
+        built = self._built
+        lower, upper = cec.map_bounds(self.problem, self.settings, x)
+        lbw = built.lbw.copy()
+        ubw = built.ubw.copy()
+        lbw[built.layout.pos_index] = lower
+        ubw[built.layout.pos_index] = upper
+        return lbw, ubw
 
     def _reference_params(self, t: int) -> FloatArray:
         """r_{t+1} .. r_{t+T}, flattened: the same values as cec.horizon_references."""
@@ -483,11 +496,14 @@ class NLPController(Controller):
             and self._prev_lam_g is not None
             and self._prev_lam_w is not None
         ):
+            # lam_w holds the multipliers of the control, slack and map (position) bounds;
+            # each sits at its variable's index, so the stage shift moves them all.
             lam_w0 = self._shift_vector(self._prev_lam_w, lay, "dual")
             lam_g0 = self._shift_lam_g(self._prev_lam_g, lay)
         # Positional call in nlpsol's input order (x0, p, lbx, ubx, lbg, ubg, lam_x0,
         # lam_g0): it skips the name lookup of a keyword call, ~50 us a step.
-        inputs = [w0, params, built.lbw, built.ubw, built.lbg, built.ubg, lam_w0, lam_g0]
+        lbw, ubw = self._variable_bounds(x)
+        inputs = [w0, params, lbw, ubw, built.lbg, built.ubg, lam_w0, lam_g0]
         start = time.perf_counter()
         try:
             outputs = built.solver.call(inputs)
@@ -520,7 +536,10 @@ class NLPController(Controller):
                 plan_states=plan_states,
                 plan_controls=plan_controls,
                 solver_status=solver_status,
-                info={"cost": float(outputs[_OUT_F]), "max_slack": float(slack.max())},
+                info={
+                    "cost": float(outputs[_OUT_F]),
+                    "max_slack": float(np.max(slack, initial=0.0)),
+                },
             )
         return self._fallback(x, solve_time, build_time, iterations, solver_status)
 
@@ -530,7 +549,7 @@ class NLPController(Controller):
         guess = np.zeros(lay.n_w)
         guess[lay.x_index] = states
         guess[lay.u_index] = controls
-        guess[lay.s_index[:, :-1]] = cec.constraint_violation(self.problem, self.settings, states)
+        guess[lay.s_index] = cec.constraint_violation(self.problem, self.settings, states)
         return guess
 
     def _fallback(
