@@ -10,7 +10,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.cec import feasible_guess, horizon_references, objective, obstacle_halfspace
+from mpc_zoo.cec import (
+    feasible_guess,
+    horizon_references,
+    map_bounds,
+    objective,
+    obstacle_halfspace,
+)
 from mpc_zoo.controllers.base import Status
 from mpc_zoo.controllers.ltv_cvxpy import LTVController, check_solver, fitting_solvers
 from mpc_zoo.model import Problem, rollout_nominal
@@ -85,7 +91,8 @@ def test_controller_fills_the_halfspaces_of_the_nominal() -> None:
 
 def test_qp_model_equals_the_exact_objective_at_the_nominal() -> None:
     """At the linearisation point the convex model is exact: dynamics, the Gauss-Newton
-    heading residual and the half-space slacks all reproduce the true CEC objective."""
+    heading residual and the half-space slacks all reproduce the true CEC objective (the
+    map bounds are hard, so they add nothing to it)."""
     ctrl = LTVController()
     x = _x_near_obstacle()
     t = 7
@@ -95,7 +102,6 @@ def test_qp_model_equals_the_exact_objective_at_the_nominal() -> None:
     v = ctrl._vars
     v["x"].value = states
     v["u"].value = controls
-    v["map_slack"].value = np.zeros((ctrl.settings.horizon, 2))
     buffers = ctrl._pack.buffers
     slack = np.stack(
         [
@@ -129,6 +135,44 @@ def test_plan_is_consistent_with_the_model_and_improves_on_the_guess() -> None:
     assert objective(ctrl.problem, ctrl.settings, 0, x, controls) < objective(
         ctrl.problem, ctrl.settings, 0, x, guess
     )
+
+
+def test_map_bounds_are_hard_bounds_on_the_predicted_positions() -> None:
+    """With a map margin large enough to bind, every predicted position stays within
+    :func:`mpc_zoo.cec.map_bounds` (no slack), and the bound is active somewhere."""
+    ctrl = LTVController(map_margin=1.2, solver_options=TIGHT_OSQP)
+    assert "map_slack" not in ctrl._vars
+    assert ctrl.cvx_problem.is_dpp()
+    x = np.array(ctrl.problem.x0)
+    lower, upper = map_bounds(ctrl.problem, ctrl.settings, x)
+    np.testing.assert_allclose(ctrl._pack.buffers["map_lower"], 0.0)  # not yet filled
+    result = ctrl.step(0, x)
+    assert result.status == Status.OK
+    np.testing.assert_allclose(ctrl._pack.buffers["map_lower"], lower)
+    np.testing.assert_allclose(ctrl._pack.buffers["map_upper"], upper)
+    positions = result.plan_states[1:, :2]
+    assert np.all(positions >= lower - 1e-7) and np.all(positions <= upper + 1e-7)
+    # The free problem (no margin) plans past the shrunk map, so the bound is active.
+    free = LTVController(solver_options=TIGHT_OSQP).step(0, x)
+    free_positions = free.plan_states[1:, :2]
+    assert np.any(free_positions < lower - 1e-3) or np.any(free_positions > upper + 1e-3)
+    active = np.minimum(positions - lower, upper - positions)
+    assert active.min() < 1e-6
+
+
+def test_state_outside_the_map_keeps_the_qp_feasible() -> None:
+    """A state slightly outside the map widens the bounds to contain it: still optimal, and
+    the plan stays within the widened bounds."""
+    ctrl = LTVController(solver_options=TIGHT_OSQP)
+    problem = ctrl.problem
+    x = np.array([problem.map_max[0] + 0.05, 0.5 * (problem.map_min[1] + problem.map_max[1]), 0.0])
+    lower, upper = map_bounds(problem, ctrl.settings, x)
+    assert upper[0] == pytest.approx(x[0])
+    states, controls = feasible_guess(problem, ctrl.settings, 0, x)
+    result = ctrl.solve_linearised(0, x, states, controls)
+    assert result.status == Status.OK and result.solver_status == "optimal"
+    positions = result.plan_states[1:, :2]
+    assert np.all(positions >= lower - 1e-7) and np.all(positions <= upper + 1e-7)
 
 
 def test_backends_agree_on_the_same_linearisation() -> None:
@@ -246,16 +290,18 @@ def test_short_closed_loop_tracks_without_collision() -> None:
     assert np.median(pos_error[10:]) < 0.15
 
 
-def test_cvxpy_qp_matches_the_sqp_qp_on_the_same_linearisation() -> None:
+@pytest.mark.parametrize("map_margin", [0.0, 1.2])
+def test_cvxpy_qp_matches_the_sqp_qp_on_the_same_linearisation(map_margin: float) -> None:
     """With the same nominal the cvxpy QP and the successive-linearisation QP of
-    :mod:`mpc_zoo.controllers.sqp` are the same problem: same first control."""
+    :mod:`mpc_zoo.controllers.sqp` are the same problem: same first control. With
+    ``map_margin=1.2`` the hard map bounds are active in the plans."""
     sqp = importlib.import_module("mpc_zoo.controllers.sqp")
     x = _x_near_obstacle()
     problem = Problem()
-    ltv = LTVController(problem, solver_options=TIGHT_OSQP)
+    ltv = LTVController(problem, solver_options=TIGHT_OSQP, map_margin=map_margin)
     # Tight tolerances on both sides (an interior-point QP on the SQP side), so that the
     # comparison measures the formulations, not solver round-off.
-    other = sqp.SQPController(problem, backend="clarabel", qp_tol=1e-10)
+    other = sqp.SQPController(problem, backend="clarabel", qp_tol=1e-10, map_margin=map_margin)
     for t in (0, 5, 40):
         states, controls = feasible_guess(problem, ltv.settings, t, x)
         a = ltv.solve_linearised(t, x, states, controls)

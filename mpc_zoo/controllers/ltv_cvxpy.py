@@ -9,7 +9,10 @@ nominal trajectory ``(xbar, ubar)``:
   linearised about ``thbar`` and squared, so the QP stays convex;
 * each obstacle: the half-space tangent to the margin-inflated circle at the projection of
   the nominal point (:func:`mpc_zoo.cec.obstacle_halfspace`), softened by a slack with the
-  exact-L1 weight ``gamma^i * slack_penalty``; the map bounds are soft the same way.
+  exact-L1 weight ``gamma^i * slack_penalty``;
+* map: hard bounds on the predicted positions ``p_1 .. p_T``, the values of
+  :func:`mpc_zoo.cec.map_bounds` at the current state (the map shrunk by ``map_margin``,
+  widened to contain the current position, so the QP stays feasible off the map).
 
 The nominal is the previous plan shifted by one step (its controls rolled out on the
 noise-free model from the measured state, so it starts where the robot is). With no plan
@@ -21,7 +24,8 @@ first solve and each later step only writes parameter values. Expressions are st
 the horizon: only the Jacobian entries that vary with the nominal become (T,) parameter
 columns multiplied elementwise into the state columns, which keeps the compiled parameter
 map small. All per-step data (state, affine offsets, Jacobian columns, weighted reference,
-heading model, half-space normals and offsets) live in one flat packed Parameter.
+heading model, half-space normals and offsets, map bounds) live in one flat packed
+Parameter.
 The heading is recentred by a multiple of 2*pi before the QP is filled (dynamics and cost
 are periodic in it), so the QP data stay small however far the robot has turned.
 
@@ -46,6 +50,7 @@ from mpc_zoo.cec import (
     CECSettings,
     feasible_guess,
     horizon_references,
+    map_bounds,
     margins,
     obstacle_halfspace,
     resolve_settings,
@@ -224,6 +229,8 @@ class LTVController(Controller):
             **{f"A{r}{c}": (T,) for r, c in a_entries},
             **{f"B{r}{c}": (T,) for r, c in b_entries},
             **{f"normal{j}": (T, 2) for j in range(n_obs)},
+            "map_lower": (2,),
+            "map_upper": (2,),
         }
         if n_obs:
             layout["bounds"] = (T, n_obs)
@@ -235,7 +242,6 @@ class LTVController(Controller):
         x_all = cp.Variable((T + 1, 3), name="x")  # x_0 .. x_T
         x_pred, x_prev = x_all[1:, :], x_all[:-1, :]
         u = cp.Variable((T, 2), name="u")  # u_0 .. u_{T-1}
-        map_slack = cp.Variable((T, 2), nonneg=True, name="map_slack")
 
         constraints: list[cp.Constraint] = [x_all[0, :] == par["x0"]]
         for r in range(3):
@@ -251,16 +257,15 @@ class LTVController(Controller):
                 elif self._B_const[r, c] != 0.0:
                     rhs = rhs + self._B_const[r, c] * u[:, c]
             constraints.append(x_pred[:, r] == rhs)
-        map_lo = np.tile(np.array(problem.map_min) + settings.map_margin, (T, 1))
-        map_hi = np.tile(np.array(problem.map_max) - settings.map_margin, (T, 1))
+        # Hard map bounds on p_1 .. p_T: two (2,) parameters broadcast over the horizon.
         constraints += [
             u >= np.tile(problem.u_lower, (T, 1)),
             u <= np.tile(problem.u_upper, (T, 1)),
-            x_pred[:, :2] + map_slack >= map_lo,
-            x_pred[:, :2] - map_slack <= map_hi,
+            x_pred[:, :2] >= par["map_lower"],
+            x_pred[:, :2] <= par["map_upper"],
         ]
         slack_weight = w.slack_penalty * disc
-        penalty = slack_weight @ cp.sum(map_slack, axis=1)
+        penalty: cp.Expression | float = 0.0
         if n_obs:
             obs_slack = cp.Variable((T, n_obs), nonneg=True, name="obstacle_slack")
             for j in range(n_obs):
@@ -279,7 +284,7 @@ class LTVController(Controller):
             + penalty
         )
         self.cvx_problem = cp.Problem(cp.Minimize(cost), constraints)
-        self._vars = {"x": x_all, "u": u, "map_slack": map_slack}
+        self._vars = {"x": x_all, "u": u}
         if n_obs:
             self._vars["obstacle_slack"] = obs_slack
         self._pack = pack
@@ -288,7 +293,8 @@ class LTVController(Controller):
         self.setup_info = {"construct_time": time.perf_counter() - start}
 
     def rebind(self, problem: Problem) -> None:
-        # Bounds, weights, margins, dt and the obstacle count are constants of the QP.
+        # Input bounds, weights, margins, dt and the obstacle count are constants of the QP
+        # (the map bounds are parameters, filled from ``self.problem`` each step).
         self.problem = problem
         self._build()
 
@@ -338,6 +344,7 @@ class LTVController(Controller):
         predicted = step(problem, xs, us)
         buf = self._pack.buffers
         buf["x0"][:] = x
+        buf["map_lower"][:], buf["map_upper"][:] = map_bounds(problem, self.settings, x)
         buf["offsets"][:] = (
             predicted - np.einsum("tij,tj->ti", A, xs) - np.einsum("tij,tj->ti", B, us)
         )
