@@ -162,6 +162,49 @@ def test_infeasible_linearisation_is_absorbed_by_the_slacks(problem, backend):
     assert np.all(np.isfinite(result.control)) and np.all(np.isfinite(result.plan_states))
 
 
+@pytest.mark.parametrize("backend", ["osqp", "clarabel"])
+def test_map_bounds_are_hard_bounds_of_the_qp(problem, backend):
+    """With the map shrunk to [-1.5, 1.5]^2 the free-space plan (which reaches y = 1.91
+    without it) runs along the upper bound instead of crossing it: no slack, no penalty."""
+    t, x = FREE_SPACE
+    ctrl = SQPController(problem, backend=backend, qp_tol=1e-9, map_margin=1.5)
+    lower, upper = cec.map_bounds(problem, ctrl.settings, x)
+    np.testing.assert_allclose(upper, [1.5, 1.5])
+    states, controls = _nominal(problem, ctrl.settings, t, x)
+    result = ctrl.solve_linearised(t, x, states, controls)
+    assert result.status == Status.OK, result.solver_status
+    assert "max_map_slack" not in result.info
+    p = result.plan_states[1:, :2]
+    assert np.all(p >= lower - 1e-7) and np.all(p <= upper + 1e-7)
+    assert p[:, 1].max() == pytest.approx(1.5, abs=1e-7)  # active
+    free = SQPController(problem, backend=backend, qp_tol=1e-9).solve_linearised(
+        t, x, states, controls
+    )
+    assert free.plan_states[1:, 1].max() > 1.5 + 0.1  # the bound changed the plan
+
+
+@pytest.mark.parametrize("mode", ["rti", "sqp"])
+@pytest.mark.parametrize("backend", ["osqp", "clarabel"])
+def test_a_state_outside_the_map_still_solves(problem, backend, mode):
+    """Noise has pushed the robot 0.05 m past the map edge, facing out. The bounds are
+    widened to contain it (cec.map_bounds), so the QP is feasible: it stops (v = 0) and
+    turns, and the plan does not go further out."""
+    x = np.array([problem.map_max[0] + 0.05, 0.0, 0.0])
+    ctrl = SQPController(problem, backend=backend, mode=mode, map_margin=0.1)
+    lower, upper = cec.map_bounds(problem, ctrl.settings, x)
+    assert upper[0] == pytest.approx(x[0]) and upper[1] == pytest.approx(2.9)
+    result = ctrl.step(10, x)
+    assert result.status == Status.OK, result.solver_status
+    p = result.plan_states[1:, :2]
+    assert np.all(p >= lower - 1e-4) and np.all(p <= upper + 1e-4)
+    assert result.control[0] == pytest.approx(0.0, abs=1e-4)
+    if mode == "sqp":
+        # the merit is the shared objective, with nothing added for the map
+        assert result.info["merit"] == pytest.approx(
+            cec.objective(problem, ctrl.settings, 10, x, result.plan_controls)
+        )
+
+
 def test_injected_failure_falls_back_to_the_shifted_plan(problem):
     ctrl = SQPController(problem, fail_at_steps=(3,))
     rollout = simulate(ctrl, seed=0, n_steps=6)
@@ -216,7 +259,7 @@ def test_shorter_horizon_and_rebind(problem):
     other = Problem(obstacles=(((-2.0, -2.0), 0.5),))
     ctrl.reset(problem=other)
     result = ctrl.step(0, np.array(other.x0))
-    assert result.status == Status.OK and ctrl.structure.n == 5 * (2 + 3 + 1 + 2)
+    assert result.status == Status.OK and ctrl.structure.n == 5 * (2 + 3 + 1)
 
 
 def test_an_episode_does_not_depend_on_the_one_before(problem):

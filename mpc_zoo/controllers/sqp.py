@@ -4,7 +4,7 @@ The optimal control problem is the one of :mod:`mpc_zoo.cec` (the NLP controller
 same one). At every control step it is linearised about a nominal trajectory, the previous
 plan shifted by one step and rolled out from the measured state (the first step starts
 from :func:`mpc_zoo.cec.feasible_guess`), which gives the QP in
-``z = (u_0..u_{T-1}, x_1..x_T, s, m)``:
+``z = (u_0..u_{T-1}, x_1..x_T, s)``:
 
 - dynamics ``x_{i+1} = f(xb_i, ub_i) + A_i (x_i - xb_i) + B_i (u_i - ub_i)`` with ``x_0`` the
   measured state and ``A_i, B_i`` from :func:`mpc_zoo.model.jacobians`;
@@ -19,13 +19,19 @@ from :func:`mpc_zoo.cec.feasible_guess`), which gives the QP in
   (:func:`mpc_zoo.cec.obstacle_halfspace`), ``n' p_{i+1} + s_{ij} >= b_{ij}``, ``s >= 0``,
   charged ``gamma^i * slack_penalty * s_{ij}`` (the exact L1 penalty of the NLP), so every
   QP is feasible;
-- soft map bounds, one slack per axis and predicted state with the same weight.
+- hard map bounds ``lower <= p_{i+1} <= upper``, one row per axis and predicted position,
+  with ``(lower, upper) = cec.map_bounds(problem, settings, x)`` at the measured state:
+  the map shrunk by ``map_margin``, widened to contain the current position. ``v = 0``
+  with the nominal's turn rates keeps every linearised p_{i+1} at the measured position
+  (the nominal is rolled out from it), so the QP stays feasible when noise has pushed the
+  robot out of the map (or inside the margin).
 
 ``mode="rti"`` solves one QP per control step and applies its first control (the real-time
 iteration). ``mode="sqp"`` iterates, each QP linearised about the last iterate, with a
-backtracking line search on the exact L1 merit function (:func:`mpc_zoo.cec.objective`,
-plus the map penalty) until the step ``max |du|`` falls below ``tol`` or the model's
-predicted decrease is negligible, or ``max_sqp_iter`` QPs have been solved.
+backtracking line search on the exact L1 merit function :func:`mpc_zoo.cec.objective`
+(nothing for the map: its bounds are hard in every QP) until the step ``max |du|`` falls
+below ``tol`` or the model's predicted decrease is negligible, or ``max_sqp_iter`` QPs
+have been solved.
 
 The QP's sparsity pattern is fixed at construction (:class:`QPStructure`); a step only
 writes numbers into preallocated triplet arrays and hands them to the backend
@@ -90,9 +96,9 @@ class _Layout:
     U: np.ndarray  # (T, 2) variable index of u_i
     X: np.ndarray  # (T, 3) variable index of x_{i+1}
     S: np.ndarray  # (T, n_obs) obstacle slacks
-    M: np.ndarray  # (T, 2) map slacks
     D: np.ndarray  # (T, 3) dynamics rows
     O: np.ndarray  # (T, n_obs) obstacle rows
+    MB: np.ndarray  # (T, 2) map-bound rows, l <= p_{i+1} <= u
     var_shift: np.ndarray  # z index of the same entity one stage later (last repeated)
     row_shift: np.ndarray
     A_dyn: slice  # triplets -A_i[r, c] for i >= 1, shape (T-1, 5)
@@ -173,18 +179,10 @@ class SQPController(Controller):
                 T, width
             )
 
-        U, X, S, M = block(2), block(3), block(n_obs), block(2)
+        U, X, S = block(2), block(3), block(n_obs)
         n = next(counter)
         counter = iter(range(10**9))
-        D, UB, O, ML, MU, SP, MP = (
-            block(3),
-            block(2),
-            block(n_obs),
-            block(2),
-            block(2),
-            block(n_obs),
-            block(2),
-        )
+        D, UB, O, MB, SP = block(3), block(2), block(n_obs), block(2), block(n_obs)
         m = next(counter)
 
         a_rows: list[np.ndarray] = []
@@ -212,12 +210,8 @@ class SQPController(Controller):
         add("u_bounds", UB, U, 1.0)
         add("obs_p", O[:, :, None], X[:, None, :2], 0.0)
         add("obs_s", O, S, 1.0)
-        add("map_lo_p", ML, X[:, :2], 1.0)
-        add("map_lo_m", ML, M, 1.0)
-        add("map_hi_p", MU, X[:, :2], 1.0)
-        add("map_hi_m", MU, M, -1.0)
+        add("map_bounds", MB, X[:, :2], 1.0)
         add("slack_pos", SP, S, 1.0)
-        add("map_pos", MP, M, 1.0)
         A_rows = np.concatenate(a_rows)
         A_cols = np.concatenate(a_cols)
         self._A_vals = np.concatenate(a_vals)
@@ -254,19 +248,17 @@ class SQPController(Controller):
         equality[D.ravel()] = True
         lower[UB] = problem.u_lower
         upper[UB] = problem.u_upper
-        map_lo = np.asarray(problem.map_min) + settings.map_margin
-        map_hi = np.asarray(problem.map_max) - settings.map_margin
-        lower[ML] = map_lo
-        upper[MU] = map_hi
+        # Map rows: both sides finite; the numbers, cec.map_bounds at the measured state,
+        # are written at every step (the map itself is a placeholder until then).
+        lower[MB] = np.asarray(problem.map_min, dtype=float)
+        upper[MB] = np.asarray(problem.map_max, dtype=float)
         lower[SP] = 0.0
-        lower[MP] = 0.0
         # obstacle rows: l is written at every step, u stays +inf
         lower[O] = 0.0
         self._l = lower
         self._u = upper
         self._q = np.zeros(n)
         self._q[S] = (w.slack_penalty * gam)[:, None]
-        self._q[M] = (w.slack_penalty * gam)[:, None]
         self._dyn_flat = D.ravel()
         self._obs_flat = O.ravel()
         self._pos_flat = X[:, :2].ravel()
@@ -306,11 +298,11 @@ class SQPController(Controller):
             U=U,
             X=X,
             S=S,
-            M=M,
             D=D,
             O=O,
-            var_shift=shift([U, X, S, M], n),
-            row_shift=shift([D, UB, O, ML, MU, SP, MP], m),
+            MB=MB,
+            var_shift=shift([U, X, S], n),
+            row_shift=shift([D, UB, O, MB, SP], m),
             A_dyn=slices["dyn_A"],
             B_dyn=slices["dyn_B"],
             A_obs=slices["obs_p"],
@@ -382,6 +374,9 @@ class SQPController(Controller):
         self._A_vals[lay.B_dyn] = B[self._b_take].ravel()
         self._A_vals[lay.B_dyn] *= -1.0
 
+        # Hard map bounds on p_1 .. p_T, from the measured state (~2 us).
+        self._l[lay.MB], self._u[lay.MB] = cec.map_bounds(self.problem, self.settings, x)
+
         # Tangent half-spaces at the projections of the nominal points onto the inflated
         # circles: cec.obstacle_halfspace(center, radius + margin_i, point), vectorised.
         diff = nominal_states[1:, None, :2] - self._centers
@@ -431,9 +426,6 @@ class SQPController(Controller):
         p = nominal_states[1:, :2]
         normals = self._A_vals[lay.A_obs].reshape(self._T, self._n_obs, 2)
         z[lay.S] = np.maximum(0.0, self._l[lay.O] - np.einsum("toi,ti->to", normals, p))
-        lo = np.asarray(self.problem.map_min) + self.settings.map_margin
-        hi = np.asarray(self.problem.map_max) - self.settings.map_margin
-        z[lay.M] = np.maximum(0.0, np.maximum(lo - p, p - hi))
         return z
 
     def _qp_objective(self, z: FloatArray) -> float:
@@ -454,14 +446,9 @@ class SQPController(Controller):
         return np.clip(z[self._layout.U], self.problem.u_lower, self.problem.u_upper)
 
     def merit(self, t: int, x: FloatArray, controls: FloatArray) -> float:
-        """The exact L1 merit: :func:`mpc_zoo.cec.objective` plus the map-bound penalty."""
-        value = cec.objective(self.problem, self.settings, t, x, controls)
-        states = _rollout(self.problem, x, controls)
-        p = states[1:, :2]
-        lo = np.asarray(self.problem.map_min) + self.settings.map_margin
-        hi = np.asarray(self.problem.map_max) - self.settings.map_margin
-        viol = np.maximum(0.0, np.maximum(lo - p, p - hi)).sum(axis=1)
-        return value + float(self._weights.slack_penalty * np.sum(self._discounts * viol))
+        """The exact L1 merit, :func:`mpc_zoo.cec.objective`. The map bounds add nothing:
+        they are hard bounds of every QP, so no QP step leaves them."""
+        return cec.objective(self.problem, self.settings, t, x, controls)
 
     # -- public ------------------------------------------------------------------------
     def solve_linearised(
@@ -473,7 +460,9 @@ class SQPController(Controller):
         (``xb_0`` linearises the first step, ``xb_1 .. xb_T`` the cost, the heading
         residual and the obstacle half-spaces), ``nominal_controls`` (T, 2) ``ub_i``.
         ``x`` is the initial state. The result's ``plan_states`` are the QP's own
-        (linearised) predictions; a failed QP returns the nominal controls (FALLBACK).
+        (linearised) predictions, which keep to the hard map bounds
+        :func:`mpc_zoo.cec.map_bounds` at ``x`` (to the QP's tolerance); a failed QP
+        returns the nominal controls (FALLBACK).
         The controller's plan and warm start across steps are left untouched.
         """
         T = self._T
@@ -510,7 +499,6 @@ class SQPController(Controller):
             result.info = {
                 "qp_objective": self._qp_objective(z),
                 "max_slack": float(np.max(z[self._layout.S], initial=0.0)),
-                "max_map_slack": float(np.max(z[self._layout.M], initial=0.0)),
             }
         else:
             result.message = f"QP failed ({res.status}); nominal controls returned"
