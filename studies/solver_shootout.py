@@ -47,6 +47,18 @@ QUICK_STEPS = 40
 DEFAULT_RUN_TIMEOUT_S = 1800.0
 
 
+def resolve_executor(executor: str, jobs: int) -> str:
+    """The executor ``--executor`` and ``--jobs`` ask for ("auto": process pool when there
+    is more than one job), checked: a bad combination is a :class:`UsageError`."""
+    if jobs < 1:
+        raise UsageError(f"--jobs must be >= 1, got {jobs}")
+    if executor == "auto":
+        executor = "process" if jobs > 1 else "serial"
+    if executor == "dask" and not dask_available():
+        raise UsageError(f"--executor dask needs dask.distributed: `{DASK_INSTALL_HINT}`")
+    return executor
+
+
 class UsageError(ValueError):
     """Bad command-line input: reported with exit code 2."""
 
@@ -199,13 +211,7 @@ def config_from_args(args: argparse.Namespace) -> StudyConfig:
         scenario(args.scenario)
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
-    if args.jobs < 1:
-        raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
-    executor = args.executor
-    if executor == "auto":
-        executor = "process" if args.jobs > 1 else "serial"
-    if executor == "dask" and not dask_available():
-        raise UsageError(f"--executor dask needs dask.distributed: `{DASK_INSTALL_HINT}`")
+    executor = resolve_executor(args.executor, args.jobs)
     if args.preset is not None:
         from mpc_zoo.cec import PRESETS
 

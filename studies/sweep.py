@@ -51,7 +51,6 @@ from studies.runner import (
     RunStore,
     RunTask,
     StudyConfig,
-    dask_available,
     freeze_settings,
     run_tasks,
     scenario,
@@ -62,6 +61,7 @@ from studies.solver_shootout import (
     UsageError,
     check_controllers,
     parse_controller_settings,
+    resolve_executor,
     split_names,
 )
 from studies.tracking import parse_seeds
@@ -325,13 +325,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             seeds = parse_seeds(args.seeds)
         except ValueError as exc:
             raise UsageError(f"--seeds: cannot read {args.seeds!r} ({exc})") from exc
-        if args.jobs < 1:
-            raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
-        executor = args.executor
-        if executor == "auto":
-            executor = "process" if args.jobs > 1 else "serial"
-        if executor == "dask" and not dask_available():
-            raise UsageError(f"--executor dask needs dask.distributed: `{DASK_INSTALL_HINT}`")
+        executor = resolve_executor(args.executor, args.jobs)
         settings = parse_controller_settings(args.set)
         stray = [n for n in settings if n not in names]
         if stray:
