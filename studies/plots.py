@@ -22,6 +22,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
 
+import mpc_zoo.controllers as controllers
 from mpc_zoo.model import Problem, noise_floor, reference
 
 FORMATS: tuple[str, ...] = ("png", "pdf")
@@ -165,6 +166,13 @@ def plot_trajectories(
         return save(fig, out_dir, stem)
 
 
+def _family(name: str) -> str:
+    try:
+        return controllers.spec(name).family
+    except controllers.UnknownControllerError:
+        return "other"
+
+
 def plot_position_error(
     steps: pd.DataFrame,
     problem: Problem,
@@ -173,37 +181,63 @@ def plot_position_error(
     noise_scale: float = 1.0,
     stem: str = "position_error",
 ) -> list[Path]:
-    """Aligned position error ||p_{t+1} - r_{t+1}|| over time: mean over seeds and range."""
+    """Aligned position error ||p_{t+1} - r_{t+1}|| over time: mean over seeds and the
+    10-90 % band.
+
+    With more than a few controllers, one panel per family (shared axes), so that the
+    lines of one family can be told apart and the families compared."""
     names = list(order) if order is not None else list(steps["controller"].unique())
     names = [n for n in names if (steps["controller"] == n).any()]
     colors = _colors(names)
+    families: dict[str, list[str]] = {}
+    for name in names:
+        families.setdefault(_family(name), []).append(name)
+    panels = list(families.items()) if len(names) > 5 else [("", names)]
+    per_step_floor = noise_floor(problem) / problem.n_steps * noise_scale
+    n_seeds_total = steps["seed"].nunique()
     with plt.rc_context(STYLE):
-        fig, ax = plt.subplots(figsize=(7.0, 3.2))
-        for name in names:
-            by_t = steps[steps["controller"] == name].groupby("t")["pos_error"]
-            t = by_t.mean().index.to_numpy() * problem.dt
-            n_seeds = int(by_t.count().max())
-            ax.plot(t, by_t.mean().to_numpy(), lw=1.1, color=colors[name], label=f"{name}")
-            if n_seeds > 1 and len(names) <= 4:  # more bands than that hide each other
-                ax.fill_between(
-                    t, by_t.min().to_numpy(), by_t.max().to_numpy(), color=colors[name], alpha=0.15
+        fig, axes = plt.subplots(
+            len(panels),
+            1,
+            figsize=(7.0, 0.6 + 2.1 * len(panels)),
+            sharex=True,
+            sharey=True,
+            squeeze=False,
+        )
+        for ax, (family, members) in zip(axes[:, 0], panels, strict=True):
+            banded = len(members) <= 4  # more bands than that hide each other
+            for name in members:
+                by_t = steps[steps["controller"] == name].groupby("t")["pos_error"]
+                t = by_t.mean().index.to_numpy() * problem.dt
+                ax.plot(t, by_t.mean().to_numpy(), lw=1.1, color=colors[name], label=name)
+                if banded and int(by_t.count().max()) > 1:
+                    ax.fill_between(
+                        t,
+                        by_t.quantile(0.1).to_numpy(),
+                        by_t.quantile(0.9).to_numpy(),
+                        color=colors[name],
+                        alpha=0.15,
+                    )
+            if per_step_floor > 0:
+                ax.axhline(
+                    per_step_floor,
+                    color="k",
+                    ls=":",
+                    lw=1.0,
+                    label=f"noise floor {per_step_floor:.3f} m/step",
                 )
-        per_step_floor = noise_floor(problem) / problem.n_steps * noise_scale
-        if per_step_floor > 0:
-            ax.axhline(
-                per_step_floor,
-                color="k",
-                ls=":",
-                lw=1.0,
-                label=f"noise floor {per_step_floor:.3f} m/step",
-            )
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel("position error [m]")
-        ax.set_yscale("log")
-        n_seeds_total = steps["seed"].nunique()
-        band = ", band: min-max over seeds" if len(names) <= 4 else ""
-        ax.set_title(f"Aligned position error (mean over {n_seeds_total} seed(s){band})")
-        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+            ax.set_yscale("log")
+            ax.set_ylabel("position error [m]")
+            if family:
+                ax.set_title(family, loc="left", fontsize="medium")
+            ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+        axes[-1, 0].set_xlabel("time [s]")
+        banded_panels = [len(m) <= 4 for _, m in panels]
+        band = ""
+        if n_seeds_total > 1 and any(banded_panels):
+            where = "" if all(banded_panels) else " where shown"
+            band = f", bands{where}: 10-90 % over seeds"
+        fig.suptitle(f"Aligned position error (mean over {n_seeds_total} seed(s){band})")
         fig.tight_layout()
         return save(fig, out_dir, stem)
 
