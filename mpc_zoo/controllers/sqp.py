@@ -249,7 +249,7 @@ class SQPController(Controller):
         lower[UB] = problem.u_lower
         upper[UB] = problem.u_upper
         # Map rows: both sides finite; the numbers, cec.map_bounds at the measured state,
-        # are written at every step (the map itself is a placeholder until then).
+        # are written at every step (until then they hold the plain map).
         lower[MB] = np.asarray(problem.map_min, dtype=float)
         upper[MB] = np.asarray(problem.map_max, dtype=float)
         lower[SP] = 0.0
