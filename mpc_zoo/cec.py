@@ -30,7 +30,7 @@ next to nothing (no rows, no slacks).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -47,6 +47,7 @@ from mpc_zoo.model import (
     step,
     wrap_angle,
 )
+from mpc_zoo.presets import resolve_preset
 
 
 @dataclass(frozen=True)
@@ -137,20 +138,7 @@ def resolve_settings(preset: str | CECSettings | None = None, **overrides: Any) 
     """A :class:`CECSettings` from a preset name (or instance) and field overrides."""
     if preset is None:
         preset = DEFAULT_PRESET
-    if isinstance(preset, CECSettings):
-        base = preset
-    else:
-        try:
-            base = PRESETS[preset]
-        except KeyError:
-            raise ValueError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}") from None
-    known = {f.name for f in fields(CECSettings)}
-    unknown = set(overrides) - known
-    if unknown:
-        raise ValueError(
-            f"unknown CEC setting(s) {sorted(unknown)}; settings: {', '.join(sorted(known))}"
-        )
-    return replace(base, **overrides) if overrides else base
+    return resolve_preset(CECSettings, PRESETS, preset, overrides, "CEC")
 
 
 @dataclass(frozen=True)

@@ -66,7 +66,7 @@ import os
 import tempfile
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -88,6 +88,7 @@ from mpc_zoo.model import (
     state_cost,
     wrap_angle,
 )
+from mpc_zoo.presets import resolve_preset
 
 CACHE_VERSION = "gpi-1"
 """Bumped whenever the table or solution format or meaning changes."""
@@ -269,20 +270,7 @@ PRESETS: dict[str, GPISettings] = {
 
 def resolve_settings(preset: str | GPISettings = "seed", **overrides: Any) -> GPISettings:
     """A :class:`GPISettings` from a preset name (or instance) and field overrides."""
-    if isinstance(preset, GPISettings):
-        base = preset
-    else:
-        try:
-            base = PRESETS[preset]
-        except (KeyError, TypeError):
-            raise ValueError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}") from None
-    known = {f.name for f in fields(GPISettings)}
-    unknown = set(overrides) - known
-    if unknown:
-        raise ValueError(
-            f"unknown GPI setting(s) {sorted(unknown)}; settings: {', '.join(sorted(known))}"
-        )
-    return replace(base, **overrides) if overrides else base
+    return resolve_preset(GPISettings, PRESETS, preset, overrides, "GPI")
 
 
 def bind(problem: Problem, settings: GPISettings) -> tuple[Problem, GPISettings]:
