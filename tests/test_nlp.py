@@ -203,16 +203,15 @@ def test_solver_exception_falls_back_like_a_failed_solve(monkeypatch):
     good = ctrl.step(0, x)
     assert good.status == Status.OK
 
-    class CrashingSolver:
-        calls = 0
+    calls = []
 
-        def call(self, inputs: list[object]) -> list[object]:
-            CrashingSolver.calls += 1
-            raise RuntimeError("injected solver crash")
+    def crash() -> dict[str, object]:
+        calls.append(1)
+        raise RuntimeError("injected solver crash")
 
-    monkeypatch.setattr(ctrl._built, "solver", CrashingSolver())
+    monkeypatch.setattr(ctrl._built.call, "solve", crash)
     fallback = ctrl.step(1, step(problem, x, good.control))
-    assert CrashingSolver.calls == 1
+    assert len(calls) == 1
     assert fallback.status == Status.FALLBACK
     assert "injected solver crash" in fallback.solver_status
     np.testing.assert_allclose(fallback.control, good.plan_controls[1])
@@ -273,3 +272,27 @@ def test_reference_parameters_are_the_shared_horizon_window():
     for t in (0, 93, 99, 100, 239, 1001):
         expected = cec.horizon_references(ctrl.problem, t, 7)[1:].ravel()
         np.testing.assert_array_equal(ctrl._reference_params(t), expected)
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
+def test_buffered_solve_matches_a_plain_nlpsol_call(solver):
+    """The step writes into arrays bound to the solver by address; a plain Function call
+    on the same inputs must give the same solution (a stale or misbound array would not)."""
+    problem = Problem()
+    ctrl = NLPController(problem, solver=solver)
+    x = problem.x0_array
+    for t in range(3):  # past the first step, so the warm start is in the inputs too
+        last_state = x
+        result = ctrl.step(t, x)
+        x = step(problem, x, result.control)
+    call = ctrl._built.call
+    inputs = [
+        a.copy()
+        for a in (call.x0, call.p, call.lbx, call.ubx, call.lbg, call.ubg, call.lam_x0, call.lam_g0)
+    ]
+    buffered = call.x.copy()
+    plain = np.asarray(ctrl.solver_function.call(inputs)[0]).ravel()
+    np.testing.assert_allclose(plain, buffered, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(call.p[:3], last_state)
+    lay = ctrl._built.layout
+    np.testing.assert_allclose(buffered[lay.u_index], result.plan_controls, atol=0)

@@ -92,10 +92,9 @@ _JIT_OPTIONS: dict[str, Any] = {
     "jit_options": {"flags": ["-O2"], "verbose": False},
 }
 
-# nlpsol's signature, called positionally in compute().
+# nlpsol's signature, bound in this order by _BufferedSolver.
 _NLPSOL_IN = ["x0", "p", "lbx", "ubx", "lbg", "ubg", "lam_x0", "lam_g0"]
-_NLPSOL_OUT = ["x", "f", "g", "lam_x", "lam_g"]
-_OUT_X, _OUT_F, _OUT_LAM_X, _OUT_LAM_G = 0, 1, 3, 4
+_NLPSOL_OUT = ["x", "f", "g", "lam_x", "lam_g", "lam_p"]
 
 # lam_p (the sensitivity of the optimum to the parameters) costs an extra derivative
 # evaluation per call and nobody reads it.
@@ -121,18 +120,64 @@ class _Layout:
     n_g: int
     dyn_g_index: np.ndarray  # (T+1, 3) rows of g: x_0 = x (row 0), x_{k+1} = f(x_k, u_k)
     path_g_index: np.ndarray  # (T, n_path) rows of the path constraints of x_1 .. x_T
+    w_shift: np.ndarray  # (n_w,) w[w_shift] is w moved one stage earlier, the last repeated
+    g_shift: np.ndarray  # (n_g,) the same for the constraint rows (their multipliers)
+
+
+class _BufferedSolver:
+    """An ``nlpsol`` evaluated through CasADi's ``FunctionBuffer``.
+
+    Its inputs and outputs are numpy arrays bound to the solver once, by address: a step
+    writes the new data into the input arrays in place and reads the solution from the
+    output arrays. A plain ``Function.call`` converts every input from numpy to ``DM`` and
+    every output back, about 0.13 ms a step, which is a fifth of a FATROP solve here.
+
+    The arrays must never be rebound (``a = ...``), only written (``a[...] = ...``).
+    """
+
+    def __init__(self, function: Any, n_w: int, n_p: int, n_g: int) -> None:
+        self.function = function
+        self.x0 = np.zeros(n_w)
+        self.p = np.zeros(n_p)
+        self.lbx = np.zeros(n_w)
+        self.ubx = np.zeros(n_w)
+        self.lbg = np.zeros(n_g)
+        self.ubg = np.zeros(n_g)
+        self.lam_x0 = np.zeros(n_w)
+        self.lam_g0 = np.zeros(n_g)
+        self.x = np.zeros(n_w)
+        self.f = np.zeros(1)
+        self.g = np.zeros(n_g)
+        self.lam_x = np.zeros(n_w)
+        self.lam_g = np.zeros(n_g)
+        self.lam_p = np.zeros(n_p)
+        inputs = [self.x0, self.p, self.lbx, self.ubx, self.lbg, self.ubg, self.lam_x0, self.lam_g0]
+        outputs = [self.x, self.f, self.g, self.lam_x, self.lam_g, self.lam_p]
+        for i, array in enumerate(inputs):
+            if function.nnz_in(i) != array.size:
+                raise RuntimeError(f"nlpsol input {_NLPSOL_IN[i]} has {function.nnz_in(i)} entries")
+        self._buffer, self._evaluate = function.buffer()
+        for i, array in enumerate(inputs):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate(outputs):
+            # Outputs CasADi leaves empty (lam_p without calc_lam_p) are not bound.
+            if function.nnz_out(i) == array.size:
+                self._buffer.set_res(i, memoryview(array))
+        self._keep = (inputs, outputs)
+
+    def solve(self) -> dict[str, Any]:
+        """Run the solver on the current inputs; the solver's stats."""
+        self._evaluate()
+        return self._buffer.stats()
 
 
 @dataclass
 class _BuiltNLP:
     solver: Any
     layout: _Layout
+    call: _BufferedSolver
     lbw: FloatArray  # variable bounds without the map bounds (filled in each step)
     ubw: FloatArray
-    lbg: Any
-    ubg: Any
-    zero_lam_w: Any
-    zero_lam_g: Any
     build_time: float
 
 
@@ -170,7 +215,29 @@ def _layout(horizon: int, n_obs: int) -> _Layout:
             path[k - 1] = np.arange(g, g + n_path)
             g += n_path
     pos_index = x_index[1:, :2].copy()
-    return _Layout(horizon, n_slack, x_index, u_index, s_index, pos_index, w, g, dyn, path)
+    return _Layout(
+        horizon,
+        n_slack,
+        x_index,
+        u_index,
+        s_index,
+        pos_index,
+        w,
+        g,
+        dyn,
+        path,
+        w_shift=_stage_shift(w, (x_index, u_index, s_index)),
+        g_shift=_stage_shift(g, (dyn, path)),
+    )
+
+
+def _stage_shift(size: int, blocks: tuple[np.ndarray, ...]) -> np.ndarray:
+    """The gather index that moves every stage block one stage earlier (stage k takes
+    stage k+1's entries) and repeats the last stage; entries in no block stay put."""
+    shift = np.arange(size)
+    for index in blocks:
+        shift[index[:-1]] = index[1:]
+    return shift
 
 
 def build_nlp(
@@ -262,17 +329,19 @@ def build_nlp(
         opts["fatrop"] = plugin_options
     nlp = {"x": w, "p": p, "f": cost, "g": g_all}
     function = ca.nlpsol(f"cec_{solver}", solver, nlp, opts)
-    if function.name_in() != _NLPSOL_IN or function.name_out()[: len(_NLPSOL_OUT)] != _NLPSOL_OUT:
+    if function.name_in() != _NLPSOL_IN or function.name_out() != _NLPSOL_OUT:
         raise RuntimeError(f"unexpected nlpsol signature {function.name_in()}")
+    call = _BufferedSolver(function, lay.n_w, int(p.shape[0]), lay.n_g)
+    call.lbx[:] = lbw
+    call.ubx[:] = ubw
+    call.lbg[:] = lbg
+    call.ubg[:] = ubg
     return _BuiltNLP(
         solver=function,
         layout=lay,
+        call=call,
         lbw=lbw,
         ubw=ubw,
-        lbg=ca.DM(lbg),
-        ubg=ca.DM(ubg),
-        zero_lam_w=ca.DM.zeros(lay.n_w),
-        zero_lam_g=ca.DM.zeros(lay.n_g),
         build_time=time.perf_counter() - start,
     )
 
@@ -381,39 +450,38 @@ class NLPController(Controller):
         """FATROP checks its options only when called, and IPOPT checks option values
         (say an HSL linear solver that is not installed) only then too: solve once so that
         a bad option fails here, as a settings error, rather than as failed steps later."""
-        assert self._built is not None
-        built = self._built
         x = self.problem.x0_array
-        params = np.concatenate([x, self._reference_params(0)])
-        lbw, ubw = self._variable_bounds(x)
+        self._fill_inputs(0, x, self._initial_guess(0, x))
         try:
-            built.solver(
-                x0=self._initial_guess(0, x),
-                p=params,
-                lbx=lbw,
-                ubx=ubw,
-                lbg=built.lbg,
-                ubg=built.ubg,
-            )
+            stats = self._solve()
         except RuntimeError as exc:
             raise ValueError(f"solver_options rejected by {self.solver_name}: {exc}") from exc
-        status = str(built.solver.stats().get("return_status", ""))
+        status = str(stats.get("return_status", ""))
         if status == "Invalid_Option":
             raise ValueError(
                 f"solver_options rejected by {self.solver_name} ({status}): {self.solver_options}"
             )
 
-    def _variable_bounds(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """lbx/ubx for the step from ``x``: the built bounds (controls, slacks) with the
-        hard map bounds of :func:`mpc_zoo.cec.map_bounds` on the positions of x_1 .. x_T."""
+    def _fill_inputs(self, t: int, x: FloatArray, guess: FloatArray) -> None:
+        """Write the step's data into the solver's bound input arrays: the initial guess,
+        the parameters (state and reference window) and the hard map bounds of
+        :func:`mpc_zoo.cec.map_bounds` on the positions of x_1 .. x_T (the other variable
+        bounds never change). The multipliers' initial guess is zero."""
         assert self._built is not None
         built = self._built
+        call = built.call
+        call.x0[:] = guess
+        call.p[:STATE_DIM] = x
+        call.p[STATE_DIM:] = self._reference_params(t)
         lower, upper = cec.map_bounds(self.problem, self.settings, x)
-        lbw = built.lbw.copy()
-        ubw = built.ubw.copy()
-        lbw[built.layout.pos_index] = lower
-        ubw[built.layout.pos_index] = upper
-        return lbw, ubw
+        call.lbx[built.layout.pos_index] = lower
+        call.ubx[built.layout.pos_index] = upper
+        call.lam_x0[:] = 0.0
+        call.lam_g0[:] = 0.0
+
+    def _solve(self) -> dict[str, Any]:
+        assert self._built is not None
+        return self._built.call.solve()
 
     def _reference_params(self, t: int) -> FloatArray:
         """r_{t+1} .. r_{t+T}, flattened: the same values as cec.horizon_references."""
@@ -440,15 +508,11 @@ class NLPController(Controller):
     # -- warm start --------------------------------------------------------------------
     def _shift_vector(self, values: FloatArray, lay: _Layout, kind: str) -> FloatArray:
         """Shift a primal (or bound-multiplier) vector one stage, repeating the last."""
-        out = values.copy()
-        T = lay.horizon
-        for index in (lay.x_index, lay.u_index, lay.s_index):
-            block = values[index]
-            shifted = np.concatenate([block[1:], block[-1:]], axis=0)
-            out[index] = shifted
+        out = values[lay.w_shift]
         if kind == "primal":
             # The last control is repeated; roll the last state forward under it so the
             # guess stays dynamically consistent at the end of the horizon.
+            T = lay.horizon
             x_last = values[lay.x_index[T]]
             u_last = values[lay.u_index[T - 1]]
             th = x_last[2]
@@ -459,11 +523,7 @@ class NLPController(Controller):
         return out
 
     def _shift_lam_g(self, lam_g: FloatArray, lay: _Layout) -> FloatArray:
-        out = lam_g.copy()
-        for index in (lay.dyn_g_index, lay.path_g_index):
-            block = lam_g[index]
-            out[index] = np.concatenate([block[1:], block[-1:]], axis=0)
-        return out
+        return lam_g[lay.g_shift]
 
     def _initial_guess(self, t: int, x: FloatArray) -> FloatArray:
         assert self._built is not None
@@ -487,41 +547,36 @@ class NLPController(Controller):
         built = self._built
         assert built is not None
         lay = built.layout
-        params = np.concatenate([x, self._reference_params(t)])
-        w0 = self._initial_guess(t, x)
-        lam_w0, lam_g0 = built.zero_lam_w, built.zero_lam_g
+        call = built.call
+        self._fill_inputs(t, x, self._initial_guess(t, x))
         if (
             self.solver_name == "ipopt"
             and not self.rebuild_each_step
             and self._prev_lam_g is not None
             and self._prev_lam_w is not None
         ):
-            # lam_w holds the multipliers of the control, slack and map (position) bounds;
+            # lam_x holds the multipliers of the control, slack and map (position) bounds;
             # each sits at its variable's index, so the stage shift moves them all.
-            lam_w0 = self._shift_vector(self._prev_lam_w, lay, "dual")
-            lam_g0 = self._shift_lam_g(self._prev_lam_g, lay)
-        # Positional call in nlpsol's input order (x0, p, lbx, ubx, lbg, ubg, lam_x0,
-        # lam_g0): it skips the name lookup of a keyword call, ~50 us a step.
-        lbw, ubw = self._variable_bounds(x)
-        inputs = [w0, params, lbw, ubw, built.lbg, built.ubg, lam_w0, lam_g0]
+            call.lam_x0[:] = self._shift_vector(self._prev_lam_w, lay, "dual")
+            call.lam_g0[:] = self._shift_lam_g(self._prev_lam_g, lay)
         start = time.perf_counter()
         try:
-            outputs = built.solver.call(inputs)
+            stats = self._solve()
         except RuntimeError as exc:  # an evaluation error inside the solver is a failure too
             solve_time = time.perf_counter() - start
             return self._fallback(x, solve_time, build_time, -1, f"exception: {exc}")
         solve_time = time.perf_counter() - start
-        stats = built.solver.stats()
         iterations = int(stats.get("iter_count", -1))
         solver_status = str(stats.get("return_status", ""))
         if self.solver_name == "fatrop":  # FATROP's own status is a bare integer flag
             solver_status = f"fatrop flag {solver_status} ({stats.get('unified_return_status')})"
         success = bool(stats.get("success", False))
-        w_opt = np.asarray(outputs[_OUT_X], dtype=float).ravel()
+        w_opt = call.x.copy()  # the next solve overwrites call.x
         if success and np.all(np.isfinite(w_opt)):
             self._prev_w = w_opt
-            self._prev_lam_w = np.asarray(outputs[_OUT_LAM_X], dtype=float).ravel()
-            self._prev_lam_g = np.asarray(outputs[_OUT_LAM_G], dtype=float).ravel()
+            if self.solver_name == "ipopt":  # FATROP takes no multiplier warm start
+                self._prev_lam_w = call.lam_x.copy()
+                self._prev_lam_g = call.lam_g.copy()
             plan_states = w_opt[lay.x_index]
             plan_controls = w_opt[lay.u_index]
             self._prev_plan_states = plan_states
@@ -537,7 +592,7 @@ class NLPController(Controller):
                 plan_controls=plan_controls,
                 solver_status=solver_status,
                 info={
-                    "cost": float(outputs[_OUT_F]),
+                    "cost": float(call.f[0]),
                     "max_slack": float(np.max(slack, initial=0.0)),
                 },
             )
