@@ -58,14 +58,12 @@ Tables and solutions are cached on disk (``MPC_ZOO_CACHE``, default
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import math
 import os
 import tempfile
 import time
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -75,6 +73,7 @@ from numpy.typing import NDArray
 from scipy.special import ndtr
 from tqdm.auto import tqdm
 
+from mpc_zoo.cache import cache_dir, exclusive
 from mpc_zoo.cec import PRESETS as CEC_PRESETS
 from mpc_zoo.model import (
     FloatArray,
@@ -807,11 +806,6 @@ TABLE_FIELDS = (
 """The settings that determine the tables; the solution is keyed by every setting."""
 
 
-def cache_dir() -> Path:
-    """``$MPC_ZOO_CACHE`` or ``~/.cache/mpc_zoo``."""
-    return Path(os.environ.get("MPC_ZOO_CACHE", Path.home() / ".cache" / "mpc_zoo"))
-
-
 def cache_key(problem: Problem, settings: GPISettings, what: str) -> str:
     """Hash of ``problem.key()`` and the settings behind ``what`` ("tables"/"solution")."""
     data = asdict(settings)
@@ -911,24 +905,6 @@ class SolvedMDP:
     load_time: float
 
 
-@contextlib.contextmanager
-def _exclusive(lock_path: Path) -> Iterator[None]:
-    """An inter-process lock, so that workers that start together build a table once:
-    the first builds and stores it, the others wait and then read it from the cache."""
-    try:
-        import fcntl
-    except ImportError:  # not POSIX: concurrent builders merely duplicate the work
-        yield
-        return
-    lock_path.parent.mkdir(parents=True, exist_ok=True)
-    with open(lock_path, "a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
-
-
 def load_or_solve(
     problem: Problem,
     settings: GPISettings,
@@ -939,7 +915,7 @@ def load_or_solve(
     if not cache:
         return _load_or_solve(problem, settings, cache, progress)
     solution_key = cache_key(problem, bind(problem, settings)[1], "solution")
-    with _exclusive(cache_dir() / f"gpi-{solution_key}.lock"):
+    with exclusive(cache_dir() / f"gpi-{solution_key}.lock"):
         return _load_or_solve(problem, settings, cache, progress)
 
 

@@ -1,11 +1,12 @@
 """Time per step of the full-NLP CEC: IPOPT and FATROP built once, against IPOPT rebuilt
 every step (as the public course solutions did), all in the same run.
 
-One full episode (240 steps, seed 10, crn noise) per controller::
+Full episodes (240 steps, seed 10, crn noise), three per controller by default, run
+round-robin across the controllers so that the machine's slow spells hit all alike::
 
     python -m studies.bench_nlp
     python -m studies.bench_nlp --seed 10 --controllers nlp-ipopt nlp-fatrop nlp-ipopt-rebuild
-    python -m studies.bench_nlp --no-jit     # without the rows compiled to C (jit=True)
+    python -m studies.bench_nlp --no-sx      # without the rows in the SX virtual machine
 
 Per controller it prints the controller time per step (the interface's ``step_time``:
 solve, warm start and Python overhead) as median / p95 / max and the first step apart,
@@ -13,12 +14,17 @@ the solver's own time, the one-off build (``setup_time``) or, for the rebuild en
 per-step build, the iterations, and the ratio of the rebuild entry's median to each
 median. Targets (2-core machine): IPOPT median <= 2 ms, p95 <= 5 ms; FATROP median <=
 0.6 ms; IPOPT >= 10x faster than rebuild.
+
+The registered entries evaluate the NLP's functions as compiled C when a C compiler is
+found (``jit="auto"``, :mod:`mpc_zoo.controllers.nlp_codegen`; the ``compiled`` row says
+which ran). The ``(sx)`` rows run the same controllers with ``jit=False``, in CasADi's SX
+virtual machine, as on a machine without a compiler; the rebuild entry always does, as
+the course solutions did.
 """
 
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 
 import numpy as np
@@ -31,32 +37,51 @@ DEFAULT_CONTROLLERS = ("nlp-ipopt", "nlp-fatrop", "nlp-ipopt-rebuild")
 REBUILD = "nlp-ipopt-rebuild"
 
 
-def bench(name: str, seed: int, noise: str, jit: bool = False) -> dict[str, float | str]:
-    """One episode of ``name``; timings in milliseconds."""
-    ctrl = controllers.make(name, jit=True) if jit else controllers.make(name)
-    setup_ms = 1e3 * ctrl.setup_info.get("setup_time", float("nan"))
+def episode(name: str, seed: int, noise: str, sx: bool = False) -> tuple[pd.DataFrame, dict]:
+    """One episode of ``name`` (with ``jit=False`` if ``sx``), built fresh: the step table
+    and the controller's ``setup_info``."""
+    ctrl = controllers.make(name, jit=False) if sx else controllers.make(name)
     rollout = simulate(ctrl, seed=seed, noise=noise)
     frame = rollout.to_frame()
-    step_ms = 1e3 * frame["step_time"].to_numpy()
-    solve_ms = 1e3 * frame["solve_time"].to_numpy()
-    build_ms = 1e3 * frame["build_time"].to_numpy()
     metrics = rollout.metrics()
-    rest = step_ms[1:]  # the first step starts cold; it is reported apart
+    info = {
+        **ctrl.setup_info,
+        "n_not_ok": metrics["n_fallback"] + metrics["n_failed"],
+        "aligned_error_trans": metrics["aligned_error_trans"],
+        "collision_steps": metrics["collision_steps"],
+    }
+    return frame, info
+
+
+def summarise(name: str, episodes: list[tuple[pd.DataFrame, dict]]) -> dict[str, float | str]:
+    """Timings in milliseconds over every step of every repeat (the first step of each
+    episode starts cold and is reported apart)."""
+    frames = [frame for frame, _ in episodes]
+    infos = [info for _, info in episodes]
+    rest = pd.concat([frame.iloc[1:] for frame in frames])
+    step_ms = 1e3 * rest["step_time"].to_numpy()
+    per_episode = [1e3 * float(np.median(frame["step_time"].iloc[1:])) for frame in frames]
+    first = infos[0]
     return {
-        "controller": name + (" (jit)" if jit else ""),
-        "first_ms": float(step_ms[0]),
-        "median_ms": float(np.median(rest)),
-        "p95_ms": float(np.percentile(rest, 95)),
-        "max_ms": float(np.max(rest)),
-        "solve_median_ms": float(np.median(solve_ms[1:])),
-        "build_once_ms": setup_ms if name != REBUILD else 0.0,
-        "build_per_step_median_ms": float(np.median(build_ms)),
-        "iter_median": float(np.median(frame["iterations"])),
-        "iter_max": float(np.max(frame["iterations"])),
-        "first_iter": float(frame["iterations"].iloc[0]),
-        "n_not_ok": float(metrics["n_fallback"] + metrics["n_failed"]),
-        "aligned_error_trans": float(metrics["aligned_error_trans"]),
-        "collision_steps": float(metrics["collision_steps"]),
+        "controller": name,
+        "compiled": float(first.get("compiled", 0.0)),
+        "first_ms": 1e3 * float(np.median([frame["step_time"].iloc[0] for frame in frames])),
+        "median_ms": float(np.median(step_ms)),
+        "p95_ms": float(np.percentile(step_ms, 95)),
+        "max_ms": float(np.max(step_ms)),
+        "episode_medians_min_ms": min(per_episode),
+        "episode_medians_max_ms": max(per_episode),
+        "solve_median_ms": 1e3 * float(np.median(rest["solve_time"])),
+        "build_once_ms": 1e3 * float(np.median([i.get("setup_time", np.nan) for i in infos]))
+        if name != REBUILD
+        else 0.0,
+        "build_per_step_median_ms": 1e3 * float(np.median(rest["build_time"])),
+        "iter_median": float(np.median(rest["iterations"])),
+        "iter_max": float(np.max(rest["iterations"])),
+        "first_iter": float(frames[0]["iterations"].iloc[0]),
+        "n_not_ok": float(sum(i["n_not_ok"] for i in infos)),
+        "aligned_error_trans": float(first["aligned_error_trans"]),
+        "collision_steps": float(sum(i["collision_steps"] for i in infos)),
     }
 
 
@@ -66,23 +91,38 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=10)
     parser.add_argument("--noise", default="crn")
     parser.add_argument(
-        "--no-jit",
+        "--repeats",
+        type=int,
+        default=3,
+        help="episodes per controller, interleaved across controllers (default 3)",
+    )
+    parser.add_argument(
+        "--no-sx",
         action="store_true",
-        help="skip the extra rows with the NLP compiled to C (jit=True, needs gcc)",
+        help="skip the extra rows with the NLP in CasADi's SX virtual machine (jit=False)",
     )
     args = parser.parse_args(argv)
-    rows = [bench(name, args.seed, args.noise) for name in args.controllers]
-    if not args.no_jit and shutil.which("gcc") is not None:
-        rows += [
-            bench(name, args.seed, args.noise, jit=True)
-            for name in args.controllers
-            if name != REBUILD
-        ]
+    if args.repeats < 1:
+        parser.error(f"--repeats must be at least 1, got {args.repeats}")
+    variants = [(name, False) for name in args.controllers]
+    if not args.no_sx:
+        variants += [(name, True) for name in args.controllers if name != REBUILD]
+    episodes: dict[tuple[str, bool], list[tuple[pd.DataFrame, dict]]] = {v: [] for v in variants}
+    # Round-robin, so that a slow spell of this shared machine hits every entry alike.
+    for _ in range(args.repeats):
+        for name, sx in variants:
+            episodes[(name, sx)].append(episode(name, args.seed, args.noise, sx))
+    rows = [
+        summarise(name + (" (sx)" if sx else ""), runs) for (name, sx), runs in episodes.items()
+    ]
     table = pd.DataFrame(rows).set_index("controller")
     if REBUILD in table.index:
         table["rebuild_over_this"] = table.loc[REBUILD, "median_ms"] / table["median_ms"]
     with pd.option_context("display.width", 200, "display.max_columns", 30):
-        print(f"seed {args.seed}, noise {args.noise}, 240 steps; times in ms (step 0 apart)")
+        print(
+            f"seed {args.seed}, noise {args.noise}, 240 steps x {args.repeats} episodes per "
+            "controller, interleaved; times in ms (each episode's step 0 apart)"
+        )
         print(table.T.to_string(float_format=lambda v: f"{v:.4g}"))
     return 0
 

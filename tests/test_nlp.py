@@ -11,6 +11,7 @@ pytest.importorskip("casadi")
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo import cec
+from mpc_zoo.controllers import nlp_codegen
 from mpc_zoo.controllers.base import Status
 from mpc_zoo.controllers.nlp import NLPController
 from mpc_zoo.model import Problem, obstacle_distances, rollout_nominal, step
@@ -249,13 +250,61 @@ def test_fatrop_rejects_an_unknown_option_at_construction():
         NLPController(Problem(), solver="fatrop", solver_options={"no_such_option": 1})
 
 
-@pytest.mark.skipif(shutil.which("gcc") is None, reason="jit needs gcc")
-def test_jit_compiled_nlp_gives_the_same_plan():
+needs_compiler = pytest.mark.skipif(
+    nlp_codegen.find_compiler() is None, reason="compiling the NLP needs a C compiler"
+)
+
+
+@needs_compiler
+@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
+def test_compiled_nlp_gives_the_same_plan_as_the_sx_virtual_machine(solver):
     problem, t, x = _instance()
-    plain = NLPController(problem, solver="fatrop").step(t, x)
-    compiled = NLPController(problem, solver="fatrop", jit=True).step(t, x)
-    assert compiled.status == Status.OK
-    np.testing.assert_allclose(compiled.plan_controls, plain.plan_controls, atol=1e-8)
+    interpreted = NLPController(problem, solver=solver, jit=False)
+    compiled = NLPController(problem, solver=solver, jit=True)
+    assert interpreted.setup_info["compiled"] == 0.0
+    assert compiled.setup_info["compiled"] == 1.0
+    for step_index in range(3):
+        a = interpreted.step(t + step_index, x)
+        b = compiled.step(t + step_index, x)
+        assert a.status == b.status == Status.OK
+        assert a.iterations == b.iterations
+        np.testing.assert_allclose(b.plan_controls, a.plan_controls, atol=1e-9)
+        x = step(problem, x, a.control)
+
+
+@needs_compiler
+def test_compiled_library_is_built_once_and_keyed_by_the_nlp(tmp_path, monkeypatch):
+    monkeypatch.setenv("MPC_ZOO_CACHE", str(tmp_path))
+    first = NLPController(Problem(), solver="fatrop", horizon=6, jit=True)
+    assert first.setup_info["compile_time"] > 0.0
+    again = NLPController(Problem(), solver="fatrop", horizon=6, jit=True)
+    assert again.setup_info["compile_time"] == 0.0  # loaded from the cache
+    other = NLPController(Problem(), solver="fatrop", horizon=7, jit=True)
+    assert other.setup_info["compile_time"] > 0.0  # a different NLP, a library of its own
+    libraries = sorted(p.name for p in (tmp_path / "casadi").glob("*.so"))
+    assert len(libraries) == 2
+    assert not list((tmp_path / "casadi").glob(".*.tmp"))  # no partial file left behind
+
+
+def test_a_failing_compiler_is_a_clear_error_or_a_warned_fallback(tmp_path, monkeypatch):
+    failing = shutil.which("false")
+    if failing is None:
+        pytest.skip("no 'false' executable to stand in for a broken compiler")
+    monkeypatch.setenv("MPC_ZOO_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", failing)
+    with pytest.raises(ValueError, match="jit=True: compiling the NLP failed"):
+        NLPController(Problem(), solver="fatrop", horizon=5, jit=True)
+    with pytest.warns(RuntimeWarning, match="SX virtual machine"):
+        ctrl = NLPController(Problem(), solver="fatrop", horizon=5, jit="auto")
+    assert ctrl.setup_info["compiled"] == 0.0
+    assert ctrl.step(0, ctrl.problem.x0_array).status == Status.OK
+
+
+def test_without_a_compiler_auto_interprets_and_true_is_refused(monkeypatch):
+    monkeypatch.setattr(nlp_codegen, "find_compiler", lambda: None)
+    assert NLPController(Problem(), solver="ipopt", jit="auto").setup_info["compiled"] == 0.0
+    with pytest.raises(ValueError, match="jit=True needs a C compiler"):
+        NLPController(Problem(), solver="ipopt", jit=True)
 
 
 def test_seed_preset_and_registered_names():

@@ -30,12 +30,14 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
 from mpc_zoo import cec
+from mpc_zoo.controllers import nlp_codegen
 from mpc_zoo.controllers.base import Controller, Status, StepResult, fallback_result, shifted_plan
 from mpc_zoo.model import (
     CONTROL_DIM,
@@ -83,14 +85,6 @@ _FATROP_WARM: dict[str, Any] = {
     "mu_init": 1e-4,
 }
 
-
-# Compile the NLP's functions (objective, constraints, their derivatives) to C with the
-# system compiler instead of running them in CasADi's SX virtual machine.
-_JIT_OPTIONS: dict[str, Any] = {
-    "jit": True,
-    "compiler": "shell",
-    "jit_options": {"flags": ["-O2"], "verbose": False},
-}
 
 # nlpsol's signature, bound in this order by _BufferedSolver.
 _NLPSOL_IN = ["x0", "p", "lbx", "ubx", "lbg", "ubg", "lam_x0", "lam_g0"]
@@ -179,6 +173,8 @@ class _BuiltNLP:
     lbw: FloatArray  # variable bounds without the map bounds (filled in each step)
     ubw: FloatArray
     build_time: float
+    compiled: bool = False  # the NLP's functions run as compiled C (nlp_codegen)
+    compile_time: float = 0.0  # seconds spent in the C compiler in this build (0 if cached)
 
 
 def _layout(horizon: int, n_obs: int) -> _Layout:
@@ -245,9 +241,13 @@ def build_nlp(
     settings: cec.CECSettings,
     solver: str,
     plugin_options: dict[str, Any],
-    jit: bool = False,
+    compiler: str | None = None,
 ) -> _BuiltNLP:
-    """Build the parametric CEC NLP and its ``nlpsol`` (the one-off, expensive part)."""
+    """Build the parametric CEC NLP and its ``nlpsol`` (the one-off, expensive part).
+
+    With a C ``compiler``, the solver evaluates the NLP's functions as compiled C from
+    :mod:`mpc_zoo.controllers.nlp_codegen` (compiled once, then loaded from the cache);
+    without, in CasADi's SX virtual machine."""
     import casadi as ca
 
     start = time.perf_counter()
@@ -320,8 +320,6 @@ def build_nlp(
         equality[int(row)] = False
 
     opts: dict[str, Any] = {**_CASADI_OPTIONS}
-    if jit:
-        opts.update(_JIT_OPTIONS)
     if solver == "ipopt":
         opts["ipopt"] = plugin_options
     else:
@@ -329,6 +327,15 @@ def build_nlp(
         opts["fatrop"] = plugin_options
     nlp = {"x": w, "p": p, "f": cost, "g": g_all}
     function = ca.nlpsol(f"cec_{solver}", solver, nlp, opts)
+    compile_time = 0.0
+    if compiler is not None:
+        compile_start = time.perf_counter()
+        library, fresh = nlp_codegen.compiled_library(function, compiler)
+        compile_time = time.perf_counter() - compile_start if fresh else 0.0
+        # The same solver and options, with the NLP's functions from the library (already
+        # compiled from the SX expansion: "expand" would ask the library for derivatives).
+        library_opts = {key: value for key, value in opts.items() if key != "expand"}
+        function = ca.nlpsol(f"cec_{solver}", solver, str(library), library_opts)
     if function.name_in() != _NLPSOL_IN or function.name_out() != _NLPSOL_OUT:
         raise RuntimeError(f"unexpected nlpsol signature {function.name_in()}")
     call = _BufferedSolver(function, lay.n_w, int(p.shape[0]), lay.n_g)
@@ -343,6 +350,8 @@ def build_nlp(
         lbw=lbw,
         ubw=ubw,
         build_time=time.perf_counter() - start,
+        compiled=compiler is not None,
+        compile_time=compile_time,
     )
 
 
@@ -366,8 +375,12 @@ class NLPController(Controller):
     max_iter:
         The solver's iteration limit; reaching it counts as a failure (fallback).
     jit:
-        Compile the NLP's functions to C with the system compiler (CasADi ``jit``): about
-        2 s more to build, 15 % less time per FATROP step; needs ``gcc`` on the path.
+        Evaluate the NLP's functions as compiled C (:mod:`~mpc_zoo.controllers.nlp_codegen`:
+        compiled once per machine, about 2 s, then loaded from the cache): 15-20 % less
+        time per step. ``"auto"`` (default) compiles when a C compiler is found (``$CC``,
+        ``gcc``, ``cc``) and otherwise, or if compiling fails, keeps CasADi's SX virtual
+        machine (with a warning on failure); ``True`` requires the compiler; ``False``
+        never compiles. The rebuild-each-step entry compiles only with ``True``.
     **cec_overrides:
         :class:`~mpc_zoo.cec.CECSettings` fields (horizon, Q, R, q, margin, ...).
     """
@@ -382,7 +395,7 @@ class NLPController(Controller):
         rebuild_each_step: bool = False,
         solver_options: dict[str, Any] | None = None,
         max_iter: int = 100,
-        jit: bool = False,
+        jit: bool | str = "auto",
         **cec_overrides: Any,
     ) -> None:
         super().__init__(problem)
@@ -396,9 +409,10 @@ class NLPController(Controller):
         self.solver_name = solver
         self.rebuild_each_step = bool(rebuild_each_step)
         self.max_iter = int(max_iter)
-        if not isinstance(jit, bool):
-            raise ValueError(f"jit must be True or False, got {jit!r}")
+        if not (isinstance(jit, bool) or jit == "auto"):
+            raise ValueError(f"jit must be True, False or 'auto', got {jit!r}")
         self.jit = jit
+        self._compiler = self._choose_compiler()
         self.solver_options = dict(solver_options or {})
         self.name = f"nlp-{solver}" + ("-rebuild" if self.rebuild_each_step else "")
         self.registry_name = self.name
@@ -420,16 +434,36 @@ class NLPController(Controller):
             base = {**_FATROP_DEFAULTS, **(_FATROP_WARM if warm else {})}
         return {**base, "max_iter": self.max_iter, **self.solver_options}
 
+    def _choose_compiler(self) -> str | None:
+        if self.jit is False or (self.jit == "auto" and self.rebuild_each_step):
+            return None
+        compiler = nlp_codegen.find_compiler()
+        if compiler is None and self.jit is True:
+            raise ValueError(
+                "jit=True needs a C compiler ($CC, gcc or cc on the PATH) and none was found; "
+                "pass jit='auto' or jit=False to use CasADi's SX virtual machine"
+            )
+        return compiler
+
     def _build(self) -> None:
         warm = not self.rebuild_each_step
+        options = self._plugin_options(warm)
         try:
-            built = build_nlp(
-                self.problem,
-                self.settings,
-                self.solver_name,
-                self._plugin_options(warm),
-                jit=self.jit,
-            )
+            try:
+                built = build_nlp(
+                    self.problem, self.settings, self.solver_name, options, self._compiler
+                )
+            except nlp_codegen.CompileError as exc:
+                if self.jit is True:
+                    raise ValueError(f"jit=True: compiling the NLP failed: {exc}") from exc
+                warnings.warn(
+                    f"compiling the {self.solver_name} NLP failed, using CasADi's SX virtual "
+                    f"machine instead (slower; jit=False silences this): {exc}",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+                self._compiler = None
+                built = build_nlp(self.problem, self.settings, self.solver_name, options, None)
         except RuntimeError as exc:  # CasADi rejects an unknown plugin option here
             raise ValueError(
                 f"could not build the {self.solver_name} NLP with solver_options="
@@ -445,6 +479,8 @@ class NLPController(Controller):
         self.setup_info["setup_time"] = built.build_time
         self.setup_info["n_variables"] = float(built.layout.n_w)
         self.setup_info["n_constraints"] = float(built.layout.n_g)
+        self.setup_info["compiled"] = float(built.compiled)
+        self.setup_info["compile_time"] = built.compile_time
 
     def _probe_options(self) -> None:
         """FATROP checks its options only when called, and IPOPT checks option values
