@@ -124,7 +124,40 @@ def main(argv: list[str] | None = None) -> int:
             "controller, interleaved; times in ms (each episode's step 0 apart)"
         )
         print(table.T.to_string(float_format=lambda v: f"{v:.4g}"))
+    for line in target_lines(table):
+        print(line)
     return 0
+
+
+def _verdict(value: float, limit: float, at_most: bool = True) -> str:
+    met = value <= limit if at_most else value >= limit
+    return "met" if met else "MISSED"
+
+
+def target_lines(table: pd.DataFrame) -> list[str]:
+    """The issue's targets against the registered entries' figures in ``table``."""
+    lines = []
+    if "nlp-ipopt" in table.index:
+        ipopt = table.loc["nlp-ipopt"]
+        lines.append(
+            f"target nlp-ipopt: median {ipopt['median_ms']:.3f} <= 2 "
+            f"({_verdict(ipopt['median_ms'], 2.0)}); p95 {ipopt['p95_ms']:.3f} <= 5 "
+            f"({_verdict(ipopt['p95_ms'], 5.0)})"
+        )
+        if "rebuild_over_this" in table.columns:
+            ratio = float(ipopt["rebuild_over_this"])
+            lines.append(
+                f"target nlp-ipopt vs {REBUILD}: {ratio:.1f}x faster >= 10x "
+                f"({_verdict(ratio, 10.0, at_most=False)})"
+            )
+    if "nlp-fatrop" in table.index:
+        fatrop = table.loc["nlp-fatrop"]
+        compiled = "compiled C" if fatrop["compiled"] else "SX virtual machine"
+        lines.append(
+            f"target nlp-fatrop ({compiled}): median {fatrop['median_ms']:.3f} <= 0.6 "
+            f"({_verdict(fatrop['median_ms'], 0.6)})"
+        )
+    return lines
 
 
 if __name__ == "__main__":

@@ -24,6 +24,10 @@ The heading term ``q (1 - cos(theta - alpha))^2`` is smooth and 2 pi periodic, s
 predicted heading needs no wrapping. Each step is warm-started from the previous
 solution shifted by one stage (primal for both solvers, multipliers for IPOPT too); the
 first step starts from :func:`mpc_zoo.cec.feasible_guess`.
+
+Per step, the solver is evaluated through a ``FunctionBuffer`` bound once to numpy
+arrays (:class:`_BufferedSolver`), and by default on the NLP's functions compiled to C
+once per machine (:mod:`mpc_zoo.controllers.nlp_codegen`).
 """
 
 from __future__ import annotations
