@@ -286,6 +286,19 @@ def test_compiled_library_is_built_once_and_keyed_by_the_nlp(tmp_path, monkeypat
     assert not list((tmp_path / "casadi").glob(".*.tmp"))  # no partial file left behind
 
 
+@needs_compiler
+def test_a_corrupt_cached_library_is_a_clear_error_or_a_warned_fallback(tmp_path, monkeypatch):
+    monkeypatch.setenv("MPC_ZOO_CACHE", str(tmp_path))
+    NLPController(Problem(), solver="ipopt", horizon=4, jit=True)
+    (library,) = (tmp_path / "casadi").glob("*.so")
+    library.write_bytes(b"not a shared library")
+    with pytest.raises(ValueError, match="cannot load"):
+        NLPController(Problem(), solver="ipopt", horizon=4, jit=True)
+    with pytest.warns(RuntimeWarning, match="SX virtual machine"):
+        ctrl = NLPController(Problem(), solver="ipopt", horizon=4)
+    assert ctrl.step(0, ctrl.problem.x0_array).status == Status.OK
+
+
 def test_a_failing_compiler_is_a_clear_error_or_a_warned_fallback(tmp_path, monkeypatch):
     failing = shutil.which("false")
     if failing is None:

@@ -339,7 +339,10 @@ def build_nlp(
         # The same solver and options, with the NLP's functions from the library (already
         # compiled from the SX expansion: "expand" would ask the library for derivatives).
         library_opts = {key: value for key, value in opts.items() if key != "expand"}
-        function = ca.nlpsol(f"cec_{solver}", solver, str(library), library_opts)
+        try:
+            function = ca.nlpsol(f"cec_{solver}", solver, str(library), library_opts)
+        except RuntimeError as exc:  # the options passed above: the library is at fault
+            raise nlp_codegen.CompileError(f"cannot load {library}: {exc}") from exc
     if function.name_in() != _NLPSOL_IN or function.name_out() != _NLPSOL_OUT:
         raise RuntimeError(f"unexpected nlpsol signature {function.name_in()}")
     call = _BufferedSolver(function, lay.n_w, int(p.shape[0]), lay.n_g)

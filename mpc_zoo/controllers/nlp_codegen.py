@@ -10,6 +10,7 @@ Here the C code CasADi generates for the NLP's functions (what
 cache (:func:`mpc_zoo.cache.cache_dir`) and loaded from there by every later build, in
 about a millisecond. The hash covers the generated source, the compiler and its flags,
 so a changed problem, setting or compiler gets a library of its own, never a stale one.
+The hash also covers the CasADi version and the platform.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -79,7 +81,7 @@ def compiled_library(solver: Any, compiler: str) -> tuple[Path, bool]:
         digest = hashlib.sha256(source.read_bytes())
         digest.update(_compiler_identity(compiler).encode())
         digest.update(" ".join(COMPILE_FLAGS).encode())
-        digest.update(ca.__version__.encode())
+        digest.update(f"{ca.__version__} {platform.machine()} {platform.system()}".encode())
         library = cache_dir() / "casadi" / f"{_SOURCE_NAME}-{digest.hexdigest()[:20]}.so"
         if library.exists():
             return library, False
