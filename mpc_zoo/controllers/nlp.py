@@ -161,6 +161,8 @@ class _BufferedSolver:
             # Outputs CasADi leaves empty (lam_p without calc_lam_p) are not bound.
             if function.nnz_out(i) == array.size:
                 self._buffer.set_res(i, memoryview(array))
+        # CasADi holds raw pointers: keep the bound arrays alive even if an attribute is
+        # rebound by mistake.
         self._keep = (inputs, outputs)
 
     def solve(self) -> dict[str, Any]:
@@ -171,11 +173,8 @@ class _BufferedSolver:
 
 @dataclass
 class _BuiltNLP:
-    solver: Any
     layout: _Layout
-    call: _BufferedSolver
-    lbw: FloatArray  # variable bounds without the map bounds (filled in each step)
-    ubw: FloatArray
+    call: _BufferedSolver  # the nlpsol and its bound inputs (the fixed bounds set once)
     build_time: float
     compiled: bool = False  # the NLP's functions run as compiled C (nlp_codegen)
     compile_time: float = 0.0  # seconds spent in the C compiler in this build (0 if cached)
@@ -351,11 +350,8 @@ def build_nlp(
     call.lbg[:] = lbg
     call.ubg[:] = ubg
     return _BuiltNLP(
-        solver=function,
         layout=lay,
         call=call,
-        lbw=lbw,
-        ubw=ubw,
         build_time=time.perf_counter() - start,
         compiled=compiler is not None,
         compile_time=compile_time,
@@ -493,10 +489,11 @@ class NLPController(Controller):
         """FATROP checks its options only when called, and IPOPT checks option values
         (say an HSL linear solver that is not installed) only then too: solve once so that
         a bad option fails here, as a settings error, rather than as failed steps later."""
+        assert self._built is not None
         x = self.problem.x0_array
         self._fill_inputs(0, x, self._initial_guess(0, x))
         try:
-            stats = self._solve()
+            stats = self._built.call.solve()
         except RuntimeError as exc:
             raise ValueError(f"solver_options rejected by {self.solver_name}: {exc}") from exc
         status = str(stats.get("return_status", ""))
@@ -522,10 +519,6 @@ class NLPController(Controller):
         call.lam_x0[:] = 0.0
         call.lam_g0[:] = 0.0
 
-    def _solve(self) -> dict[str, Any]:
-        assert self._built is not None
-        return self._built.call.solve()
-
     def _reference_params(self, t: int) -> FloatArray:
         """r_{t+1} .. r_{t+T}, flattened: the same values as cec.horizon_references."""
         start = STATE_DIM * (t % self.problem.reference.period + 1)
@@ -535,7 +528,7 @@ class NLPController(Controller):
     def solver_function(self) -> Any:
         """The CasADi ``nlpsol`` Function in use (built once unless rebuilding)."""
         assert self._built is not None
-        return self._built.solver
+        return self._built.call.function
 
     def rebind(self, problem: Problem) -> None:
         self.problem = problem
@@ -604,7 +597,7 @@ class NLPController(Controller):
             call.lam_g0[:] = self._shift_lam_g(self._prev_lam_g, lay)
         start = time.perf_counter()
         try:
-            stats = self._solve()
+            stats = call.solve()
         except RuntimeError as exc:  # an evaluation error inside the solver is a failure too
             solve_time = time.perf_counter() - start
             return self._fallback(x, solve_time, build_time, -1, f"exception: {exc}")
