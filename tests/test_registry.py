@@ -62,3 +62,14 @@ def test_every_controller_is_deterministic_over_a_short_episode(name):
     b = simulate(make_fast(name), seed=1, n_steps=12)
     np.testing.assert_allclose(a.states, b.states, atol=1e-6)
     assert a.metrics()["n_failed"] == 0
+
+
+def test_stage_shift_index_moves_every_block_one_stage_and_repeats_the_last():
+    from mpc_zoo.controllers.base import stage_shift_index
+
+    # 3 stages of (state pair, control); entry 9 belongs to no block and stays put.
+    states = np.array([[0, 1], [3, 4], [6, 7]])
+    controls = np.array([2, 5, 8])
+    index = stage_shift_index(10, [states, controls])
+    vector = np.arange(10) * 10.0
+    np.testing.assert_array_equal(vector[index], [30, 40, 50, 60, 70, 80, 60, 70, 80, 90])

@@ -199,6 +199,18 @@ def fallback_result(
     )
 
 
+def stage_shift_index(size: int, blocks: list[np.ndarray]) -> np.ndarray:
+    """The gather index that moves a flat solver vector one stage earlier for a warm start.
+
+    Each block holds, row by row, the indices of one kind of entry per stage (shape
+    (stages, k) or (stages,)); ``vector[index]`` gives stage i the entries of stage i+1
+    and repeats the last stage. Entries in no block stay where they are."""
+    index = np.arange(size)
+    for block in blocks:
+        index[block[:-1]] = block[1:]
+    return index
+
+
 def shifted_plan(plan_controls: FloatArray | None, shift: int = 1) -> FloatArray | None:
     """The previous plan's controls shifted by ``shift`` steps, the last one repeated."""
     if plan_controls is None or plan_controls.shape[0] <= shift:

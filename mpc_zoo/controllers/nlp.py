@@ -42,7 +42,14 @@ import numpy as np
 
 from mpc_zoo import cec
 from mpc_zoo.controllers import nlp_codegen
-from mpc_zoo.controllers.base import Controller, Status, StepResult, fallback_result, shifted_plan
+from mpc_zoo.controllers.base import (
+    Controller,
+    Status,
+    StepResult,
+    fallback_result,
+    shifted_plan,
+    stage_shift_index,
+)
 from mpc_zoo.model import (
     CONTROL_DIM,
     STATE_DIM,
@@ -225,18 +232,9 @@ def _layout(horizon: int, n_obs: int) -> _Layout:
         g,
         dyn,
         path,
-        w_shift=_stage_shift(w, (x_index, u_index, s_index)),
-        g_shift=_stage_shift(g, (dyn, path)),
+        w_shift=stage_shift_index(w, [x_index, u_index, s_index]),
+        g_shift=stage_shift_index(g, [dyn, path]),
     )
-
-
-def _stage_shift(size: int, blocks: tuple[np.ndarray, ...]) -> np.ndarray:
-    """The gather index that moves every stage block one stage earlier (stage k takes
-    stage k+1's entries) and repeats the last stage; entries in no block stay put."""
-    shift = np.arange(size)
-    for index in blocks:
-        shift[index[:-1]] = index[1:]
-    return shift
 
 
 def build_nlp(

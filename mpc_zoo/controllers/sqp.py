@@ -56,6 +56,7 @@ from mpc_zoo.controllers.base import (
     StepResult,
     fallback_result,
     shifted_plan,
+    stage_shift_index,
 )
 from mpc_zoo.controllers.qp_backends import (
     QPBackend,
@@ -287,13 +288,6 @@ class SQPController(Controller):
             upper_finite=upper_finite,
         )
 
-        def shift(blocks: list[np.ndarray], size: int) -> np.ndarray:
-            out = np.arange(size)
-            nxt = np.minimum(np.arange(T) + 1, T - 1)
-            for b in blocks:
-                out[b] = b[nxt]
-            return out
-
         self._layout = _Layout(
             U=U,
             X=X,
@@ -301,8 +295,8 @@ class SQPController(Controller):
             D=D,
             O=O,
             MB=MB,
-            var_shift=shift([U, X, S], n),
-            row_shift=shift([D, UB, O, MB, SP], m),
+            var_shift=stage_shift_index(n, [U, X, S]),
+            row_shift=stage_shift_index(m, [D, UB, O, MB, SP]),
             A_dyn=slices["dyn_A"],
             B_dyn=slices["dyn_B"],
             A_obs=slices["obs_p"],
