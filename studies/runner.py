@@ -792,7 +792,10 @@ class RunStore:
         if self.steps_path.exists():
             frames.append(self._read_steps_file(self.steps_path))
         if self.parts_dir.exists():
-            frames.extend(self._read_steps_file(p) for p in sorted(self.parts_dir.iterdir()))
+            # Only finished parts: a file still being written (or left by a killed worker)
+            # has a temporary name with another suffix.
+            parts = sorted(p for p in self.parts_dir.iterdir() if p.name.endswith(self._suffix))
+            frames.extend(self._read_steps_file(p) for p in parts)
         if not frames:
             return empty_table(self.step_schema)
         steps = pd.concat(frames, ignore_index=True)

@@ -187,6 +187,10 @@ def test_resume_after_interrupt_runs_only_the_missing(
     kept = store.load_runs()
     assert list(kept["seed"]) == [0, 1]  # written as they finished
     assert len(list(store.parts_dir.iterdir())) == 2
+    # a step part a killed worker left half-written, under its temporary name
+    (store.parts_dir / "baseline-p__course__7.parquet.tmp").write_bytes(
+        b"PAR1\x15\x00\xff\xfe\x00 torn"
+    )
     with open(store.runs_path, "a", encoding="utf-8") as handle:
         handle.write("baseline-p,course,2,crn,1.0,2")  # a torn last line, cut mid-write
 
