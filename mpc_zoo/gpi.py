@@ -61,8 +61,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -75,6 +73,7 @@ from tqdm.auto import tqdm
 
 from mpc_zoo.cache import cache_dir, exclusive
 from mpc_zoo.cec import PRESETS as CEC_PRESETS
+from mpc_zoo.fileio import replaced_atomically
 from mpc_zoo.model import (
     FloatArray,
     Problem,
@@ -821,15 +820,8 @@ def cache_key(problem: Problem, settings: GPISettings, what: str) -> str:
 
 
 def _save(path: Path, arrays: dict[str, NDArray[Any]]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.savez(handle, **arrays)
-        os.replace(tmp, path)  # atomic: readers see the old file or the whole new one
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with replaced_atomically(path) as tmp, open(tmp, "wb") as handle:
+        np.savez(handle, **arrays)
 
 
 def _load(path: Path, key: str) -> dict[str, NDArray[Any]] | None:

@@ -21,6 +21,7 @@ from typing import Any
 
 import pandas as pd
 
+from mpc_zoo.fileio import replaced_atomically
 from mpc_zoo.model import Problem, noise_floor
 
 LIBRARIES: tuple[str, ...] = (
@@ -374,8 +375,6 @@ def write_report(
             pdf = Path(figure).with_suffix(".pdf")
             extra = f" ([PDF]({os.path.relpath(pdf, path.parent)}))" if pdf.exists() else ""
             lines += [f"### {caption}{extra}", "", f"![{caption}]({rel_path})", ""]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(lines), encoding="utf-8")
-    os.replace(tmp, path)
+    with replaced_atomically(path) as tmp:
+        tmp.write_text("\n".join(lines), encoding="utf-8")
     return path

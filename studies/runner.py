@@ -46,6 +46,7 @@ import pandas as pd
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.base import Status
+from mpc_zoo.fileio import replaced_atomically
 from mpc_zoo.metrics import METRIC_COLUMNS
 from mpc_zoo.model import Problem
 from mpc_zoo.simulate import NOISE_MODES, simulate
@@ -813,11 +814,9 @@ class RunStore:
 
     def rewrite_runs(self, table: pd.DataFrame) -> None:
         """Replace the run table atomically (temporary file, then rename)."""
-        self.out_dir.mkdir(parents=True, exist_ok=True)
         check_schema(table, self.run_schema)
-        tmp = self.runs_path.with_suffix(".csv.tmp")
-        table.to_csv(tmp, index=False)
-        os.replace(tmp, self.runs_path)
+        with replaced_atomically(self.runs_path) as tmp:
+            table.to_csv(tmp, index=False)
 
     def append(self, outcome: RunOutcome) -> None:
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -829,13 +828,10 @@ class RunStore:
             handle.flush()
             os.fsync(handle.fileno())
         if self.write_steps and outcome.steps is not None:
-            self.parts_dir.mkdir(parents=True, exist_ok=True)
             steps = coerce(outcome.steps, self.step_schema)
             stem = _safe("__".join(str(v) for v in (row.iloc[0][k] for k in self.key)))
-            part = self.parts_dir / f"{stem}{self._suffix}"
-            tmp = part.with_name(part.name + ".tmp")
-            self._write_steps_file(steps, tmp)
-            os.replace(tmp, part)
+            with replaced_atomically(self.parts_dir / f"{stem}{self._suffix}") as tmp:
+                self._write_steps_file(steps, tmp)
 
     def _write_steps_file(self, steps: pd.DataFrame, path: Path) -> None:
         # Stored as float32 (7 significant digits: 0.1 um in position, 0.1 us in time)
@@ -858,10 +854,8 @@ class RunStore:
             keys = keep_keys[list(self.key)].drop_duplicates()
             steps = steps.merge(keys, on=list(self.key), how="inner")
             steps = coerce(steps, self.step_schema)
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        tmp = self.steps_path.with_name(self.steps_path.name + ".tmp")
-        self._write_steps_file(steps, tmp)
-        os.replace(tmp, self.steps_path)
+        with replaced_atomically(self.steps_path) as tmp:
+            self._write_steps_file(steps, tmp)
         if self.parts_dir.exists():
             for part in self.parts_dir.iterdir():
                 part.unlink()

@@ -283,7 +283,7 @@ def test_compiled_library_is_built_once_and_keyed_by_the_nlp(tmp_path, monkeypat
     assert other.setup_info["compile_time"] > 0.0  # a different NLP, a library of its own
     libraries = sorted(p.name for p in (tmp_path / "casadi").glob("*.so"))
     assert len(libraries) == 2
-    assert not list((tmp_path / "casadi").glob(".*.tmp"))  # no partial file left behind
+    assert not list((tmp_path / "casadi").glob("*.tmp"))  # no partial file left behind
 
 
 @needs_compiler
@@ -307,6 +307,7 @@ def test_a_failing_compiler_is_a_clear_error_or_a_warned_fallback(tmp_path, monk
     monkeypatch.setenv("CC", failing)
     with pytest.raises(ValueError, match="jit=True: compiling the NLP failed"):
         NLPController(Problem(), solver="fatrop", horizon=5, jit=True)
+    assert not list((tmp_path / "casadi").glob("*.so*"))  # neither a library nor a partial
     with pytest.warns(RuntimeWarning, match="SX virtual machine"):
         ctrl = NLPController(Problem(), solver="fatrop", horizon=5, jit="auto")
     assert ctrl.setup_info["compiled"] == 0.0

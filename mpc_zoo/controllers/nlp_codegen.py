@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from mpc_zoo.cache import cache_dir, exclusive
+from mpc_zoo.fileio import replaced_atomically
 
 COMPILE_FLAGS: tuple[str, ...] = ("-O2", "-fPIC", "-shared")
 """Flags for the shared library; -O2 as CasADi's own jit uses."""
@@ -88,22 +89,20 @@ def compiled_library(solver: Any, compiler: str) -> tuple[Path, bool]:
         with exclusive(library.with_suffix(".lock")):
             if library.exists():  # another process compiled it while we waited
                 return library, False
-            partial = library.with_name(f".{library.name}.{os.getpid()}.tmp")
-            command = [compiler, *COMPILE_FLAGS, str(source), "-o", str(partial)]
-            try:
-                done = subprocess.run(
-                    command,
-                    capture_output=True,
-                    text=True,
-                    timeout=_COMPILE_TIMEOUT_S,
-                    check=False,
-                )
-            except (OSError, subprocess.SubprocessError) as exc:
-                raise CompileError(f"{' '.join(command)} could not run: {exc}") from exc
-            if done.returncode != 0 or not partial.exists():
-                partial.unlink(missing_ok=True)
-                raise CompileError(
-                    f"{' '.join(command)} failed ({done.returncode}): {done.stderr[-800:]}"
-                )
-            os.replace(partial, library)  # atomic: readers see all of it or nothing
+            with replaced_atomically(library) as partial:
+                command = [compiler, *COMPILE_FLAGS, str(source), "-o", str(partial)]
+                try:
+                    done = subprocess.run(
+                        command,
+                        capture_output=True,
+                        text=True,
+                        timeout=_COMPILE_TIMEOUT_S,
+                        check=False,
+                    )
+                except (OSError, subprocess.SubprocessError) as exc:
+                    raise CompileError(f"{' '.join(command)} could not run: {exc}") from exc
+                if done.returncode != 0 or not partial.exists():
+                    raise CompileError(
+                        f"{' '.join(command)} failed ({done.returncode}): {done.stderr[-800:]}"
+                    )
     return library, True
