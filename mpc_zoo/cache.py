@@ -1,7 +1,7 @@
 """The on-disk cache shared by everything mpc_zoo computes once and reuses: GPI's tables
 and solutions, and the compiled C code of the CasADi NLPs.
 
-Entries are written atomically (to a temporary file, then renamed) and keyed by a hash
+Entries are written atomically (:func:`mpc_zoo.fileio.replaced_atomically`) and keyed by a hash
 of everything they depend on, so a stale entry can never be read; deleting the folder
 only costs the time to rebuild.
 """
