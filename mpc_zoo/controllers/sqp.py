@@ -397,6 +397,10 @@ class SQPController(Controller):
         cw2 = self._two_state_weight
         self._P_vals[lay.P_theta] = cw2 * jac * jac
         self._q[self._theta_flat] = cw2 * jac * (rho - jac * theta)
+        return self._qp_data()
+
+    def _qp_data(self) -> QPData:
+        """The QP as it stands in the value arrays (views, not copies)."""
         return QPData(P_vals=self._P_vals, q=self._q, A_vals=self._A_vals, l=self._l, u=self._u)
 
     def _reference_terms(self, t: int) -> tuple[FloatArray, FloatArray]:
@@ -431,9 +435,7 @@ class SQPController(Controller):
     def _solve_qp(self, t: int) -> QPResult:
         if t in self.fail_at_steps:
             return QPResult(x=None, ok=False, status="injected failure")
-        return self._backend.solve(
-            QPData(P_vals=self._P_vals, q=self._q, A_vals=self._A_vals, l=self._l, u=self._u)
-        )
+        return self._backend.solve(self._qp_data())
 
     def _controls_of(self, z: FloatArray) -> FloatArray:
         # The QP meets the bounds to its tolerance only; the plan must lie inside U.
