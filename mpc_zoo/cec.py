@@ -259,7 +259,28 @@ def obstacle_halfspace(
 ) -> tuple[FloatArray, float]:
     """The half-space ``n' p >= b`` tangent to the circle (``center``, ``radius``) at the
     projection of ``point`` onto it. ``point`` at the centre takes the +x normal."""
-    diff = np.asarray(point, dtype=float)[:2] - np.asarray(center, dtype=float)
-    norm = float(np.hypot(diff[0], diff[1]))
-    normal = diff / norm if norm > 1e-9 else np.array([1.0, 0.0])
-    return normal, float(normal @ center + radius)
+    normals, offsets = obstacle_halfspaces(
+        np.asarray(center, dtype=float).reshape(1, 2),
+        np.array([[float(radius)]]),
+        np.asarray(point, dtype=float)[:2].reshape(1, 2),
+    )
+    return normals[0, 0], float(offsets[0, 0])
+
+
+def obstacle_halfspaces(
+    centers: FloatArray, radii: FloatArray, points: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`obstacle_halfspace` for every point and circle at once: ``points`` (T, 2)
+    against ``centers`` (m, 2) with radii (T, m) (or (m,)), giving the unit normals
+    (T, m, 2) and the offsets (T, m) of ``n' p >= b``."""
+    diff = np.asarray(points, dtype=float)[:, None, :2] - centers
+    dist = np.hypot(diff[..., 0], diff[..., 1])
+    if dist.size == 0 or dist.min() > 1e-9:
+        normals = diff / dist[..., None]
+    else:
+        normals = np.where(
+            (dist > 1e-9)[..., None],
+            diff / np.maximum(dist, 1e-300)[..., None],
+            np.array([1.0, 0.0]),
+        )
+    return normals, np.einsum("tmi,mi->tm", normals, centers) + radii

@@ -8,7 +8,7 @@ nominal trajectory ``(xbar, ubar)``:
 * heading term: the Gauss-Newton model of the residual ``sqrt(q) (1 - cos(th - alpha))``,
   linearised about ``thbar`` and squared, so the QP stays convex;
 * each obstacle: the half-space tangent to the margin-inflated circle at the projection of
-  the nominal point (:func:`mpc_zoo.cec.obstacle_halfspace`), softened by a slack with the
+  the nominal point (:func:`mpc_zoo.cec.obstacle_halfspaces`), softened by a slack with the
   exact-L1 weight ``gamma^i * slack_penalty``;
 * map: hard bounds on the predicted positions ``p_1 .. p_T``, the values of
   :func:`mpc_zoo.cec.map_bounds` at the current state (the map shrunk by ``map_margin``,
@@ -52,7 +52,7 @@ from mpc_zoo.cec import (
     horizon_references,
     map_bounds,
     margins,
-    obstacle_halfspace,
+    obstacle_halfspaces,
     resolve_settings,
     weights,
 )
@@ -360,13 +360,15 @@ class LTVController(Controller):
         scale = self._sqrt_state_weight * self._sqrt_q
         buf["heading_gain"][:] = scale * sin_e
         buf["heading_offset"][:] = scale * (1.0 - np.cos(heading_error) - sin_e * theta_bar)
-        centers, radii = problem.obstacle_centers, problem.obstacle_radii
-        for j in range(self._n_obs):
-            normal, bounds = buf[f"normal{j}"], buf["bounds"]
-            for i in range(T):
-                normal[i], bounds[i, j] = obstacle_halfspace(
-                    centers[j], radii[j] + self._margins[i], states[i + 1]
-                )
+        if self._n_obs:
+            normals, offsets = obstacle_halfspaces(
+                problem.obstacle_centers,
+                problem.obstacle_radii[None, :] + self._margins[:, None],
+                states[1:, :2],
+            )
+            buf["bounds"][:] = offsets
+            for j in range(self._n_obs):
+                buf[f"normal{j}"][:] = normals[:, j]
         self._pack.commit()
 
     def solve_linearised(

@@ -372,21 +372,12 @@ class SQPController(Controller):
         self._l[lay.MB], self._u[lay.MB] = cec.map_bounds(self.problem, self.settings, x)
 
         # Tangent half-spaces at the projections of the nominal points onto the inflated
-        # circles: cec.obstacle_halfspace(center, radius + margin_i, point), vectorised.
-        diff = nominal_states[1:, None, :2] - self._centers
-        dist = np.sqrt(np.einsum("toi,toi->to", diff, diff))
-        if dist.min() > 1e-9:
-            normals = diff / dist[..., None]
-        else:
-            normals = np.where(
-                (dist > 1e-9)[..., None],
-                diff / np.maximum(dist, 1e-300)[..., None],
-                np.array([1.0, 0.0]),
-            )
+        # circles (radius + margin_i).
+        normals, offsets = cec.obstacle_halfspaces(
+            self._centers, self._inflated, nominal_states[1:, :2]
+        )
         self._A_vals[lay.A_obs] = normals.ravel()
-        self._l[self._obs_flat] = (
-            np.einsum("toi,oi->to", normals, self._centers) + self._inflated
-        ).ravel()
+        self._l[self._obs_flat] = offsets.ravel()
 
         q_pos, alpha = self._reference_terms(t)
         self._q[self._pos_flat] = q_pos
