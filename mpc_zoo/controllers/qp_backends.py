@@ -366,16 +366,17 @@ class ClarabelBackend(QPBackend):
         ]
         self._solver: Any = None
 
-    def _b(self, data: QPData) -> FloatArray:
-        return np.concatenate(
-            [data.u[self._eq_rows], data.u[self._ub_rows], -data.l[self._lb_rows]]
-        )
+    def _clarabel_data(self, data: QPData) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """P's and A's values in Clarabel's CSC order (A's inequality rows negated where
+        they bound from below) and the right-hand side b."""
+        P_data = data.P_vals[self._P_order]
+        A_data = data.A_vals[self._A_src] * self._A_sign
+        b = np.concatenate([data.u[self._eq_rows], data.u[self._ub_rows], -data.l[self._lb_rows]])
+        return P_data, A_data, b
 
     def solve(self, data: QPData) -> QPResult:
         start = time.perf_counter()
-        P_data = data.P_vals[self._P_order]
-        A_data = data.A_vals[self._A_src] * self._A_sign
-        b = self._b(data)
+        P_data, A_data, b = self._clarabel_data(data)
         if self._solver is None:
             self._create(P_data, data.q, A_data, b)
         else:
@@ -384,8 +385,8 @@ class ClarabelBackend(QPBackend):
         return self._run(prep)
 
     def prepare(self, data: QPData) -> None:
-        A_data = data.A_vals[self._A_src] * self._A_sign
-        self._create(data.P_vals[self._P_order], data.q, A_data, self._b(data))
+        P_data, A_data, b = self._clarabel_data(data)
+        self._create(P_data, data.q, A_data, b)
 
     def _create(self, P_data: FloatArray, q: FloatArray, A_data: FloatArray, b: FloatArray) -> None:
         settings = self._clarabel.DefaultSettings()
