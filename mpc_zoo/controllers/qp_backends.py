@@ -248,7 +248,6 @@ class OSQPBackend(QPBackend):
         # Polishing (a reduced KKT solve on the guessed active set) is what makes OSQP
         # exact when a tight tolerance is asked for; at real-time tolerances it costs time.
         self.polish = bool(polish) if polish is not None else self.tol <= 1e-6
-        self._solved = getattr(osqp, "SolverStatus", None)
 
     def prepare(self, data: QPData) -> None:
         self._setup(data)
