@@ -299,7 +299,6 @@ class LTVController(Controller):
         self._build()
 
     def on_reset(self) -> None:
-        self._plan_states: FloatArray | None = None
         self._plan_controls: FloatArray | None = None
         self._plan_t: int | None = None
 
@@ -328,7 +327,6 @@ class LTVController(Controller):
         result.build_time += nominal_time
         result.info["nominal_from_plan"] = float(source == "shifted-plan")
         if result.plan_controls is not None and result.status != Status.FAILED:
-            self._plan_states = result.plan_states
             self._plan_controls = result.plan_controls
             self._plan_t = t
         else:

@@ -312,7 +312,6 @@ class SQPController(Controller):
         self._backend.prepare(self._fill(0, x0, guess_states, guess_controls))
         self._plan_controls: FloatArray | None = None
         self._last_z: FloatArray | None = None
-        self._last_y: FloatArray | None = None
         self.setup_info = {
             "setup_time": time.perf_counter() - start,
             "n_variables": float(n),
@@ -340,7 +339,6 @@ class SQPController(Controller):
     def on_reset(self) -> None:
         self._plan_controls = None
         self._last_z = None
-        self._last_y = None
         # Cold start, so that an episode does not depend on the one before.
         self._backend.reset()
 
@@ -576,7 +574,7 @@ class SQPController(Controller):
                 break
 
         if last is not None:
-            self._last_z, self._last_y = last.x, last.y
+            self._last_z = last.x
         status_text = f"{self.backend_name}: {statuses[-1] if statuses else 'not solved'}"
         if self.mode == "sqp":
             status_text += f"; sqp: {outcome}"
