@@ -15,7 +15,6 @@ Exit codes: 0 done (failed runs are rows in the table, not an error), 2 bad argu
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import os
 import sys
@@ -40,7 +39,7 @@ from studies.runner import (
     run_study,
     scenario,
 )
-from studies.tracking import parse_seeds
+from studies.tracking import parse_seeds, parse_value
 
 QUICK_SEEDS = (0, 1)
 QUICK_STEPS = 40
@@ -63,20 +62,55 @@ class UsageError(ValueError):
     """Bad command-line input: reported with exit code 2."""
 
 
-def parse_controller_settings(pairs: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """``["rti-osqp:horizon=10", ...]`` to ``{"rti-osqp": {"horizon": 10}}``."""
+def parse_controller_settings(
+    pairs: Sequence[str], allowed: Sequence[str] | None = None, scope: str = "study"
+) -> dict[str, dict[str, Any]]:
+    """``["rti-osqp:horizon=10", ...]`` to ``{"rti-osqp": {"horizon": 10}}``; with
+    ``allowed``, a setting for a controller outside it is a :class:`UsageError`."""
     settings: dict[str, dict[str, Any]] = {}
     for pair in pairs:
         target, colon, assignment = pair.partition(":")
         key, equals, value = assignment.partition("=")
         if not colon or not equals or not target or not key:
             raise UsageError(f"--set takes CONTROLLER:KEY=VALUE, got {pair!r}")
-        try:
-            parsed: Any = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            parsed = value
-        settings.setdefault(target, {})[key] = parsed
+        settings.setdefault(target, {})[key] = parse_value(value)
+    stray = [n for n in settings if allowed is not None and n not in allowed]
+    if stray:
+        raise UsageError(f"--set names controller(s) not in this {scope}: {', '.join(stray)}")
     return settings
+
+
+def seeds_from_arg(text: str) -> list[int]:
+    """``--seeds`` (``0-9``, ``3,5,8``) as a list, or a :class:`UsageError`."""
+    try:
+        return parse_seeds(text)
+    except ValueError as exc:
+        raise UsageError(f"--seeds: cannot read {text!r} ({exc})") from exc
+
+
+def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options every study CLI shares: how many runs at once, and where."""
+    parser.add_argument(
+        "--jobs", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)"
+    )
+    parser.add_argument(
+        "--executor",
+        default="auto",
+        choices=("auto", *EXECUTORS),
+        help="auto: process when --jobs > 1, else serial; dask needs " + DASK_INSTALL_HINT,
+    )
+    parser.add_argument(
+        "--dask-scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="existing dask scheduler, e.g. tcp://host:8786 (default: a LocalCluster)",
+    )
+    parser.add_argument(
+        "--run-timeout",
+        type=float,
+        default=DEFAULT_RUN_TIMEOUT_S,
+        help="seconds after which a dask run is recorded failed (default %(default)g)",
+    )
 
 
 def split_names(values: Sequence[str] | None) -> list[str] | None:
@@ -135,27 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--noise", default="crn", choices=NOISE_MODES, help="noise mode")
     parser.add_argument("--steps", type=int, default=None, help="episode length (default 240)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default results)")
-    parser.add_argument(
-        "--jobs", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)"
-    )
-    parser.add_argument(
-        "--executor",
-        default="auto",
-        choices=("auto", *EXECUTORS),
-        help="auto: process when --jobs > 1, else serial; dask needs " + DASK_INSTALL_HINT,
-    )
-    parser.add_argument(
-        "--dask-scheduler",
-        default=None,
-        metavar="ADDRESS",
-        help="existing dask scheduler, e.g. tcp://host:8786 (default: a LocalCluster)",
-    )
-    parser.add_argument(
-        "--run-timeout",
-        type=float,
-        default=DEFAULT_RUN_TIMEOUT_S,
-        help="seconds after which a dask run is recorded failed (default %(default)g)",
-    )
+    add_execution_arguments(parser)
     parser.add_argument(
         "--quick",
         action="store_true",
@@ -200,10 +214,7 @@ def config_from_args(args: argparse.Namespace) -> StudyConfig:
         check_controllers(names)
     elif not controllers.available():
         raise UsageError("no controller is available here")
-    try:
-        seeds = parse_seeds(args.seeds) if args.seeds is not None else None
-    except ValueError as exc:
-        raise UsageError(f"--seeds: cannot read {args.seeds!r} ({exc})") from exc
+    seeds = seeds_from_arg(args.seeds) if args.seeds is not None else None
     if args.quick:
         seeds = seeds if seeds is not None else list(QUICK_SEEDS)
     n_steps = args.steps if args.steps is not None else (QUICK_STEPS if args.quick else None)
@@ -217,11 +228,8 @@ def config_from_args(args: argparse.Namespace) -> StudyConfig:
 
         if args.preset not in PRESETS:
             raise UsageError(f"unknown preset {args.preset!r}; presets: {', '.join(PRESETS)}")
-    settings = parse_controller_settings(args.set)
     chosen = names if names is not None else controllers.available()
-    stray = [n for n in settings if n not in chosen]
-    if stray:
-        raise UsageError(f"--set names controller(s) not in this study: {', '.join(stray)}")
+    settings = parse_controller_settings(args.set, allowed=chosen)
     if args.resume is False and args.retry_failed:
         raise UsageError("--retry-failed only makes sense with --resume")
     out = args.out if args.out is not None else Path("results")

@@ -27,9 +27,7 @@ existing cluster). Exit codes: 0 done, 2 bad arguments.
 from __future__ import annotations
 
 import argparse
-import ast
 import itertools
-import os
 import re
 import sys
 import time
@@ -44,8 +42,6 @@ import mpc_zoo.controllers as controllers
 from mpc_zoo.simulate import NOISE_MODES
 from studies import plots
 from studies.runner import (
-    DASK_INSTALL_HINT,
-    EXECUTORS,
     RUN_SCHEMA,
     SCENARIOS,
     RunStore,
@@ -57,14 +53,15 @@ from studies.runner import (
     summarise,
 )
 from studies.solver_shootout import (
-    DEFAULT_RUN_TIMEOUT_S,
     UsageError,
+    add_execution_arguments,
     check_controllers,
     parse_controller_settings,
     resolve_executor,
+    seeds_from_arg,
     split_names,
 )
-from studies.tracking import parse_seeds
+from studies.tracking import parse_value
 
 SCENARIO_KEYS = ("noise_scale",)
 """Grid keys that change the scenario rather than the controller."""
@@ -94,13 +91,6 @@ def split_values(text: str) -> list[str]:
     return [p.strip() for p in parts]
 
 
-def _literal(text: str) -> Any:
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
-
-
 def parse_grid(specs: Sequence[str]) -> dict[str, list[Any]]:
     """``["horizon=5,10", "noise_scale=0,1"]`` to ``{"horizon": [5, 10], ...}``."""
     grid: dict[str, list[Any]] = {}
@@ -113,7 +103,7 @@ def parse_grid(specs: Sequence[str]) -> dict[str, list[Any]]:
             raise UsageError(f"--grid {key} given twice")
         if key in RUN_SCHEMA and key not in SCENARIO_KEYS:
             raise UsageError(f"--grid {key}: the name clashes with a column of the run table")
-        parsed = [_literal(v) for v in split_values(values) if v != ""]
+        parsed = [parse_value(v) for v in split_values(values) if v != ""]
         if not parsed:
             raise UsageError(f"--grid {key} has no values")
         if len({repr(v) for v in parsed}) != len(parsed):
@@ -300,15 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--preset", default=None, help="fixed CEC preset (unless swept)")
     parser.add_argument("--out", type=Path, default=Path("results"), help="output folder")
     parser.add_argument("--name", default=None, help="file stem: sweep_<name>_runs.csv")
-    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel runs")
-    parser.add_argument(
-        "--executor",
-        default="auto",
-        choices=("auto", *EXECUTORS),
-        help=f"auto: process when --jobs > 1; dask needs `{DASK_INSTALL_HINT}`",
-    )
-    parser.add_argument("--dask-scheduler", default=None, metavar="ADDRESS")
-    parser.add_argument("--run-timeout", type=float, default=DEFAULT_RUN_TIMEOUT_S)
+    add_execution_arguments(parser)
     parser.add_argument("--resume", action="store_true", help="run only missing runs")
     parser.add_argument("--no-plots", action="store_true")
     return parser
@@ -321,15 +303,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         names = split_names(args.controllers) or []
         check_controllers(names)
         grid = parse_grid(args.grid)
-        try:
-            seeds = parse_seeds(args.seeds)
-        except ValueError as exc:
-            raise UsageError(f"--seeds: cannot read {args.seeds!r} ({exc})") from exc
+        seeds = seeds_from_arg(args.seeds)
         executor = resolve_executor(args.executor, args.jobs)
-        settings = parse_controller_settings(args.set)
-        stray = [n for n in settings if n not in names]
-        if stray:
-            raise UsageError(f"--set names controller(s) not in this sweep: {', '.join(stray)}")
+        settings = parse_controller_settings(args.set, allowed=names, scope="sweep")
         name = args.name or default_name(names, grid)
         config = StudyConfig(
             controllers=tuple(names),

@@ -45,16 +45,22 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+def parse_value(text: str) -> Any:
+    """A command-line setting's value: a Python literal (``10``, ``0.5``, ``[1, 2]``,
+    ``True``) where it reads as one, else the text itself (``osqp``)."""
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
 def parse_settings(pairs: list[str]) -> dict[str, Any]:
     settings: dict[str, Any] = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep:
             raise ValueError(f"--set takes key=value, got {pair!r}")
-        try:
-            settings[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            settings[key] = value
+        settings[key] = parse_value(value)
     return settings
 
 
