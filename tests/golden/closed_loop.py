@@ -24,7 +24,12 @@ NOISE_MODES = ("crn", "course")
 SEEDS = tuple(range(10))
 BENCHMARK_ONLY_SEEDS = (0, 1)
 """Benchmark-only entries are slow (a rebuild every step, a fine GPI grid): two seeds."""
-FLOAT_COLUMNS = ("aligned_error_trans", "aligned_error_rot", "course_error_trans", "course_error_rot")
+FLOAT_COLUMNS = (
+    "aligned_error_trans",
+    "aligned_error_rot",
+    "course_error_trans",
+    "course_error_rot",
+)
 COUNT_COLUMNS = ("collision_steps", "n_fallback", "n_failed")
 KEY = ("controller", "noise_mode", "seed")
 
