@@ -47,7 +47,8 @@ from mpc_zoo.model import (
     step,
     wrap_angle,
 )
-from mpc_zoo.presets import resolve_preset
+from mpc_zoo.presets import COST_WEIGHTS, resolve_preset
+from mpc_zoo.presets import DEFAULT_PRESET as SHARED_DEFAULT_PRESET
 
 
 @dataclass(frozen=True)
@@ -115,23 +116,16 @@ class CECSettings:
 
 PRESETS: dict[str, CECSettings] = {
     # The seed report's values: Q = R = I, q = 1, gamma = 0.95, T = 15, no terminal cost.
-    "seed": CECSettings(),
-    # Tuned (see README, "Tuned weights"): position error weighs 200x the control effort,
-    # so the robot keeps pace with the reference instead of trading lag for speed cost,
-    # and the margin covers two steps of noise: the robot cannot back away (v >= 0), so
-    # a push toward an obstacle can be followed by a second one before it has turned.
+    "seed": CECSettings(**COST_WEIGHTS["seed"].all_fields()),
+    # Tuned (see README, "Tuned weights"): the shared tuned weights (mpc_zoo.presets), and
+    # a margin that covers two steps of noise: the robot cannot back away (v >= 0), so a
+    # push toward an obstacle can be followed by a second one before it has turned.
     # Chosen on held-out seeds 100-139 in both noise modes (nlp-fatrop: aligned 22.26
     # crn / 22.11 course, no collision; the one-step margin gave 21.96 but 2 collision
     # steps in course mode); the figures quoted elsewhere are on seeds 0-19.
-    "tuned": CECSettings(
-        Q=((10.0, 0.0), (0.0, 10.0)),
-        R=((0.05, 0.0), (0.0, 0.05)),
-        q=5.0,
-        terminal_weight=5.0,
-        margin_growth_steps=2,
-    ),
+    "tuned": CECSettings(**COST_WEIGHTS["tuned"].all_fields(), margin_growth_steps=2),
 }
-DEFAULT_PRESET = "tuned"
+DEFAULT_PRESET = SHARED_DEFAULT_PRESET
 
 
 def resolve_settings(preset: str | CECSettings | None = None, **overrides: Any) -> CECSettings:
