@@ -22,7 +22,7 @@ import numpy as np
 
 from mpc_zoo import gpi
 from mpc_zoo.model import Problem
-from studies.tracking import parse_settings
+from studies.cli import parse_settings
 
 
 def _peak_rss_bytes() -> int:

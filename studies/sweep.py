@@ -41,6 +41,16 @@ import pandas as pd
 import mpc_zoo.controllers as controllers
 from mpc_zoo.simulate import NOISE_MODES
 from studies import plots
+from studies.cli import (
+    UsageError,
+    add_execution_arguments,
+    check_controllers,
+    parse_controller_settings,
+    parse_value,
+    resolve_executor,
+    seeds_from_arg,
+    split_names,
+)
 from studies.runner import (
     RUN_SCHEMA,
     SCENARIOS,
@@ -52,16 +62,6 @@ from studies.runner import (
     scenario,
     summarise,
 )
-from studies.solver_shootout import (
-    UsageError,
-    add_execution_arguments,
-    check_controllers,
-    parse_controller_settings,
-    resolve_executor,
-    seeds_from_arg,
-    split_names,
-)
-from studies.tracking import parse_value
 
 SCENARIO_KEYS = ("noise_scale",)
 """Grid keys that change the scenario rather than the controller."""

@@ -10,13 +10,13 @@ zero steps inside an obstacle") comes from here::
 from __future__ import annotations
 
 import argparse
-import ast
 import sys
 from typing import Any
 
 import pandas as pd
 
 from mpc_zoo.simulate import NOISE_MODES
+from studies.cli import parse_seeds, parse_settings
 from studies.runner import StudyConfig, run_study
 
 REPORTED = [
@@ -31,37 +31,6 @@ REPORTED = [
     "n_failed",
     "step_time_median",
 ]
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``"0-19"``, ``"3,5,8"`` or ``"10"`` to a list of seeds."""
-    seeds: list[int] = []
-    for part in text.split(","):
-        if "-" in part.strip()[1:]:
-            lo, hi = part.split("-", 1)
-            seeds.extend(range(int(lo), int(hi) + 1))
-        else:
-            seeds.append(int(part))
-    return seeds
-
-
-def parse_value(text: str) -> Any:
-    """A command-line setting's value: a Python literal (``10``, ``0.5``, ``[1, 2]``,
-    ``True``) where it reads as one, else the text itself (``osqp``)."""
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
-
-
-def parse_settings(pairs: list[str]) -> dict[str, Any]:
-    settings: dict[str, Any] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep:
-            raise ValueError(f"--set takes key=value, got {pair!r}")
-        settings[key] = parse_value(value)
-    return settings
 
 
 def evaluate(

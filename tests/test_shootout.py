@@ -328,7 +328,7 @@ def test_scenarios_change_the_noise() -> None:
 def test_steps_fall_back_to_compressed_csv_without_pyarrow(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr("studies.runner.has_parquet", lambda: False)
+    monkeypatch.setattr("studies.runner.store.has_parquet", lambda: False)
     store = RunStore(tmp_path, "nopyarrow")
     assert store.steps_path.name == "nopyarrow_steps.csv.gz"
     result = run_study(StudyConfig(**TINY), store=store)

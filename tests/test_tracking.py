@@ -2,7 +2,8 @@ from __future__ import annotations
 
 import pytest
 
-from studies.tracking import evaluate, parse_seeds, parse_settings, summarise
+from studies.cli import parse_seeds, parse_settings
+from studies.tracking import evaluate, summarise
 
 
 def test_tracking_evaluates_on_the_study_runner():

@@ -1,0 +1,103 @@
+"""The study runner: a study config in, tables out.
+
+The package's modules are the runner's rooms, in the order data flows through them:
+
+* :mod:`~studies.runner.config`: what a study is (:class:`StudyConfig`, the scenarios);
+* :mod:`~studies.runner.tasks`: one run (:class:`RunTask` in, :class:`RunOutcome` out,
+  :func:`run_one`, which never raises);
+* :mod:`~studies.runner.executors`: where runs execute (serial, process pool, dask);
+* :mod:`~studies.runner.schema`: the declared columns and dtypes of the run and step
+  tables, checked on every write and read;
+* :mod:`~studies.runner.store`: the tables on disk (:class:`RunStore`), appended as runs
+  finish, read back for ``--resume``;
+* :mod:`~studies.runner.study`: :func:`run_study`, tying the above together;
+* :mod:`~studies.runner.summary`: one row per controller over the seeds.
+
+Everything public is re-exported here: ``from studies.runner import run_study``.
+"""
+
+from studies.runner.config import (
+    DASK_INSTALL_HINT,
+    EXECUTORS,
+    SCENARIOS,
+    Scenario,
+    StudyConfig,
+    accepts_setting,
+    freeze_settings,
+    scenario,
+    settings_json,
+)
+from studies.runner.executors import (
+    OutcomeCallback,
+    dask_available,
+    dask_client,
+    execute,
+    execute_dask,
+    execute_process,
+    execute_serial,
+    import_distributed,
+)
+from studies.runner.schema import (
+    OPTIONAL_STEP_COLUMNS,
+    RUN_FAILED,
+    RUN_KEY,
+    RUN_OK,
+    RUN_SCHEMA,
+    STATUS_CATEGORIES,
+    STEP_SCHEMA,
+    SchemaError,
+    check_schema,
+    coerce,
+    empty_table,
+    run_schema,
+    step_schema,
+)
+from studies.runner.store import RunStore, has_parquet
+from studies.runner.study import StudyResult, run_study, run_tasks
+from studies.runner.summary import SUMMARY_COLUMNS, summarise
+from studies.runner.tasks import RunOutcome, RunTask, failed_outcome, run_one, study_tasks
+
+__all__ = [
+    "DASK_INSTALL_HINT",
+    "EXECUTORS",
+    "OPTIONAL_STEP_COLUMNS",
+    "RUN_FAILED",
+    "RUN_KEY",
+    "RUN_OK",
+    "RUN_SCHEMA",
+    "SCENARIOS",
+    "STATUS_CATEGORIES",
+    "STEP_SCHEMA",
+    "SUMMARY_COLUMNS",
+    "OutcomeCallback",
+    "RunOutcome",
+    "RunStore",
+    "RunTask",
+    "Scenario",
+    "SchemaError",
+    "StudyConfig",
+    "StudyResult",
+    "accepts_setting",
+    "check_schema",
+    "coerce",
+    "dask_available",
+    "dask_client",
+    "empty_table",
+    "execute",
+    "execute_dask",
+    "execute_process",
+    "execute_serial",
+    "failed_outcome",
+    "freeze_settings",
+    "has_parquet",
+    "import_distributed",
+    "run_one",
+    "run_schema",
+    "run_study",
+    "run_tasks",
+    "scenario",
+    "settings_json",
+    "step_schema",
+    "study_tasks",
+    "summarise",
+]

@@ -1,0 +1,173 @@
+"""What a study is: its scenarios and the frozen :class:`StudyConfig`.
+
+A study is a frozen :class:`StudyConfig` (controllers, seeds, scenario, noise mode,
+episode length, per-controller settings, executor); writing files is not part of it.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo.model import Problem
+from mpc_zoo.simulate import NOISE_MODES
+
+EXECUTORS: tuple[str, ...] = ("serial", "process", "dask")
+DASK_INSTALL_HINT = "pip install mpc_zoo[dask]"
+
+
+# -- scenarios ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Scenario:
+    """A named problem and noise setting a study runs on."""
+
+    name: str
+    description: str
+    problem: Problem = field(default_factory=Problem)
+    noise_scale: float = 1.0
+    """Scale of the plant noise; the controllers still see ``problem``'s sigma."""
+    noise_mode: str | None = None
+    """Overrides the study's noise mode when set (``"off"`` for the noise-free scenario)."""
+
+
+SCENARIOS: dict[str, Scenario] = {
+    "course": Scenario("course", "the course problem of PROBLEM.md"),
+    "noise-off": Scenario("noise-off", "the course problem without motion noise", noise_mode="off"),
+    "noise-x2": Scenario(
+        "noise-x2",
+        "plant noise doubled; controllers keep the course sigma (model mismatch)",
+        noise_scale=2.0,
+    ),
+    "noise-x2-known": Scenario(
+        "noise-x2-known",
+        "noise doubled in the problem itself, so noise-aware controllers know it",
+        problem=Problem().with_noise_scale(2.0),
+    ),
+}
+
+
+def scenario(name: str) -> Scenario:
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r}; scenarios: {', '.join(SCENARIOS)}") from None
+
+
+# -- config ------------------------------------------------------------------------------
+def freeze_settings(settings: Mapping[str, Any]) -> tuple[tuple[str, Any], ...]:
+    return tuple(sorted((str(k), v) for k, v in settings.items()))
+
+
+def settings_json(settings: Mapping[str, Any]) -> str:
+    """A stable text form of a settings dict (the ``settings`` column)."""
+    return json.dumps(dict(sorted(settings.items())), sort_keys=True, default=repr)
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """Everything that defines a study; writing files is not part of it."""
+
+    controllers: tuple[str, ...] | None = None
+    """Registry names; ``None`` means every controller ``available()`` lists, in order."""
+    seeds: tuple[int, ...] = tuple(range(10))
+    scenario: str = "course"
+    noise_mode: str = "crn"
+    n_steps: int | None = None
+    """Episode length; ``None`` is the problem's full episode (240 steps)."""
+    settings: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    """Per-controller keyword settings passed to ``controllers.make``."""
+    preset: str | None = None
+    """A named settings preset (``mpc_zoo.cec.PRESETS``) given to every controller whose
+    factory takes ``preset``; ``None`` keeps each controller's own default."""
+    executor: str = "serial"
+    jobs: int = 1
+    out_dir: Path = Path("results")
+    name: str = "solver_shootout"
+    """Prefix of the files a :class:`RunStore` writes."""
+    write_steps: bool = True
+    run_timeout_s: float | None = None
+    """A run taking longer than this is recorded failed (dask executor)."""
+    retries: int = 1
+    """How often a run whose worker died is tried again before it is recorded failed."""
+    dask_scheduler: str | None = None
+    """Address of an existing scheduler (``tcp://host:port``); ``None``: a LocalCluster."""
+
+    def __post_init__(self) -> None:
+        if self.controllers is not None:
+            names = (
+                (self.controllers,)
+                if isinstance(self.controllers, str)
+                else tuple(str(n) for n in self.controllers)
+            )
+            if not names:
+                raise ValueError("controllers must name at least one controller (or be None)")
+            object.__setattr__(self, "controllers", names)
+        try:
+            seeds = tuple(int(s) for s in self.seeds)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"seeds must be integers, got {self.seeds!r}") from exc
+        if not seeds:
+            raise ValueError("seeds must hold at least one seed")
+        if len(set(seeds)) != len(seeds):
+            raise ValueError(f"seeds must be distinct, got {seeds}")
+        if min(seeds) < 0:
+            raise ValueError(f"seeds must be >= 0, got {seeds}")
+        object.__setattr__(self, "seeds", seeds)
+        scenario(self.scenario)
+        if self.noise_mode not in NOISE_MODES:
+            raise ValueError(f"noise_mode must be one of {NOISE_MODES}, got {self.noise_mode!r}")
+        if self.n_steps is not None and (int(self.n_steps) != self.n_steps or self.n_steps <= 0):
+            raise ValueError(f"n_steps must be a positive integer or None, got {self.n_steps!r}")
+        if self.executor not in EXECUTORS:
+            raise ValueError(f"executor must be one of {EXECUTORS}, got {self.executor!r}")
+        if int(self.jobs) != self.jobs or self.jobs < 1:
+            raise ValueError(f"jobs must be a positive integer, got {self.jobs!r}")
+        if self.run_timeout_s is not None and not self.run_timeout_s > 0:
+            raise ValueError(f"run_timeout_s must be > 0 or None, got {self.run_timeout_s!r}")
+        if int(self.retries) != self.retries or self.retries < 0:
+            raise ValueError(f"retries must be a non-negative integer, got {self.retries!r}")
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", self.name):
+            raise ValueError(f"name must be letters, digits, '_', '.', '-', got {self.name!r}")
+        object.__setattr__(self, "out_dir", Path(self.out_dir))
+        object.__setattr__(
+            self, "settings", {str(k): dict(v) for k, v in dict(self.settings).items()}
+        )
+
+    def controller_names(self) -> list[str]:
+        """The controllers this study runs, checked against the registry."""
+        if self.controllers is None:
+            return controllers.available()
+        known = set(controllers.registered())
+        unknown = [n for n in self.controllers if n not in known]
+        if unknown:
+            raise ValueError(
+                f"unknown controller(s) {unknown}; available: {', '.join(controllers.available())}"
+            )
+        return list(self.controllers)
+
+    def controller_settings(self, name: str) -> dict[str, Any]:
+        """The keyword settings ``name`` is built with (preset first, explicit on top)."""
+        merged: dict[str, Any] = {}
+        if self.preset is not None and accepts_setting(name, "preset"):
+            merged["preset"] = self.preset
+        merged.update(self.settings.get(name, {}))
+        return merged
+
+    def steps(self) -> int:
+        return scenario(self.scenario).problem.n_steps if self.n_steps is None else self.n_steps
+
+
+def accepts_setting(name: str, setting: str) -> bool:
+    """Whether the factory of controller ``name`` takes keyword ``setting``."""
+    try:
+        factory = controllers.spec(name).load()
+        params = inspect.signature(factory).parameters
+    except Exception:  # not importable here: the run itself will report why
+        return False
+    return setting in params or any(p.kind is p.VAR_KEYWORD for p in params.values())

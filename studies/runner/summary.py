@@ -1,0 +1,132 @@
+"""A study's tables condensed: one row per controller over the seeds."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from studies.runner.schema import RUN_FAILED, RUN_KEY, RUN_OK
+
+SUMMARY_COLUMNS: dict[str, str] = {
+    "runs": "int64",
+    "failed_runs": "int64",
+    "failure_rate": "float64",
+    "step_failure_rate": "float64",
+    "course_error_trans_mean": "float64",
+    "course_error_trans_std": "float64",
+    "course_error_rot_mean": "float64",
+    "aligned_error_trans_mean": "float64",
+    "aligned_error_trans_std": "float64",
+    "aligned_error_rot_mean": "float64",
+    "aligned_error_rot_std": "float64",
+    "rms_pos_error_mean": "float64",
+    "discounted_cost_mean": "float64",
+    "collision_steps_total": "int64",
+    "max_penetration": "float64",
+    "min_clearance": "float64",
+    "outside_map_steps_total": "int64",
+    "step_time_first_median": "float64",
+    "step_time_median": "float64",
+    "step_time_p95": "float64",
+    "step_time_max": "float64",
+    "solve_time_median": "float64",
+    "solve_time_p95": "float64",
+    "solve_time_max": "float64",
+    "build_time_median": "float64",
+    "iterations_mean": "float64",
+    "setup_time_mean": "float64",
+    "peak_memory_mb_max": "float64",
+    "wall_time_mean": "float64",
+}
+"""One row per controller (index), over the seeds of a study."""
+
+
+def _pooled(steps: pd.DataFrame, column: str, warm_only: bool) -> dict[str, float]:
+    values = steps.loc[steps["t"] > 0, column] if warm_only else steps[column]
+    values = values.to_numpy(dtype=float)
+    if values.size == 0:
+        return {"median": math.nan, "p95": math.nan, "max": math.nan}
+    return {
+        "median": float(np.median(values)),
+        "p95": float(np.percentile(values, 95)),
+        "max": float(values.max()),
+    }
+
+
+def summarise(
+    runs: pd.DataFrame, steps: pd.DataFrame | None = None, by: Sequence[str] = ("controller",)
+) -> pd.DataFrame:
+    """Per controller over seeds: errors, safety, failures and compute.
+
+    Errors are over the successful runs. Step and solve time percentiles are pooled over
+    every warm step (t >= 1) of every seed when the per-step table is there (otherwise the
+    per-run medians are summarised); the first, cold step is reported apart."""
+    by = list(by)
+    out: list[dict[str, Any]] = []
+    for group_key, group in runs.groupby(by, sort=False):
+        group_key = group_key if isinstance(group_key, tuple) else (group_key,)
+        ok = group[group["status"] == RUN_OK]
+        n_steps_total = float(ok["n_steps"].sum())
+        bad_steps = float(ok["n_fallback"].astype(float).sum() + ok["n_failed"].astype(float).sum())
+        row: dict[str, Any] = dict(zip(by, group_key, strict=True))
+        row.update(
+            runs=len(group),
+            failed_runs=int((group["status"] == RUN_FAILED).sum()),
+            failure_rate=float((group["status"] == RUN_FAILED).mean()),
+            step_failure_rate=bad_steps / n_steps_total if n_steps_total else math.nan,
+        )
+
+        def stat(column: str, how: str, frame: pd.DataFrame = ok) -> float:
+            values = frame[column].astype(float).dropna()
+            if values.empty:
+                return math.nan
+            if how == "std":
+                return float(values.std(ddof=1)) if len(values) > 1 else 0.0
+            return float(getattr(values, how)())
+
+        for column in ("course_error_trans", "aligned_error_trans", "aligned_error_rot"):
+            row[f"{column}_mean"] = stat(column, "mean")
+            row[f"{column}_std"] = stat(column, "std")
+        row["course_error_rot_mean"] = stat("course_error_rot", "mean")
+        row["rms_pos_error_mean"] = stat("rms_pos_error", "mean")
+        row["discounted_cost_mean"] = stat("discounted_cost", "mean")
+        row["collision_steps_total"] = int(ok["collision_steps"].astype(float).sum())
+        row["max_penetration"] = stat("max_penetration", "max")
+        row["min_clearance"] = stat("min_clearance", "min")
+        row["outside_map_steps_total"] = int(ok["outside_map_steps"].astype(float).sum())
+        row["step_time_first_median"] = stat("step_time_first", "median")
+        mine = None
+        if steps is not None and not steps.empty:
+            mask = np.ones(len(steps), dtype=bool)
+            for column, value in zip(by, group_key, strict=True):
+                mask &= (steps[column] == value).to_numpy()
+            okkeys = ok[[c for c in RUN_KEY if c in steps.columns]].drop_duplicates()
+            mine = steps[mask].merge(okkeys, on=list(okkeys.columns), how="inner")
+        for column in ("step_time", "solve_time"):
+            if mine is not None and not mine.empty:
+                pooled = _pooled(mine, column, warm_only=True)
+            else:
+                pooled = {
+                    "median": stat(f"{column}_median", "median"),
+                    "p95": stat(f"{column}_p95", "median"),
+                    "max": stat(f"{column}_max", "max"),
+                }
+            for name, value in pooled.items():
+                row[f"{column}_{name}"] = value
+        row["build_time_median"] = stat("build_time_median", "median")
+        row["iterations_mean"] = stat("iterations_mean", "mean")
+        row["setup_time_mean"] = stat("setup_time", "mean")
+        row["peak_memory_mb_max"] = stat("peak_memory_mb", "max")
+        row["wall_time_mean"] = stat("wall_time", "mean")
+        out.append(row)
+    columns = {**{c: "str" for c in by}, **SUMMARY_COLUMNS}
+    if not out:
+        return pd.DataFrame({c: [] for c in columns}).set_index(by)
+    frame = pd.DataFrame(out)
+    for column, dtype in SUMMARY_COLUMNS.items():
+        frame[column] = frame[column].astype(dtype)
+    return frame.set_index(by)

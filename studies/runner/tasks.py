@@ -1,0 +1,165 @@
+"""One run of a study: the task a worker receives, the outcome it returns.
+
+Tasks are stateless and picklable: a worker receives the controller's registry entry,
+its settings, the problem and the seed, nothing else. :func:`run_one` never raises: a
+controller that raises becomes a ``failed`` row carrying the message.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo.metrics import METRIC_COLUMNS
+from mpc_zoo.model import Problem
+from mpc_zoo.simulate import simulate
+from studies.runner.config import StudyConfig, freeze_settings, scenario, settings_json
+from studies.runner.schema import RUN_FAILED, RUN_OK
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """One run, self-contained so that any worker can execute it (all picklable)."""
+
+    spec: controllers.ControllerSpec
+    settings: tuple[tuple[str, Any], ...]
+    scenario: str
+    problem: Problem
+    noise_mode: str
+    noise_scale: float
+    seed: int
+    n_steps: int | None
+    tags: tuple[tuple[str, Any], ...] = ()
+    """Extra key columns of the row (a sweep's variant and settings)."""
+    with_steps: bool = True
+
+    @property
+    def controller(self) -> str:
+        return self.spec.name
+
+    def key(self) -> tuple[Any, ...]:
+        return (self.controller, self.scenario, self.seed, *(v for _, v in self.tags))
+
+    def label(self) -> str:
+        tags = "".join(f" {k}={v}" for k, v in self.tags)
+        return f"{self.controller}/{self.scenario}/seed {self.seed}{tags}"
+
+
+@dataclass
+class RunOutcome:
+    """What one run produced: its per-run row and (when asked for) its per-step frame."""
+
+    row: dict[str, Any]
+    steps: pd.DataFrame | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.row["status"] == RUN_OK
+
+
+def _base_row(task: RunTask) -> dict[str, Any]:
+    n_steps = task.problem.n_steps if task.n_steps is None else int(task.n_steps)
+    return {
+        "controller": task.controller,
+        "scenario": task.scenario,
+        "seed": int(task.seed),
+        **dict(task.tags),
+        "noise_mode": task.noise_mode,
+        "noise_scale": float(task.noise_scale),
+        "n_steps": n_steps,
+        "settings": settings_json(dict(task.settings)),
+        "attempts": 1,
+    }
+
+
+def failed_outcome(
+    task: RunTask, message: str, wall_time: float = float("nan"), attempts: int = 1
+) -> RunOutcome:
+    """The row of a run that produced nothing usable: metrics missing, message kept."""
+    row = _base_row(task)
+    row.update(status=RUN_FAILED, error=message, wall_time=wall_time, attempts=attempts)
+    row.update(
+        {name: (pd.NA if dtype == "int64" else np.nan) for name, dtype in METRIC_COLUMNS.items()}
+    )
+    return RunOutcome(row=row)
+
+
+def _controller_settings_record(controller: Any) -> dict[str, Any]:
+    # Controllers keep their resolved settings dataclass as ``settings`` (CECSettings,
+    # GPISettings); record it so the report states the settings actually used.
+    value = getattr(controller, "settings", None)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
+    return {}
+
+
+def run_one(task: RunTask) -> RunOutcome:
+    """Execute one run; never raises (a failure is a failed row with its message)."""
+    start = time.perf_counter()
+    try:
+        registered = task.spec.name in controllers.registered()
+        if not registered or controllers.spec(task.spec.name) != task.spec:
+            # A fresh worker knows only the built-in catalog; the task carries its entry.
+            controllers.register(task.spec, overwrite=True)
+        controller = controllers.make(task.spec.name, problem=task.problem, **dict(task.settings))
+        rollout = simulate(
+            controller,
+            problem=task.problem,
+            seed=task.seed,
+            noise=task.noise_mode,
+            noise_scale=task.noise_scale,
+            n_steps=task.n_steps,
+        )
+        metrics = rollout.metrics()
+        steps = None
+        if task.with_steps:
+            steps = rollout.to_frame()
+            keys = [("controller", task.controller), ("scenario", task.scenario)]
+            for position, (name, value) in enumerate([*keys, ("seed", task.seed), *task.tags]):
+                steps.insert(position, name, value)
+        info = {
+            "controller_settings": _controller_settings_record(controller),
+            "setup_info": {k: float(v) for k, v in rollout.setup_info.items()},
+        }
+    except BaseException as exc:
+        if isinstance(exc, KeyboardInterrupt):
+            raise
+        message = f"{type(exc).__name__}: {exc}"
+        tb = traceback.extract_tb(exc.__traceback__)
+        if tb:
+            frame = tb[-1]
+            message += f" (at {Path(frame.filename).name}:{frame.lineno})"
+        return failed_outcome(task, message, time.perf_counter() - start)
+    row = _base_row(task)
+    row.update(status=RUN_OK, error="", wall_time=time.perf_counter() - start, **metrics)
+    return RunOutcome(row=row, steps=steps, info=info)
+
+
+def study_tasks(config: StudyConfig) -> list[RunTask]:
+    """Every run of ``config``, controllers outermost (registration order), then seeds."""
+    scen = scenario(config.scenario)
+    noise_mode = scen.noise_mode or config.noise_mode
+    return [
+        RunTask(
+            spec=controllers.spec(name),
+            settings=freeze_settings(config.controller_settings(name)),
+            scenario=scen.name,
+            problem=scen.problem,
+            noise_mode=noise_mode,
+            noise_scale=scen.noise_scale,
+            seed=seed,
+            n_steps=config.n_steps,
+            with_steps=config.write_steps,
+        )
+        for name in config.controller_names()
+        for seed in config.seeds
+    ]
