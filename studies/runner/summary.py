@@ -19,12 +19,15 @@ SUMMARY_COLUMNS: dict[str, str] = {
     "course_error_trans_mean": "float64",
     "course_error_trans_std": "float64",
     "course_error_rot_mean": "float64",
+    "course_error_rot_std": "float64",
     "aligned_error_trans_mean": "float64",
     "aligned_error_trans_std": "float64",
     "aligned_error_rot_mean": "float64",
     "aligned_error_rot_std": "float64",
     "rms_pos_error_mean": "float64",
+    "rms_pos_error_std": "float64",
     "discounted_cost_mean": "float64",
+    "discounted_cost_std": "float64",
     "collision_steps_total": "int64",
     "max_penetration": "float64",
     "min_clearance": "float64",
@@ -38,11 +41,26 @@ SUMMARY_COLUMNS: dict[str, str] = {
     "solve_time_max": "float64",
     "build_time_median": "float64",
     "iterations_mean": "float64",
+    "iterations_std": "float64",
     "setup_time_mean": "float64",
+    "setup_time_std": "float64",
     "peak_memory_mb_max": "float64",
     "wall_time_mean": "float64",
+    "wall_time_std": "float64",
 }
-"""One row per controller (index), over the seeds of a study."""
+"""One row per controller (index), over the seeds of a study. Every ``_mean`` column has
+its ``_std`` beside it: the sample standard deviation (ddof 1) over the successful runs,
+NaN (not measured) with fewer than two."""
+
+MEAN_COLUMNS: tuple[str, ...] = (
+    "course_error_trans",
+    "course_error_rot",
+    "aligned_error_trans",
+    "aligned_error_rot",
+    "rms_pos_error",
+    "discounted_cost",
+)
+"""Per-run metrics summarised as mean and standard deviation over seeds."""
 
 
 def _pooled(steps: pd.DataFrame, column: str, warm_only: bool) -> dict[str, float]:
@@ -85,15 +103,13 @@ def summarise(
             if values.empty:
                 return math.nan
             if how == "std":
-                return float(values.std(ddof=1)) if len(values) > 1 else 0.0
+                # one run has no spread to measure: NaN, which the report shows as a dash
+                return float(values.std(ddof=1)) if len(values) > 1 else math.nan
             return float(getattr(values, how)())
 
-        for column in ("course_error_trans", "aligned_error_trans", "aligned_error_rot"):
+        for column in MEAN_COLUMNS:
             row[f"{column}_mean"] = stat(column, "mean")
             row[f"{column}_std"] = stat(column, "std")
-        row["course_error_rot_mean"] = stat("course_error_rot", "mean")
-        row["rms_pos_error_mean"] = stat("rms_pos_error", "mean")
-        row["discounted_cost_mean"] = stat("discounted_cost", "mean")
         row["collision_steps_total"] = int(ok["collision_steps"].astype(float).sum())
         row["max_penetration"] = stat("max_penetration", "max")
         row["min_clearance"] = stat("min_clearance", "min")
@@ -119,9 +135,12 @@ def summarise(
                 row[f"{column}_{name}"] = value
         row["build_time_median"] = stat("build_time_median", "median")
         row["iterations_mean"] = stat("iterations_mean", "mean")
+        row["iterations_std"] = stat("iterations_mean", "std")
         row["setup_time_mean"] = stat("setup_time", "mean")
+        row["setup_time_std"] = stat("setup_time", "std")
         row["peak_memory_mb_max"] = stat("peak_memory_mb", "max")
         row["wall_time_mean"] = stat("wall_time", "mean")
+        row["wall_time_std"] = stat("wall_time", "std")
         out.append(row)
     columns = {**{c: "str" for c in by}, **SUMMARY_COLUMNS}
     if not out:
