@@ -277,7 +277,11 @@ def bind(problem: Problem, settings: GPISettings) -> tuple[Problem, GPISettings]
     Returns the problem whose weights the MDP uses (the given one with ``Q``, ``R``, ``q``
     and ``gamma`` replaced where the settings set them) and settings with ``n_t`` filled.
     """
-    period = problem.reference.period
+    period = problem.reference_period
+    if period is None:
+        raise ValueError(
+            "GPI needs a periodic reference (its MDP is time-periodic); this one never repeats"
+        )
     n_t = settings.n_t if settings.n_t is not None else period
     if n_t % period != 0:
         raise ValueError(f"n_t must be a multiple of the reference period {period}, got {n_t}")

@@ -1,13 +1,19 @@
-"""Per-run metrics, as PROBLEM.md's "How results are scored" lists them."""
+"""Per-run metrics, as "How results are scored" in ``docs/problem.md`` lists them.
+
+This module reads an episode through the small :class:`Episode` protocol, so that it
+depends on the model alone (``simulate`` imports it, never the other way round).
+"""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from mpc_zoo.controllers.base import Status
 from mpc_zoo.model import (
+    FloatArray,
+    Problem,
     error_state,
     noise_floor,
     outside_map,
@@ -17,7 +23,31 @@ from mpc_zoo.model import (
 )
 
 if TYPE_CHECKING:
-    from mpc_zoo.simulate import Rollout
+    from mpc_zoo.controllers.base import StepResult
+
+
+class Episode(Protocol):
+    """What :func:`rollout_metrics` reads of an episode (a :class:`~mpc_zoo.simulate.Rollout`)."""
+
+    @property
+    def problem(self) -> Problem: ...
+    @property
+    def noise_mode(self) -> str: ...
+    @property
+    def noise_scale(self) -> float: ...
+    @property
+    def states(self) -> FloatArray: ...
+    @property
+    def references(self) -> FloatArray: ...
+    @property
+    def controls(self) -> FloatArray: ...
+    @property
+    def results(self) -> Sequence[StepResult]: ...
+    @property
+    def setup_info(self) -> Mapping[str, float]: ...
+    @property
+    def n_steps(self) -> int: ...
+
 
 METRIC_COLUMNS: dict[str, str] = {
     "course_error_trans": "float64",
@@ -31,6 +61,7 @@ METRIC_COLUMNS: dict[str, str] = {
     "max_penetration": "float64",
     "min_clearance": "float64",
     "outside_map_steps": "int64",
+    "impossible_state_steps": "int64",
     "controls_outside_u": "int64",
     "n_ok": "int64",
     "n_fallback": "int64",
@@ -43,6 +74,7 @@ METRIC_COLUMNS: dict[str, str] = {
     "solve_time_median": "float64",
     "solve_time_p95": "float64",
     "solve_time_max": "float64",
+    "solver_reported_time_median": "float64",
     "build_time_median": "float64",
     "build_time_total": "float64",
     "iterations_mean": "float64",
@@ -54,8 +86,16 @@ METRIC_COLUMNS: dict[str, str] = {
 """Every metric :func:`rollout_metrics` returns, with its dtype (the study schema)."""
 
 
-def rollout_metrics(rollout: Rollout) -> dict[str, float]:
-    """Compute every metric of :data:`METRIC_COLUMNS` for one rollout."""
+def rollout_metrics(rollout: Episode) -> dict[str, float]:
+    """Compute every metric of :data:`METRIC_COLUMNS` for one rollout.
+
+    ``impossible_state_steps`` counts the steps whose current state the controller
+    flagged (inside an obstacle or outside the map); ``solver_reported_time_median`` is
+    the median of the solver's own reported times (NaN when it reports none), kept apart
+    from the measured spans. ``noise_floor`` is the floor for this run's own length.
+    """
+    from mpc_zoo.controllers.base import Status  # loaded already when a rollout exists
+
     problem = rollout.problem
     n = rollout.n_steps
     states = rollout.states
@@ -78,6 +118,10 @@ def rollout_metrics(rollout: Rollout) -> dict[str, float]:
     solve_times = np.array([r.solve_time for r in rollout.results])
     build_times = np.array([r.build_time for r in rollout.results])
     iterations = np.array([r.iterations for r in rollout.results if r.iterations >= 0])
+    reported_times = np.array(
+        [getattr(r, "solver_reported_time", np.nan) for r in rollout.results], dtype=float
+    )
+    reported_times = reported_times[np.isfinite(reported_times)]
 
     return {
         "course_error_trans": float(course_trans.sum()),
@@ -91,6 +135,9 @@ def rollout_metrics(rollout: Rollout) -> dict[str, float]:
         "max_penetration": float(max(0.0, -clearance.min())),
         "min_clearance": float(clearance.min()),
         "outside_map_steps": int(np.sum(outside_map(problem, nxt))),
+        "impossible_state_steps": int(
+            sum(bool(getattr(r, "state_flag", "")) for r in rollout.results)
+        ),
         "controls_outside_u": int(sum(r.clipped for r in rollout.results)),
         "n_ok": int(sum(s == Status.OK for s in statuses)),
         "n_fallback": int(sum(s == Status.FALLBACK for s in statuses)),
@@ -103,13 +150,16 @@ def rollout_metrics(rollout: Rollout) -> dict[str, float]:
         "solve_time_median": float(np.median(solve_times)),
         "solve_time_p95": float(np.percentile(solve_times, 95)),
         "solve_time_max": float(solve_times.max()),
+        "solver_reported_time_median": float(np.median(reported_times))
+        if reported_times.size
+        else float("nan"),
         "build_time_median": float(np.median(build_times)),
         "build_time_total": float(build_times.sum()),
         "iterations_mean": float(iterations.mean()) if iterations.size else float("nan"),
         "iterations_max": int(iterations.max()) if iterations.size else -1,
         "setup_time": float(rollout.setup_info.get("setup_time", 0.0)),
         "peak_memory_mb": float(rollout.setup_info.get("peak_memory", 0.0)) / 2**20,
-        "noise_floor": noise_floor(problem) * rollout.noise_scale
+        "noise_floor": noise_floor(problem, n) * rollout.noise_scale
         if rollout.noise_mode != "off"
         else 0.0,
     }

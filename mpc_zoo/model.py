@@ -1,9 +1,11 @@
 """The benchmark problem: the single source of truth every controller and study uses.
 
-Everything here follows ``shared/PROBLEM.md``: the Euler-discretised unicycle, the
-Lissajous reference, the two circular obstacles, the error state of eq. (2) and the
-stage cost of eq. (3). Functions are vectorised over leading axes so that the MDP
-builder (GPI) and the metrics use the very same code as the MPC controllers.
+Everything here follows ``docs/problem.md``: the Euler-discretised unicycle, the
+reference (the course's Lissajous by default, any kind of :mod:`mpc_zoo.references`),
+the circular obstacles, the error state and the stage cost. Functions are vectorised
+over leading axes so that the MDP builder (GPI) and the metrics use the very same code
+as the MPC controllers. This module imports numpy and the reference kinds only (no
+pandas, no controller registry), so that workers and tools can load it cheaply.
 """
 
 from __future__ import annotations
@@ -11,11 +13,54 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
+from functools import cached_property
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from mpc_zoo.references import (
+    Circle,
+    Lissajous,
+    Reference,
+    Samples,
+    Waypoints,
+    as_reference,
+    steps_array,
+)
+
+__all__ = [
+    "CONTROL_DIM",
+    "STATE_DIM",
+    "Circle",
+    "FloatArray",
+    "Lissajous",
+    "Obstacle",
+    "Problem",
+    "Reference",
+    "Samples",
+    "Waypoints",
+    "control_cost",
+    "error_state",
+    "error_step",
+    "in_collision",
+    "jacobians",
+    "noise_floor",
+    "obstacle_distances",
+    "outside_map",
+    "reference",
+    "reference_phase",
+    "reference_window",
+    "rollout_nominal",
+    "signed_distance",
+    "stage_cost",
+    "state_cost",
+    "step",
+    "step_casadi",
+    "wrap_angle",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -24,7 +69,7 @@ CONTROL_DIM = 2
 
 
 def wrap_angle(angle: ArrayLike) -> FloatArray:
-    """Wrap an angle to [-pi, pi), the convention of PROBLEM.md."""
+    """Wrap an angle to [-pi, pi), the convention of docs/problem.md."""
     return (np.asarray(angle, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
 
 
@@ -42,28 +87,6 @@ class Obstacle:
         if not math.isfinite(radius) or radius <= 0.0:
             raise ValueError(f"obstacle.radius must be > 0, got {self.radius!r}")
         object.__setattr__(self, "radius", radius)
-
-
-@dataclass(frozen=True)
-class Lissajous:
-    """The Lissajous reference of PROBLEM.md (period ``period`` steps)."""
-
-    amplitude_x: float = 2.0
-    amplitude_y: float = 2.0
-    freq_x: float = 2.0 * math.pi / 50.0
-    freq_y: float = 3.0 * 2.0 * math.pi / 50.0
-    phase_x: float = math.pi / 2.0
-    period: int = 100
-
-    def __post_init__(self) -> None:
-        for name in ("amplitude_x", "amplitude_y", "freq_x", "freq_y", "phase_x"):
-            value = float(getattr(self, name))
-            if not math.isfinite(value):
-                raise ValueError(f"reference.{name} must be finite, got {value!r}")
-            object.__setattr__(self, name, value)
-        if int(self.period) != self.period or self.period <= 0:
-            raise ValueError(f"reference.period must be a positive integer, got {self.period!r}")
-        object.__setattr__(self, "period", int(self.period))
 
 
 def _as_tuple(value: Any, length: int, name: str) -> tuple[float, ...]:
@@ -102,7 +125,8 @@ class Problem:
 
     Frozen and made of tuples, so it is hashable (it keys caches) and picklable (it
     travels to worker processes). ``to_dict``/``from_dict`` give a JSON form.
-    The defaults are the course (seed) values of PROBLEM.md.
+    The defaults are the course (seed) values of ``docs/problem.md``. ``reference`` is
+    any :class:`~mpc_zoo.references.Reference` (or its dict form, with a ``kind`` key).
     """
 
     dt: float = 0.5
@@ -121,7 +145,7 @@ class Problem:
     R: tuple[tuple[float, float], tuple[float, float]] = ((1.0, 0.0), (0.0, 1.0))
     q: float = 1.0
     gamma: float = 0.95
-    reference: Lissajous = field(default_factory=Lissajous)
+    reference: Reference = field(default_factory=Lissajous)
 
     def __post_init__(self) -> None:
         dt = float(self.dt)
@@ -173,10 +197,7 @@ class Problem:
         if not 0.0 < gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
         object.__setattr__(self, "gamma", gamma)
-        if isinstance(self.reference, dict):
-            object.__setattr__(self, "reference", Lissajous(**self.reference))
-        elif not isinstance(self.reference, Lissajous):
-            raise ValueError(f"reference must be a Lissajous, got {self.reference!r}")
+        object.__setattr__(self, "reference", _reference_field(self.reference, dt))
 
     # -- array views -----------------------------------------------------------------
     @property
@@ -216,9 +237,16 @@ class Problem:
         """The control used when a controller has nothing better: stand still."""
         return np.clip(np.zeros(CONTROL_DIM), self.u_lower, self.u_upper)
 
+    @cached_property
+    def reference_period(self) -> int | None:
+        """The reference's period in steps at this ``dt``; None when it never repeats."""
+        return self.reference.period_steps(self.dt)
+
     # -- serialisation -----------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        return json.loads(json.dumps(asdict(self)))
+        data = asdict(self)
+        data["reference"] = self.reference.to_dict()
+        return json.loads(json.dumps(data))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Problem:
@@ -236,26 +264,50 @@ class Problem:
     def with_noise_scale(self, scale: float) -> Problem:
         if scale < 0:
             raise ValueError(f"noise scale must be >= 0, got {scale}")
-        return replace(self, sigma=tuple(scale * s for s in self.sigma))
+        sx, sy, stheta = self.sigma
+        return replace(self, sigma=(scale * sx, scale * sy, scale * stheta))
+
+
+def _reference_field(value: Any, dt: float) -> Reference:
+    """The ``reference`` field as a Reference; an old Lissajous dict may still carry the
+    ``period`` that is now derived, which is accepted only where it agrees."""
+    if (
+        isinstance(value, Mapping)
+        and "period" in value
+        and value.get("kind", "lissajous") == ("lissajous")
+    ):
+        stated = value["period"]
+        value = {k: v for k, v in value.items() if k != "period"}
+        ref = as_reference(value)
+        derived = ref.period_steps(dt)
+        if stated != derived:
+            raise ValueError(
+                f"reference.period is derived from dt and the frequencies ({derived} steps "
+                f"at dt={dt}); drop it, got {stated!r}"
+            )
+        return ref
+    return as_reference(value)
 
 
 # -- reference ---------------------------------------------------------------------------
 def reference(problem: Problem, t: ArrayLike) -> FloatArray:
     """Reference ``(rx, ry, alpha)`` at integer step(s) ``t``; shape ``t.shape + (3,)``."""
-    ref = problem.reference
-    k = np.mod(np.asarray(t), ref.period).astype(float)
-    tau = k * problem.dt
-    rx = ref.amplitude_x * np.sin(ref.freq_x * tau + ref.phase_x)
-    ry = ref.amplitude_y * np.sin(ref.freq_y * tau)
-    vx = ref.amplitude_x * ref.freq_x * np.cos(ref.freq_x * tau + ref.phase_x)
-    vy = ref.amplitude_y * ref.freq_y * np.cos(ref.freq_y * tau)
-    alpha = np.arctan2(vy, vx)
-    return np.stack([rx, ry, alpha], axis=-1)
+    steps = np.asarray(t)
+    if steps.dtype.kind not in "iu":
+        steps = steps_array(steps)
+    return problem.reference.evaluate(steps, problem.dt)
 
 
 def reference_window(problem: Problem, t: int, length: int) -> FloatArray:
     """References ``r_t .. r_{t+length-1}``, shape ``(length, 3)``."""
-    return reference(problem, np.arange(t, t + length))
+    return problem.reference.evaluate(np.arange(t, t + length), problem.dt)
+
+
+def reference_phase(problem: Problem, t: int) -> int:
+    """Step ``t`` reduced modulo the reference period (``t`` itself when aperiodic): the
+    key under which a controller may cache per-step reference data."""
+    period = problem.reference_period
+    return int(t) % period if period is not None else int(t)
 
 
 # -- dynamics ----------------------------------------------------------------------------
@@ -330,7 +382,7 @@ def error_step(
     u: ArrayLike,
     w: ArrayLike | None = None,
 ) -> FloatArray:
-    """The error dynamics of PROBLEM.md eq. (2), angle wrapped; vectorised."""
+    """The error dynamics of docs/problem.md, angle wrapped; vectorised."""
     e = np.asarray(e, dtype=float)
     u = np.asarray(u, dtype=float)
     t = np.asarray(t)
@@ -367,7 +419,7 @@ def control_cost(problem: Problem, u: ArrayLike) -> FloatArray:
 
 
 def stage_cost(problem: Problem, e: ArrayLike, u: ArrayLike) -> FloatArray:
-    """The stage cost ``l(e, u)`` of PROBLEM.md eq. (3), vectorised."""
+    """The stage cost ``l(e, u)`` of docs/problem.md, vectorised."""
     return state_cost(problem, e) + control_cost(problem, u)
 
 
@@ -403,10 +455,12 @@ def outside_map(problem: Problem, p: ArrayLike) -> NDArray[np.bool_]:
     return np.any((p < lo) | (p > hi), axis=-1)
 
 
-def noise_floor(problem: Problem) -> float:
-    """Expected aligned position error over an episode from one step of noise alone.
+def noise_floor(problem: Problem, n_steps: int | None = None) -> float:
+    """Expected aligned position error over ``n_steps`` (default: the problem's episode)
+    from one step of noise alone.
 
-    ``E||w_xy|| = sigma sqrt(pi/2)`` for isotropic 2-D Gaussian noise (PROBLEM.md).
+    ``E||w_xy|| = sigma sqrt(pi/2)`` for isotropic 2-D Gaussian noise (docs/problem.md).
     """
+    steps = problem.n_steps if n_steps is None else int(n_steps)
     sx, sy = problem.sigma[0], problem.sigma[1]
-    return float(problem.n_steps * 0.5 * (sx + sy) * math.sqrt(math.pi / 2.0))
+    return float(steps * 0.5 * (sx + sy) * math.sqrt(math.pi / 2.0))

@@ -16,14 +16,20 @@ Noise modes:
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-import pandas as pd
+from numpy.typing import ArrayLike
 
-from mpc_zoo.controllers.base import Controller, Status, StepResult
+from mpc_zoo.metrics import rollout_metrics
 from mpc_zoo.model import FloatArray, Problem, reference, signed_distance, step, wrap_angle
+
+if TYPE_CHECKING:  # the controller interface and pandas load on use, not on import
+    import pandas as pd
+
+    from mpc_zoo.controllers.base import Controller, StepResult
 
 NoiseMode = Literal["crn", "course", "off"]
 NOISE_MODES: tuple[str, ...] = ("crn", "course", "off")
@@ -73,7 +79,16 @@ class Rollout:
         return int(self.controls.shape[0])
 
     def to_frame(self) -> pd.DataFrame:
-        """One row per step ``t``: the state x_t, the control u_t, what the controller said."""
+        """One row per step ``t``: the state x_t, the control u_t, what the controller said.
+
+        ``state_flag`` is the controller's verdict on x_t ("" when possible, else
+        "in_obstacle" or "outside_map"); ``solver_reported_time`` is the solver's own
+        account of its time, on its own clock (NaN where it reports none).
+        """
+        import pandas as pd
+
+        from mpc_zoo.controllers.base import Status
+
         n = self.n_steps
         nxt = self.states[1 : n + 1]
         ref_next = self.references[1 : n + 1]
@@ -103,13 +118,17 @@ class Rollout:
                 "iterations": np.array([r.iterations for r in self.results], dtype=np.int64),
                 "clipped": np.array([r.clipped for r in self.results], dtype=bool),
                 "solver_status": [r.solver_status for r in self.results],
+                # getattr: results from controllers written before these fields existed
+                "state_flag": [getattr(r, "state_flag", "") for r in self.results],
+                "solver_reported_time": np.array(
+                    [getattr(r, "solver_reported_time", np.nan) for r in self.results],
+                    dtype=np.float64,
+                ),
             }
         )
         return frame
 
     def metrics(self) -> dict[str, float]:
-        from mpc_zoo.metrics import rollout_metrics
-
         return rollout_metrics(self)
 
 
@@ -161,7 +180,9 @@ def simulate(
 
 
 def course_loop(
-    controller: object, problem: Problem | None = None, seed: int = 10
+    controller: Callable[[int, FloatArray, FloatArray], ArrayLike],
+    problem: Problem | None = None,
+    seed: int = 10,
 ) -> tuple[float, float]:
     """The public course loop, verbatim in structure: a callable
     ``controller(t, cur_state, cur_ref) -> (v, omega)``, the course's global-state noise,
@@ -174,7 +195,7 @@ def course_loop(
     error_rot = 0.0
     for t in range(problem.n_steps):
         cur_ref = reference(problem, t)
-        control = np.asarray(controller(t, cur_state, cur_ref), dtype=float)  # type: ignore[operator]
+        control = np.asarray(controller(t, cur_state, cur_ref), dtype=np.float64)
         w_xy = np.random.normal(0.0, sx, 2)  # noqa: NPY002
         w_theta = np.random.normal(0.0, sth, 1)  # noqa: NPY002
         cur_state = step(problem, cur_state, control, np.concatenate([w_xy, w_theta]))

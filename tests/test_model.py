@@ -143,3 +143,21 @@ def test_problem_hashable_and_serialisable(problem):
 def test_validation_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
         Problem(**kwargs)
+
+
+def test_importing_the_model_loads_neither_pandas_nor_the_controllers():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, mpc_zoo.model; "
+        "heavy = [m for m in ('pandas', 'mpc_zoo.controllers', 'casadi') if m in sys.modules]; "
+        "print(','.join(heavy))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""
+
+
+def test_noise_floor_scales_with_the_episode_length(problem):
+    assert model.noise_floor(problem) == pytest.approx(240 * 0.04 * math.sqrt(math.pi / 2))
+    assert model.noise_floor(problem, 40) == pytest.approx(model.noise_floor(problem) / 6)

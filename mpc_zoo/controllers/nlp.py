@@ -55,6 +55,7 @@ from mpc_zoo.model import (
     STATE_DIM,
     FloatArray,
     Problem,
+    reference_phase,
     step_casadi,
 )
 
@@ -471,11 +472,11 @@ class NLPController(Controller):
                 f"{self.solver_options} and jit={self.jit}: {exc}"
             ) from exc
         self._built = built
-        # The reference is periodic: one period (plus a horizon) of it, flattened, gives
-        # every step's parameter window by slicing.
+        # A periodic reference: one period (plus a horizon) of it, flattened, gives every
+        # step's parameter window by slicing; an aperiodic one is tabulated over the episode.
         T = self.settings.horizon
-        period = self.problem.reference.period
-        table = cec.horizon_references(self.problem, 0, period + T)
+        cycle = self.problem.reference_period or self.problem.n_steps
+        table = cec.horizon_references(self.problem, 0, cycle + T)
         self._reference_table = np.ascontiguousarray(table.ravel())
         self.setup_info["setup_time"] = built.build_time
         self.setup_info["n_variables"] = float(built.layout.n_w)
@@ -519,8 +520,11 @@ class NLPController(Controller):
 
     def _reference_params(self, t: int) -> FloatArray:
         """r_{t+1} .. r_{t+T}, flattened: the same values as cec.horizon_references."""
-        start = STATE_DIM * (t % self.problem.reference.period + 1)
-        return self._reference_table[start : start + STATE_DIM * self.settings.horizon]
+        start = STATE_DIM * (reference_phase(self.problem, t) + 1)
+        window = self._reference_table[start : start + STATE_DIM * self.settings.horizon]
+        if window.size < STATE_DIM * self.settings.horizon:  # aperiodic, past the episode
+            return cec.horizon_references(self.problem, t, self.settings.horizon)[1:].ravel()
+        return window
 
     @property
     def solver_function(self) -> Any:
