@@ -32,6 +32,8 @@ SUMMARY_COLUMNS: dict[str, str] = {
     "max_penetration": "float64",
     "min_clearance": "float64",
     "outside_map_steps_total": "int64",
+    # float: NaN where no run recorded it (a run table from before the column existed)
+    "impossible_state_steps_total": "float64",
     "step_time_first_median": "float64",
     "step_time_median": "float64",
     "step_time_p95": "float64",
@@ -39,6 +41,7 @@ SUMMARY_COLUMNS: dict[str, str] = {
     "solve_time_median": "float64",
     "solve_time_p95": "float64",
     "solve_time_max": "float64",
+    "solver_reported_time_median": "float64",
     "build_time_median": "float64",
     "iterations_mean": "float64",
     "iterations_std": "float64",
@@ -73,6 +76,15 @@ def _pooled(steps: pd.DataFrame, column: str, warm_only: bool) -> dict[str, floa
         "p95": float(np.percentile(values, 95)),
         "max": float(values.max()),
     }
+
+
+def _total_if_recorded(ok: pd.DataFrame, column: str) -> float:
+    """The column's sum over the runs that recorded it; NaN (not measured) when none did,
+    as in a run table written before the column existed."""
+    if column not in ok:
+        return math.nan
+    values = ok[column].astype(float).dropna()
+    return float(values.sum()) if not values.empty else math.nan
 
 
 def summarise(
@@ -114,6 +126,7 @@ def summarise(
         row["max_penetration"] = stat("max_penetration", "max")
         row["min_clearance"] = stat("min_clearance", "min")
         row["outside_map_steps_total"] = int(ok["outside_map_steps"].astype(float).sum())
+        row["impossible_state_steps_total"] = _total_if_recorded(ok, "impossible_state_steps")
         row["step_time_first_median"] = stat("step_time_first", "median")
         mine = None
         if steps is not None and not steps.empty:
@@ -133,6 +146,12 @@ def summarise(
                 }
             for name, value in pooled.items():
                 row[f"{column}_{name}"] = value
+        # the solver's own clock, kept apart from the measured spans (NaN: none reported)
+        row["solver_reported_time_median"] = (
+            stat("solver_reported_time_median", "median")
+            if "solver_reported_time_median" in ok
+            else math.nan
+        )
         row["build_time_median"] = stat("build_time_median", "median")
         row["iterations_mean"] = stat("iterations_mean", "mean")
         row["iterations_std"] = stat("iterations_mean", "std")
