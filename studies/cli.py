@@ -1,19 +1,46 @@
-"""What every study command line shares: the argument readers and the usage error.
+"""What every study command line shares: the argument readers, the usage error, the
+checks made before the first run and the study folder's life cycle.
 
 A user's mistake is a :class:`UsageError`: the CLIs print it as one line and exit 2,
-before any run starts.
+before any run starts. Exit codes of every study CLI: 0 done (some runs may have
+failed: a line says how many), 1 every run failed, 2 bad arguments, 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import logging
 import os
-from collections.abc import Sequence
-from typing import Any
+import re
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+import pandas as pd
 
 import mpc_zoo.controllers as controllers
-from studies.runner import DASK_INSTALL_HINT, EXECUTORS, dask_available
+from studies.runner import (
+    DASK_INSTALL_HINT,
+    DEFAULT_OUT_ROOT,
+    EXECUTORS,
+    RUN_FAILED,
+    RunStore,
+    RunTask,
+    SchedulerUnreachable,
+    SettingsError,
+    StudyConfig,
+    StudyFolder,
+    StudyFolderError,
+    check_scheduler,
+    check_settings,
+    check_writable,
+    dask_available,
+    preset_names,
+    takes_preset,
+)
+from studies.runner.folder import PARTIAL_SUFFIX
 
 DEFAULT_RUN_TIMEOUT_S = 1800.0
 
@@ -22,15 +49,26 @@ class UsageError(ValueError):
     """Bad command-line input: reported with exit code 2."""
 
 
+def _seed(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"{text.strip()!r} is not a seed (write e.g. 0-9 or 3,5,8)") from None
+
+
 def parse_seeds(text: str) -> list[int]:
-    """``"0-19"``, ``"3,5,8"`` or ``"10"`` to a list of seeds."""
+    """``"0-19"``, ``"3,5,8"`` or ``"10"`` to a list of seeds; a ValueError that says
+    what is wrong (not a number, a reversed range) otherwise."""
     seeds: list[int] = []
     for part in text.split(","):
         if "-" in part.strip()[1:]:
-            lo, hi = part.split("-", 1)
-            seeds.extend(range(int(lo), int(hi) + 1))
+            lo_text, hi_text = part.strip().split("-", 1)
+            lo, hi = _seed(lo_text), _seed(hi_text)
+            if hi < lo:
+                raise ValueError(f"the range {lo}-{hi} is reversed (did you mean {hi}-{lo}?)")
+            seeds.extend(range(lo, hi + 1))
         else:
-            seeds.append(int(part))
+            seeds.append(_seed(part))
     return seeds
 
 
@@ -39,7 +77,7 @@ def seeds_from_arg(text: str) -> list[int]:
     try:
         return parse_seeds(text)
     except ValueError as exc:
-        raise UsageError(f"--seeds: cannot read {text!r} ({exc})") from exc
+        raise UsageError(f"--seeds {text}: {exc}") from None
 
 
 def parse_value(text: str) -> Any:
@@ -141,3 +179,147 @@ def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
         default=DEFAULT_RUN_TIMEOUT_S,
         help="seconds after which a dask run is recorded failed (default %(default)g)",
     )
+
+
+class StudyArgumentParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line (the message and where to look),
+    not the usage block: every study CLI speaks in one-line errors."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def configure_logging() -> None:
+    """The runner's warnings (damaged files on resume) as one ``warning:`` line each."""
+    logger = logging.getLogger("studies.runner")
+    if not any(getattr(h, "_study_cli", False) for h in logger.handlers):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("warning: %(message)s"))
+        handler._study_cli = True  # type: ignore[attr-defined]
+        logger.addHandler(handler)
+        logger.propagate = False
+
+
+def add_folder_arguments(parser: argparse.ArgumentParser, default_name: str) -> None:
+    """Where a study's folder goes and what may happen to one already there."""
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path(DEFAULT_OUT_ROOT),
+        help=f"output root (default {DEFAULT_OUT_ROOT}/, git-ignored; the committed "
+        "reference results are written with --out results)",
+    )
+    parser.add_argument(
+        "--name", default=None, help=f"the study's folder under --out (default {default_name})"
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue this study: run only the runs missing from its folder",
+    )
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="replace a folder that holds a different study",
+    )
+
+
+def check_name(name: str) -> str:
+    if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", name) or name.endswith(
+        (PARTIAL_SUFFIX, ".old")
+    ):
+        raise UsageError(f"--name {name!r}: use letters, digits, '_', '.', '-' only")
+    return name
+
+
+def open_folder(
+    config: StudyConfig,
+    resume: bool,
+    force: bool,
+    extra_identity: Mapping[str, Any] | None = None,
+) -> StudyFolder:
+    """The study's folder, checked (another study there is refused) and prepared; its
+    work folder is ``folder.partial``."""
+    folder = StudyFolder(config.out_dir, config.name)
+    try:
+        folder.open(
+            {**config.identity(), **dict(extra_identity or {})},
+            execution=config.execution(),
+            resume=resume,
+            force=force,
+        )
+    except StudyFolderError as exc:
+        raise UsageError(str(exc)) from None
+    return folder
+
+
+def check_before_running(
+    config: StudyConfig, tasks: Sequence[RunTask], writes: bool = True
+) -> None:
+    """Everything that can be checked before the first run: the output root (when the
+    study ``writes``), the settings each controller gets, the dask scheduler."""
+    try:
+        check_settings(tasks)
+    except SettingsError as exc:
+        raise UsageError(str(exc)) from None
+    if config.executor == "dask" and config.dask_scheduler is not None:
+        try:
+            check_scheduler(config.dask_scheduler)
+        except (ValueError, SchedulerUnreachable) as exc:
+            raise UsageError(str(exc)) from None
+    if writes:  # last: it creates the output root when all else is right
+        try:
+            check_writable(config.out_dir)
+        except StudyFolderError as exc:
+            raise UsageError(str(exc)) from None
+
+
+def preset_receivers(names: Sequence[str], preset: str | None) -> list[str]:
+    """The controllers a study's ``--preset`` goes to; a name none knows is a
+    :class:`UsageError`, and the CLI tells which controllers got it when not all did."""
+    if preset is None:
+        return []
+    receivers = [n for n in names if takes_preset(n, preset)]
+    if not receivers:
+        known = sorted({p for n in names for p in (preset_names(n) or ())})
+        raise UsageError(
+            f"--preset {preset!r}: no controller of this study knows it"
+            + (f"; presets: {', '.join(known)}" if known else "")
+        )
+    if len(receivers) < len(names):
+        print(
+            f"preset {preset!r} given to {', '.join(receivers)}; the others keep their default",
+            file=sys.stderr,
+        )
+    return receivers
+
+
+def failure_verdict(runs: pd.DataFrame) -> int:
+    """Print what failed; the exit status: 1 when every run failed, else 0."""
+    failed = runs[runs["status"] == RUN_FAILED]
+    if failed.empty:
+        return 0
+    first = failed.iloc[0]
+    where = f"{first['controller']} seed {first['seed']}: {first['error']}"
+    if len(failed) == len(runs):
+        print(f"all {len(runs)} runs failed, first: {where}", file=sys.stderr)
+        return 1
+    print(f"{len(failed)} of {len(runs)} runs failed, first: {where}", file=sys.stderr)
+    return 0
+
+
+def interrupted(store: RunStore | None) -> int:
+    """Say what an interrupted study kept; the exit status 130 (SIGINT)."""
+    if store is None:
+        print("interrupted; nothing was written", file=sys.stderr)
+    else:
+        try:
+            kept = len(store.load_runs())
+        except Exception:  # whatever the tables hold, the message must come out
+            kept = 0
+        print(
+            f"interrupted: {kept} run(s) kept in {store.directory}; "
+            "continue with --resume (the previous results are untouched)",
+            file=sys.stderr,
+        )
+    return 130

@@ -6,10 +6,17 @@
     python -m studies.solver_shootout --resume         # finish an interrupted study
     python -m studies.solver_shootout --list           # controllers and scenarios
 
-Writes ``<out>/solver_shootout_runs.csv`` (one row per run, appended as runs finish),
-``<out>/solver_shootout_steps.parquet`` (one row per step), ``..._summary.csv``, the
-figures (PNG and PDF) and the report ``<out>/solver_shootout.md``.
-Exit codes: 0 done (failed runs are rows in the table, not an error), 2 bad arguments.
+Each study has its own folder ``<out>/<name>/`` (``--out`` defaults to the git-ignored
+``runs/``; ``--name`` to ``solver_shootout-<scenario>``) holding ``manifest.json`` (the
+study's config), ``runs.csv`` (one row per run, appended as runs finish),
+``steps.parquet`` (one row per step), ``summary.csv``, the figures (PNG and PDF) and the
+report ``report.md``. The work happens in ``<name>.partial/``, swapped in only when the
+study has finished: an interrupted study leaves the previous results whole, and
+``--resume`` continues it. A folder holding a different study is refused unless
+``--force``.
+
+Exit codes: 0 done (a line says how many runs failed, if any), 1 every run failed,
+2 bad arguments (nothing run), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -26,10 +33,19 @@ from mpc_zoo.model import noise_floor
 from mpc_zoo.simulate import NOISE_MODES
 from studies import plots
 from studies.cli import (
+    StudyArgumentParser,
     UsageError,
     add_execution_arguments,
+    add_folder_arguments,
+    check_before_running,
     check_controllers,
+    check_name,
+    configure_logging,
+    failure_verdict,
+    interrupted,
+    open_folder,
     parse_controller_settings,
+    preset_receivers,
     resolve_executor,
     seeds_from_arg,
     split_names,
@@ -40,12 +56,23 @@ from studies.runner import (
     RunStore,
     StudyConfig,
     StudyResult,
+    default_study_name,
     run_study,
     scenario,
+    study_tasks,
 )
 
 QUICK_SEEDS = (0, 1)
 QUICK_STEPS = 40
+NOISE_MODE_SENTENCES = {
+    "crn": "common random numbers: each seed's whole noise sequence is drawn up front, so "
+    "every controller meets the same noise",
+    "course": "drawn as the public course loop did: np.random.seed(seed), then one draw per "
+    "step; every controller meets the same noise, from the course's stream",
+    "off": "no motion noise",
+}
+SUMMARY_FILE = "summary.csv"
+REPORT_FILE = "report.md"
 
 
 def listing() -> str:
@@ -62,11 +89,11 @@ def listing() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = StudyArgumentParser(
         prog="python -m studies.solver_shootout",
         description="Run every controller on the same seeds and write tables, figures and a "
         "Markdown report.",
-        epilog="Exit codes: 0 done, 2 bad arguments.",
+        epilog="Exit codes: 0 done, 1 every run failed, 2 bad arguments, 130 interrupted.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
@@ -79,16 +106,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scenario", default="course", help=f"one of {', '.join(SCENARIOS)}")
     parser.add_argument("--noise", default="crn", choices=NOISE_MODES, help="noise mode")
     parser.add_argument("--steps", type=int, default=None, help="episode length (default 240)")
-    parser.add_argument("--out", type=Path, default=None, help="output folder (default results)")
+    add_folder_arguments(parser, default_name="solver_shootout-<scenario>")
     add_execution_arguments(parser)
     parser.add_argument(
         "--quick",
         action="store_true",
         help=f"smoke run: seeds {QUICK_SEEDS[0]}-{QUICK_SEEDS[-1]}, {QUICK_STEPS} steps, "
-        "output in <out>/quick",
-    )
-    parser.add_argument(
-        "--resume", action="store_true", help="run only runs missing from the table"
+        "in its own folder (<name>-quick)",
     )
     parser.add_argument(
         "--retry-failed", action="store_true", help="with --resume: rerun failed runs too"
@@ -104,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--preset",
         default=None,
-        help="CEC settings preset (seed or tuned) for every controller that takes one",
+        help="settings preset (e.g. seed or tuned) for every controller whose family knows it",
     )
     parser.add_argument("--plot-seed", type=int, default=None, help="seed of the trajectory plot")
     parser.add_argument(
@@ -132,22 +156,18 @@ def config_from_args(args: argparse.Namespace) -> StudyConfig:
     try:
         scenario(args.scenario)
     except ValueError as exc:
-        raise UsageError(str(exc)) from exc
+        raise UsageError(str(exc)) from None
     executor = resolve_executor(args.executor, args.jobs)
-    if args.preset is not None:
-        from mpc_zoo.cec import PRESETS
-
-        if args.preset not in PRESETS:
-            raise UsageError(f"unknown preset {args.preset!r}; presets: {', '.join(PRESETS)}")
     chosen = names if names is not None else controllers.available()
+    preset_receivers(chosen, args.preset)
     settings = parse_controller_settings(args.set, allowed=chosen)
     if args.resume is False and args.retry_failed:
         raise UsageError("--retry-failed only makes sense with --resume")
-    out = args.out if args.out is not None else Path("results")
-    if args.quick:
-        out = out / "quick"
+    name = args.name or default_study_name("solver_shootout", args.scenario, args.noise)
+    if args.quick and args.name is None:
+        name += "-quick"
     try:
-        return StudyConfig(
+        config = StudyConfig(
             controllers=tuple(names) if names is not None else None,
             seeds=tuple(seeds) if seeds is not None else tuple(range(10)),
             scenario=args.scenario,
@@ -157,12 +177,29 @@ def config_from_args(args: argparse.Namespace) -> StudyConfig:
             preset=args.preset,
             executor=executor,
             jobs=args.jobs,
-            out_dir=out,
+            out_dir=args.out,
+            name=check_name(name),
+            kind="solver_shootout",
             run_timeout_s=args.run_timeout,
             dask_scheduler=args.dask_scheduler,
         )
     except ValueError as exc:
-        raise UsageError(str(exc)) from exc
+        raise UsageError(str(exc)) from None
+    if args.plot_seed is not None and args.plot_seed not in config.seeds:
+        raise UsageError(
+            f"--plot-seed {args.plot_seed} is not one of this study's seeds "
+            f"({seeds_label(config.seeds)})"
+        )
+    if args.gif and args.gif not in config.controller_names():
+        raise UsageError(f"--gif {args.gif!r} is not one of this study's controllers")
+    return config
+
+
+def seeds_label(seeds: Sequence[int]) -> str:
+    contiguous = list(seeds) == list(range(seeds[0], seeds[0] + len(seeds)))
+    if contiguous and len(seeds) > 2:
+        return f"{seeds[0]}-{seeds[-1]}"
+    return ", ".join(str(s) for s in seeds)
 
 
 def config_lines(config: StudyConfig, result: StudyResult) -> list[str]:
@@ -170,7 +207,7 @@ def config_lines(config: StudyConfig, result: StudyResult) -> list[str]:
     noise_mode = scen.noise_mode or config.noise_mode
     return [
         f"scenario `{scen.name}`: {scen.description} (plant noise scale {scen.noise_scale:g})",
-        f"noise mode `{noise_mode}` (crn: every controller meets the same noise per seed)",
+        f"noise mode `{noise_mode}` ({NOISE_MODE_SENTENCES[noise_mode]})",
         f"seeds {', '.join(str(s) for s in config.seeds)}; {config.steps()} steps per episode "
         f"(dt = {scen.problem.dt:g} s)",
         f"controllers: {', '.join(f'`{n}`' for n in dict.fromkeys(result.runs['controller']))}",
@@ -184,7 +221,6 @@ def config_lines(config: StudyConfig, result: StudyResult) -> list[str]:
 def write_outputs(
     result: StudyResult,
     out_dir: Path,
-    name: str = "solver_shootout",
     make_plots: bool = True,
     plot_seed: int | None = None,
     gif: str | None = None,
@@ -197,7 +233,7 @@ def write_outputs(
     summary = result.summary()
     out_dir.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
-    summary_path = out_dir / f"{name}_summary.csv"
+    summary_path = out_dir / SUMMARY_FILE
     summary.to_csv(summary_path)
     written["summary"] = summary_path
     figures: dict[str, Path] = {}
@@ -208,7 +244,7 @@ def write_outputs(
         if seed not in set(ok_steps["seed"]):
             seed = int(sorted(ok_steps["seed"].unique())[0])
         figures[f"Trajectories, seed {seed}"] = plots.plot_trajectories(
-            ok_steps, problem, out_dir, seed=seed, order=order, stem=f"{name}_trajectories"
+            ok_steps, problem, out_dir, seed=seed, order=order, stem="trajectories"
         )[0]
         figures["Position error over time"] = plots.plot_position_error(
             ok_steps,
@@ -216,24 +252,24 @@ def write_outputs(
             out_dir,
             order=order,
             noise_scale=0.0 if noise_off else scen.noise_scale,
-            stem=f"{name}_position_error",
+            stem="position_error",
         )[0]
         figures["Step and solve time distributions"] = plots.plot_time_distributions(
-            ok_steps, out_dir, order=order, stem=f"{name}_step_times"
+            ok_steps, out_dir, order=order, stem="step_times"
         )[0]
         floor = 0.0 if noise_off else noise_floor(problem) * scen.noise_scale
         figures["Aligned error against median step time"] = plots.plot_error_vs_time(
-            result.runs, summary, out_dir, floor=floor, stem=f"{name}_error_vs_time"
+            result.runs, summary, out_dir, floor=floor, stem="error_vs_time"
         )[0]
         if gif is not None:
             target = gif or order[0]
             if target not in set(ok_steps["controller"]):
                 raise UsageError(f"--gif: no steps of controller {target!r} in this study")
-            gif_path = out_dir / f"{name}_{target}_seed{seed}.gif"
+            gif_path = out_dir / f"{target}_seed{seed}.gif"
             plots.animate_rollout(ok_steps, problem, gif_path, target, seed)
             figures[f"Animation: {target}, seed {seed}"] = gif_path
     written.update({f"figure:{k}": v for k, v in figures.items()})
-    report_path = out_dir / f"{name}.md"
+    report_path = out_dir / REPORT_FILE
     write_report(
         report_path,
         title="mpc_zoo solver shootout",
@@ -254,39 +290,44 @@ def write_outputs(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    configure_logging()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.list:
         print(listing())
         return 0
+    store: RunStore | None = None
     try:
         config = config_from_args(args)
-        if args.gif:
-            chosen = config.controller_names()
-            if args.gif not in chosen:
-                raise UsageError(f"--gif {args.gif!r} is not one of this study's controllers")
+        check_before_running(config, study_tasks(config))
+        folder = open_folder(config, resume=args.resume, force=args.force)
     except UsageError as exc:
-        parser.error(str(exc))  # exits 2 with the usage line and the message
+        parser.error(str(exc))  # one line, exit 2
+    except KeyboardInterrupt:
+        return interrupted(None)
     start = time.perf_counter()
-    store = RunStore(config.out_dir, config.name, write_steps=config.write_steps)
-    result = run_study(
-        config, store=store, resume=args.resume, retry_failed=args.retry_failed, progress=True
-    )
-    written = write_outputs(
-        result,
-        config.out_dir,
-        name=config.name,
-        make_plots=not args.no_plots,
-        plot_seed=args.plot_seed,
-        gif=args.gif,
-    )
+    store = RunStore(folder.partial, write_steps=config.write_steps)
+    try:
+        result = run_study(
+            config, store=store, resume=args.resume, retry_failed=args.retry_failed, progress=True
+        )
+        written = write_outputs(
+            result,
+            folder.partial,
+            make_plots=not args.no_plots,
+            plot_seed=args.plot_seed,
+            gif=args.gif,
+        )
+    except KeyboardInterrupt:
+        return interrupted(store)
+    published = folder.publish()
     failed = int((result.runs["status"] == "failed").sum())
     print(
         f"{len(result.runs)} runs ({result.new_runs} new, {failed} failed) in "
-        f"{time.perf_counter() - start:.1f} s; tables {store.runs_path}, {store.steps_path}; "
-        f"report {written['report']}"
+        f"{time.perf_counter() - start:.1f} s; study folder {published}; "
+        f"report {published / written['report'].name}"
     )
-    return 0
+    return failure_verdict(result.runs)
 
 
 if __name__ == "__main__":

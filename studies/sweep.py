@@ -14,14 +14,18 @@ Every combination of the grids is run for every controller and seed. Keys:
 * ``preset``: the CEC settings preset (``seed`` or ``tuned``);
 * anything else: a keyword setting of the controllers (for CEC controllers any
   ``mpc_zoo.cec.CECSettings`` field, e.g. ``horizon``, ``terminal_weight``, ``margin``).
-  A setting a controller does not take makes its runs failed rows naming the setting.
+  Every grid point is checked against the controllers before the first run: a setting
+  a controller does not take, or a value it rejects, stops the sweep (exit 2).
 
-Writes ``<out>/sweep_<name>_runs.csv`` (one row per run, with a ``variant`` column and one
-column per swept setting, appended as runs finish), ``<out>/sweep_<name>_summary.csv``
-and the figure ``<out>/sweep_<name>.png`` / ``.pdf``: aligned error and step time
-against each swept setting. ``--resume`` runs only the missing runs. The executors are
-the shootout's (serial, process, dask; ``--dask-scheduler tcp://host:port`` for an
-existing cluster). Exit codes: 0 done, 2 bad arguments.
+The sweep has its own folder ``<out>/<name>/`` (``--out`` defaults to the git-ignored
+``runs/``; the name to ``sweep-<controllers>_<keys>-<scenario>``) holding
+``manifest.json``, ``runs.csv`` (one row per run, with a ``variant`` column and one
+column per swept setting, appended as runs finish), ``summary.csv`` and the figure
+``sweep.png`` / ``.pdf``: aligned error and step time against each swept setting. It is
+published only when the sweep has finished; ``--resume`` runs only the missing runs, and
+a folder holding another study is refused unless ``--force``. The executors are the
+shootout's (serial, process, dask; ``--dask-scheduler tcp://host:port`` for an existing
+cluster). Exit codes: 0 done, 1 every run failed, 2 bad arguments, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -42,11 +46,20 @@ import mpc_zoo.controllers as controllers
 from mpc_zoo.simulate import NOISE_MODES
 from studies import plots
 from studies.cli import (
+    StudyArgumentParser,
     UsageError,
     add_execution_arguments,
+    add_folder_arguments,
+    check_before_running,
     check_controllers,
+    check_name,
+    configure_logging,
+    failure_verdict,
+    interrupted,
+    open_folder,
     parse_controller_settings,
     parse_value,
+    preset_receivers,
     resolve_executor,
     seeds_from_arg,
     split_names,
@@ -63,6 +76,8 @@ from studies.runner import (
     summarise,
 )
 
+SUMMARY_FILE = "summary.csv"
+FIGURE_STEM = "sweep"
 SCENARIO_KEYS = ("noise_scale",)
 """Grid keys that change the scenario rather than the controller."""
 
@@ -232,7 +247,7 @@ def plot_sweep(
                     axes[1, column].plot(x, solve, ls=":", marker=marker, ms=3, color=color)
             for row in range(2):
                 ax = axes[row, column]
-                ax.set_xlabel(key)
+                ax.set_xlabel(axis_label(key))
                 if not numeric:
                     ax.set_xticks(range(len(values)), [str(v) for v in values])
             axes[0, column].set_ylabel("aligned position error, sum [m]")
@@ -250,6 +265,25 @@ def plot_sweep(
         return plots.save(fig, out_dir, stem)
 
 
+SETTING_UNITS: dict[str, str] = {
+    "horizon": "steps",
+    "noise_scale": "x the course's sigma",
+    "margin": "m",
+    "map_margin": "m",
+    "margin_sigmas": "sigma",
+    "margin_growth_steps": "steps",
+    "gamma": "1",
+    "terminal_weight": "1",
+    "q": "1",
+}
+"""The unit of a swept setting on the figure's axis (a setting not listed shows none)."""
+
+
+def axis_label(key: str) -> str:
+    unit = SETTING_UNITS.get(key)
+    return f"{key} [{unit}]" if unit else key
+
+
 def plt_context() -> Any:
     import matplotlib.pyplot as plt
 
@@ -261,7 +295,7 @@ def default_name(names: Sequence[str], grid: Mapping[str, Any]) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = StudyArgumentParser(
         prog="python -m studies.sweep",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -287,16 +321,15 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="CONTROLLER:KEY=VALUE",
         help="fixed settings for one controller",
     )
-    parser.add_argument("--preset", default=None, help="fixed CEC preset (unless swept)")
-    parser.add_argument("--out", type=Path, default=Path("results"), help="output folder")
-    parser.add_argument("--name", default=None, help="file stem: sweep_<name>_runs.csv")
+    parser.add_argument("--preset", default=None, help="fixed settings preset (unless swept)")
+    add_folder_arguments(parser, default_name="sweep-<controllers>_<keys>-<scenario>")
     add_execution_arguments(parser)
-    parser.add_argument("--resume", action="store_true", help="run only missing runs")
     parser.add_argument("--no-plots", action="store_true")
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    configure_logging()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -306,7 +339,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         seeds = seeds_from_arg(args.seeds)
         executor = resolve_executor(args.executor, args.jobs)
         settings = parse_controller_settings(args.set, allowed=names, scope="sweep")
-        name = args.name or default_name(names, grid)
+        if "preset" not in grid:
+            preset_receivers(names, args.preset)
+        name = args.name or f"sweep-{default_name(names, grid)}-{args.scenario}"
         config = StudyConfig(
             controllers=tuple(names),
             seeds=tuple(seeds),
@@ -318,39 +353,51 @@ def main(argv: Sequence[str] | None = None) -> int:
             executor=executor,
             jobs=args.jobs,
             out_dir=args.out,
-            name=f"sweep_{name}",
+            name=check_name(name),
+            kind="sweep",
             write_steps=False,
             run_timeout_s=args.run_timeout,
             dask_scheduler=args.dask_scheduler,
         )
         tasks, tag_schema = sweep_tasks(config, grid)
+        check_before_running(config, tasks)
+        folder = open_folder(
+            config, resume=args.resume, force=args.force, extra_identity={"grid": grid}
+        )
     except (UsageError, ValueError) as exc:
         parser.error(str(exc))
+    except KeyboardInterrupt:
+        return interrupted(None)
     start = time.perf_counter()
-    store = RunStore(config.out_dir, config.name, tags=tag_schema, write_steps=False)
-    runs, _, _, n_new = run_tasks(
-        tasks, config, store=store, resume=args.resume, progress=True, schema_tags=tag_schema
-    )
-    summary = sweep_summary(runs, grid)
-    summary_path = config.out_dir / f"{config.name}_summary.csv"
-    summary.to_csv(summary_path)
-    figure = None
-    if not args.no_plots and summary["aligned_error_trans_mean"].notna().any():
-        figure = plot_sweep(summary, grid, config.out_dir, config.name)[0]
-    failed = runs[runs["status"] == "failed"]
+    store = RunStore(folder.partial, tags=tag_schema, write_steps=False)
+    try:
+        runs, _, _, n_new = run_tasks(
+            tasks, config, store=store, resume=args.resume, progress=True, schema_tags=tag_schema
+        )
+        summary = sweep_summary(runs, grid)
+        summary.to_csv(folder.partial / SUMMARY_FILE)
+        figure = None
+        if not args.no_plots and summary["aligned_error_trans_mean"].notna().any():
+            figure = plot_sweep(summary, grid, folder.partial, FIGURE_STEM)[0]
+    except KeyboardInterrupt:
+        return interrupted(store)
+    published = folder.publish()
     columns = ["aligned_error_trans_mean", "aligned_error_trans_std", "step_time_median"]
     columns += ["solve_time_median", "collision_steps_total", "failed_runs"]
+    shown = summary[columns].copy()
+    for column in ("step_time_median", "solve_time_median"):
+        shown[column] *= 1e3
+    shown = shown.rename(
+        columns={c: f"{c} [ms]" for c in ("step_time_median", "solve_time_median")}
+    )
     with pd.option_context("display.width", 200, "display.max_columns", 20):
-        print(summary[columns].to_string(float_format=lambda v: f"{v:.4g}"))
-    if not failed.empty:
-        print(f"{len(failed)} failed run(s); first error: {failed['error'].iloc[0]}")
+        print(shown.to_string(float_format=lambda v: f"{v:.4g}"))
     elapsed = time.perf_counter() - start
     print(
         f"{len(runs)} runs ({n_new} new) in {elapsed:.1f} s with executor {executor}; "
-        f"table {store.runs_path}; summary {summary_path}"
-        + (f"; figure {figure}" if figure else "")
+        f"study folder {published}" + (f"; figure {published / figure.name}" if figure else "")
     )
-    return 0
+    return failure_verdict(runs)
 
 
 if __name__ == "__main__":

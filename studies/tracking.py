@@ -5,19 +5,32 @@ zero steps inside an obstacle") comes from here::
 
     python -m studies.tracking nlp-ipopt rti-osqp --seeds 0-19
     python -m studies.tracking gpi-lookahead --seeds 0-19 --set preset=fine
+
+It prints a table and keeps none: nothing is written, so there is nothing to resume.
+Exit codes: 0 done, 1 every run failed, 2 bad arguments, 130 interrupted.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 from typing import Any
 
 import pandas as pd
 
 from mpc_zoo.simulate import NOISE_MODES
-from studies.cli import parse_seeds, parse_settings
-from studies.runner import StudyConfig, run_study
+from studies.cli import (
+    StudyArgumentParser,
+    UsageError,
+    check_before_running,
+    check_controllers,
+    failure_verdict,
+    interrupted,
+    parse_settings,
+    resolve_executor,
+    seeds_from_arg,
+    split_names,
+)
+from studies.runner import StudyConfig, run_study, study_tasks
 
 REPORTED = [
     "aligned_error_trans",
@@ -39,48 +52,93 @@ def evaluate(
     noise: str = "crn",
     settings: dict[str, Any] | None = None,
     jobs: int = 1,
+    progress: bool = False,
 ) -> pd.DataFrame:
     """One row per (controller, seed) with every metric of the core: the study runner's
     run table, so a run that fails is a failed row and the others still count."""
-    config = StudyConfig(
-        controllers=tuple(names),
-        seeds=tuple(seeds),
-        noise_mode=noise,
-        settings={name: dict(settings or {}) for name in names},
-        executor="process" if jobs > 1 else "serial",
-        jobs=jobs,
-        write_steps=False,
-    )
-    runs = run_study(config).runs
+    config = tracking_config(names, seeds, noise, settings, jobs)
+    runs = run_study(config, progress=progress).runs
     failed = runs[runs["status"] != "ok"]
     for row in failed.itertuples():
         print(f"failed: {row.controller} seed {row.seed}: {row.error}", file=sys.stderr)
     return runs
 
 
+def tracking_config(
+    names: list[str],
+    seeds: list[int],
+    noise: str = "crn",
+    settings: dict[str, Any] | None = None,
+    jobs: int = 1,
+) -> StudyConfig:
+    """The study a tracking check runs: every controller with the same ``settings``; it
+    keeps no tables (``write_steps`` off, and no store)."""
+    return StudyConfig(
+        controllers=tuple(names),
+        seeds=tuple(seeds),
+        noise_mode=noise,
+        settings={name: dict(settings or {}) for name in names},
+        executor="process" if jobs > 1 else "serial",
+        jobs=jobs,
+        name="tracking",
+        kind="tracking",
+        write_steps=False,
+    )
+
+
 def summarise(table: pd.DataFrame) -> pd.DataFrame:
+    """Per controller: the means of :data:`REPORTED` over the successful runs (times in
+    milliseconds, the column names say so), collisions summed, clearance the minimum."""
     grouped = table[table["status"] == "ok"].groupby("controller", sort=False)
     summary = grouped[REPORTED].mean()
     summary["collision_steps"] = grouped["collision_steps"].sum()
     summary["min_clearance"] = grouped["min_clearance"].min()
     summary["aligned_error_trans_std"] = grouped["aligned_error_trans"].std()
-    return summary
+    summary["step_time_median"] *= 1e3
+    return summary.rename(columns={"step_time_median": "step_time_median [ms]"})
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = StudyArgumentParser(
+        prog="python -m studies.tracking",
+        description=__doc__.splitlines()[0],
+        epilog="Exit codes: 0 done, 1 every run failed, 2 bad arguments, 130 interrupted.",
+    )
     parser.add_argument("controllers", nargs="+")
     parser.add_argument("--seeds", default="0-19")
     parser.add_argument("--noise", default="crn", choices=NOISE_MODES)
-    parser.add_argument("--set", nargs="*", default=[], help="controller settings key=value")
+    parser.add_argument(
+        "--set", nargs="*", default=[], help="settings key=value, given to every controller"
+    )
     parser.add_argument("--jobs", type=int, default=1)
     args = parser.parse_args(argv)
-    table = evaluate(
-        args.controllers, parse_seeds(args.seeds), args.noise, parse_settings(args.set), args.jobs
-    )
+    try:
+        names = split_names(args.controllers) or []
+        check_controllers(names)
+        seeds = seeds_from_arg(args.seeds)
+        try:
+            settings = parse_settings(args.set)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        resolve_executor("auto", args.jobs)
+        try:
+            config = tracking_config(names, seeds, args.noise, settings, args.jobs)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        check_before_running(config, study_tasks(config), writes=False)
+    except UsageError as exc:
+        parser.error(str(exc))
+    except KeyboardInterrupt:
+        return interrupted(None)
+    try:
+        runs = run_study(config, progress=True).runs
+    except KeyboardInterrupt:
+        return interrupted(None)
     with pd.option_context("display.width", 200, "display.max_columns", 30):
-        print(summarise(table).T.to_string(float_format=lambda v: f"{v:.4g}"))
-    return 0
+        print(summarise(runs).T.to_string(float_format=lambda v: f"{v:.4g}"))
+    for row in runs[runs["status"] != "ok"].itertuples():
+        print(f"failed: {row.controller} seed {row.seed}: {row.error}", file=sys.stderr)
+    return failure_verdict(runs)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -12,6 +13,9 @@ import pytest
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers import registry
+from mpc_zoo.controllers.base import StepResult
+from mpc_zoo.controllers.baseline import ProportionalController
+from mpc_zoo.model import FloatArray, Problem
 from studies import runner, solver_shootout
 from studies.runner import RUN_SCHEMA, RunStore, StudyConfig, check_schema, run_study
 
@@ -61,12 +65,6 @@ def killers(tmp_path: Path) -> Iterator[None]:
             family="test",
             settings={"marker_dir": str(tmp_path)},
         ),
-        controllers.ControllerSpec(
-            name="test-slow",
-            factory="tests.helpers_controllers:SlowController",
-            description="sleeps every step",
-            family="test",
-        ),
     ]
     for spec in specs:
         controllers.register(spec, overwrite=True)
@@ -114,7 +112,7 @@ def test_a_killed_worker_gives_a_retried_or_failed_row(
         run_timeout_s=120,
         **BASE,
     )
-    store = RunStore(tmp_path / "out", "killed")
+    store = RunStore(tmp_path / "out" / "killed")
     runs = run_study(config, store=store).runs
     assert len(runs) == 9  # no run lost
     assert len(store.load_runs()) == 9  # and every row reached the disk
@@ -146,22 +144,59 @@ def test_cli_runs_on_dask(scheduler: str, tmp_path: Path) -> None:
     argv += ["--executor", "dask", "--dask-scheduler", scheduler, "--out", str(tmp_path)]
     argv += ["--no-plots"]
     assert solver_shootout.main(argv) == 0
-    runs = RunStore(tmp_path, "solver_shootout").load_runs()
+    runs = RunStore(tmp_path / "solver_shootout-course").load_runs()
     assert list(runs["seed"]) == [0, 1] and (runs["status"] == "ok").all()
 
 
-def test_a_run_past_its_timeout_is_a_failed_row_not_a_hang(scheduler: str, killers: None) -> None:
-    # last in the module: the cancelled run keeps its worker busy for a few seconds
+def test_a_run_past_its_timeout_is_a_failed_row_not_a_hang(scheduler: str, tmp_path: Path) -> None:
+    # last in the module: the cancelled run keeps its worker until it is released.
+    # Deterministic: the blocked run never finishes by itself, and the timeout is far
+    # beyond what the other run needs, so no machine is too slow or too fast for it.
+    release = tmp_path / "release"
+    spec = controllers.ControllerSpec(
+        name="test-blocked",
+        factory="tests.test_dask:BlockedController",
+        description="blocks in its first step until released",
+        family="test",
+        settings={"release_file": str(release)},
+    )
+    controllers.register(spec, overwrite=True)
     config = StudyConfig(
-        controllers=("test-slow", "baseline-p"),
+        controllers=("test-blocked", "baseline-p"),
         seeds=(0,),
         n_steps=15,
-        settings={"test-slow": {"delay": 0.2}},
         executor="dask",
         dask_scheduler=scheduler,
-        run_timeout_s=1.0,
+        run_timeout_s=BLOCKED_RUN_TIMEOUT_S,
     )
-    runs = run_study(config).runs.set_index("controller")
-    assert runs.loc["test-slow", "status"] == "failed"
-    assert runs.loc["test-slow", "error"].startswith("Timeout")
+    try:
+        runs = run_study(config).runs.set_index("controller")
+    finally:
+        release.touch()  # frees the worker still running the cancelled task
+        registry._REGISTRY.pop(spec.name, None)
+        registry._is_available.cache_clear()
+    assert runs.loc["test-blocked", "status"] == "failed"
+    assert runs.loc["test-blocked", "error"].startswith("Timeout")
     assert runs.loc["baseline-p", "status"] == "ok"
+
+
+BLOCKED_RUN_TIMEOUT_S = 15.0
+"""Far beyond a 15-step baseline run, even on a loaded machine (a few milliseconds)."""
+
+
+class BlockedController(ProportionalController):
+    """The baseline, but its first step waits until ``release_file`` exists (or an hour:
+    a safety net, never reached by the test, which releases it itself)."""
+
+    name = "test-blocked"
+
+    def __init__(self, problem: Problem | None = None, release_file: str = "") -> None:
+        super().__init__(problem)
+        self.release_file = Path(release_file)
+
+    def compute(self, t: int, x: FloatArray) -> StepResult:
+        if t == 0:
+            give_up = time.monotonic() + 3600.0
+            while not self.release_file.exists() and time.monotonic() < give_up:
+                time.sleep(0.05)
+        return super().compute(t, x)

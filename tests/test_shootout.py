@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -81,7 +82,7 @@ def test_tables_follow_the_declared_schema(tmp_path: Path) -> None:
         assert row["collision_steps"] == int((group["clearance"] < 0).sum())
 
     # and both tables survive the disk in the same schema
-    store = RunStore(tmp_path, "schema")
+    store = RunStore(tmp_path / "schema")
     result = run_study(StudyConfig(**TINY), store=store)
     assert store.runs_path.exists() and store.steps_path.exists()
     assert not store.parts_dir.exists()
@@ -148,7 +149,7 @@ def test_process_pool_matches_serial_and_survives_a_killed_worker(
     config = StudyConfig(
         controllers=("baseline-p", "test-killer"), executor="process", jobs=2, **base
     )
-    runs = run_study(config, store=RunStore(tmp_path, "crash")).runs
+    runs = run_study(config, store=RunStore(tmp_path / "crash")).runs
     assert len(runs) == 6  # nothing lost
     deterministic = [c for c in RUN_SCHEMA if "time" not in c and c != "attempts"]
     pd.testing.assert_frame_equal(
@@ -179,7 +180,7 @@ def test_resume_after_interrupt_runs_only_the_missing(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     config = StudyConfig(controllers=("baseline-p",), seeds=(0, 1, 2, 3), n_steps=20)
-    store = RunStore(tmp_path, "resume")
+    store = RunStore(tmp_path / "resume")
     with monkeypatch.context() as patch:
         _interrupt_after(patch, 2)
         with pytest.raises(KeyboardInterrupt):
@@ -234,31 +235,39 @@ def test_cli_writes_tables_report_and_plots(tmp_path: Path) -> None:
         ]
     )
     assert code == 0
-    report = (tmp_path / "solver_shootout.md").read_text()
+    study = tmp_path / "solver_shootout-course"  # the study's own folder, named by default
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["solver_shootout-course"]
+    report = (study / "report.md").read_text()
     for expected in ("Python", "casadi", "osqp", "clarabel", "noise floor", "144.41", "baseline-p"):
         assert expected in report
     for stem in ("trajectories", "position_error", "step_times", "error_vs_time"):
         for suffix in ("png", "pdf"):
-            path = tmp_path / f"solver_shootout_{stem}.{suffix}"
+            path = study / f"{stem}.{suffix}"
             assert path.stat().st_size > 1000
-        assert f"solver_shootout_{stem}.png" in report
-    assert (tmp_path / "solver_shootout_baseline-p_seed0.gif").stat().st_size > 1000
-    runs = RunStore(tmp_path, "solver_shootout").load_runs()
+        assert f"{stem}.png" in report
+    assert (study / "baseline-p_seed0.gif").stat().st_size > 1000
+    runs = RunStore(study).load_runs()
     assert len(runs) == 2
+    manifest = json.loads((study / "manifest.json").read_text())
+    assert manifest["study"]["controllers"] == ["baseline-p"]
+    assert manifest["study"]["seeds"] == [0, 1] and manifest["study"]["n_steps"] == 20
 
 
 def test_cli_resume_completes_an_interrupted_study(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     argv = ["--controllers", "baseline-p", "--seeds", "0-2", "--steps", "20"]
     argv += ["--out", str(tmp_path), "--jobs", "1", "--no-plots"]
     with monkeypatch.context() as patch:
         _interrupt_after(patch, 1)
-        with pytest.raises(KeyboardInterrupt):
-            solver_shootout.main(argv)
-    assert len(RunStore(tmp_path, "solver_shootout").load_runs()) == 1
+        assert solver_shootout.main(argv) == 130
+    assert "interrupted: 1 run(s) kept" in capsys.readouterr().err
+    study = tmp_path / "solver_shootout-course"
+    assert not study.exists()  # nothing is published before the study has finished
+    assert len(RunStore(tmp_path / "solver_shootout-course.partial").load_runs()) == 1
     assert solver_shootout.main([*argv, "--resume"]) == 0
-    assert "2 run(s) computed now, 1 kept" in (tmp_path / "solver_shootout.md").read_text()
+    assert "2 run(s) computed now, 1 kept" in (study / "report.md").read_text()
+    assert not (tmp_path / "solver_shootout-course.partial").exists()
 
 
 @pytest.mark.parametrize(
@@ -329,8 +338,8 @@ def test_steps_fall_back_to_compressed_csv_without_pyarrow(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setattr("studies.runner.store.has_parquet", lambda: False)
-    store = RunStore(tmp_path, "nopyarrow")
-    assert store.steps_path.name == "nopyarrow_steps.csv.gz"
+    store = RunStore(tmp_path / "nopyarrow")
+    assert store.steps_path.name == "steps.csv.gz"
     result = run_study(StudyConfig(**TINY), store=store)
     assert store.steps_path.exists()
     steps = store.load_steps()

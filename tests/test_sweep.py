@@ -47,9 +47,8 @@ def test_sweep_writes_its_table_summary_and_figure(tmp_path: Path) -> None:
     argv = ["--controllers", "baseline-p", "--grid", "k_v=0.3,0.55", "--grid", "noise_scale=0,1"]
     argv += ["--seeds", "0-1", "--steps", "20", "--jobs", "1", "--out", str(tmp_path)]
     assert sweep.main(argv) == 0
-    store = RunStore(
-        tmp_path, "sweep_baseline-p_k_v-noise_scale", tags={"variant": "str", "k_v": "float64"}
-    )
+    study = tmp_path / "sweep-baseline-p_k_v-noise_scale-course"
+    store = RunStore(study, tags={"variant": "str", "k_v": "float64"}, write_steps=False)
     runs = store.load_runs()
     check_schema(runs, run_schema({"variant": "str", "k_v": "float64"}))
     assert len(runs) == 2 * 2 * 2
@@ -60,24 +59,28 @@ def test_sweep_writes_its_table_summary_and_figure(tmp_path: Path) -> None:
     noiseless = runs[runs["noise_scale"] == 0.0]
     assert noiseless.groupby("k_v")["aligned_error_trans"].nunique().eq(1).all()  # seed-free
     assert noiseless["aligned_error_trans"].nunique() == 2  # but gain-dependent
-    summary = pd.read_csv(tmp_path / "sweep_baseline-p_k_v-noise_scale_summary.csv")
+    summary = pd.read_csv(study / "summary.csv")
     assert len(summary) == 4 and (summary["runs"] == 2).all()
     for suffix in ("png", "pdf"):
-        assert (tmp_path / f"sweep_baseline-p_k_v-noise_scale.{suffix}").stat().st_size > 1000
+        assert (study / f"sweep.{suffix}").stat().st_size > 1000
 
     assert sweep.main([*argv, "--resume"]) == 0  # nothing missing: nothing rerun
     again = store.load_runs()
     pd.testing.assert_series_equal(again["wall_time"], runs["wall_time"])
 
 
-def test_a_setting_the_controller_lacks_gives_failed_rows(
+def test_a_setting_the_controller_lacks_stops_the_sweep_before_any_run(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     argv = ["--controllers", "baseline-p", "--grid", "horizon=5,10", "--seeds", "0"]
     argv += ["--steps", "10", "--jobs", "1", "--out", str(tmp_path), "--no-plots"]
-    assert sweep.main(argv) == 0
-    out = capsys.readouterr().out
-    assert "2 failed run(s)" in out and "horizon" in out
+    with pytest.raises(SystemExit) as excinfo:
+        sweep.main(argv)
+    assert excinfo.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "no setting named 'horizon'" in err and "k_omega, k_v" in err
+    assert list(tmp_path.iterdir()) == []  # nothing run, nothing written
 
 
 @pytest.mark.parametrize(

@@ -8,24 +8,38 @@ The package's modules are the runner's rooms, in the order data flows through th
 * :mod:`~studies.runner.executors`: where runs execute (serial, process pool, dask);
 * :mod:`~studies.runner.schema`: the declared columns and dtypes of the run and step
   tables, checked on every write and read;
+* :mod:`~studies.runner.checks`: what is checked before the first run (settings, the
+  dask scheduler);
 * :mod:`~studies.runner.store`: the tables on disk (:class:`RunStore`), appended as runs
-  finish, read back for ``--resume``;
+  finish, read back (damage reported and redone) for ``--resume``;
+* :mod:`~studies.runner.folder`: each study in its own folder with a manifest, published
+  only when it has finished (:class:`StudyFolder`);
 * :mod:`~studies.runner.study`: :func:`run_study`, tying the above together;
 * :mod:`~studies.runner.summary`: one row per controller over the seeds.
 
 Everything public is re-exported here: ``from studies.runner import run_study``.
 """
 
+from studies.runner.checks import (
+    SchedulerUnreachable,
+    SettingsError,
+    check_scheduler,
+    check_settings,
+)
 from studies.runner.config import (
     DASK_INSTALL_HINT,
+    DEFAULT_OUT_ROOT,
     EXECUTORS,
     SCENARIOS,
     Scenario,
     StudyConfig,
     accepts_setting,
+    default_study_name,
     freeze_settings,
+    preset_names,
     scenario,
     settings_json,
+    takes_preset,
 )
 from studies.runner.executors import (
     OutcomeCallback,
@@ -37,6 +51,7 @@ from studies.runner.executors import (
     execute_serial,
     import_distributed,
 )
+from studies.runner.folder import StudyFolder, StudyFolderError, check_writable
 from studies.runner.schema import (
     OPTIONAL_STEP_COLUMNS,
     RUN_FAILED,
@@ -52,13 +67,14 @@ from studies.runner.schema import (
     run_schema,
     step_schema,
 )
-from studies.runner.store import RunStore, has_parquet
+from studies.runner.store import RunStore, StoreIntegrityError, has_parquet
 from studies.runner.study import StudyResult, run_study, run_tasks
 from studies.runner.summary import SUMMARY_COLUMNS, summarise
 from studies.runner.tasks import RunOutcome, RunTask, failed_outcome, run_one, study_tasks
 
 __all__ = [
     "DASK_INSTALL_HINT",
+    "DEFAULT_OUT_ROOT",
     "EXECUTORS",
     "OPTIONAL_STEP_COLUMNS",
     "RUN_FAILED",
@@ -74,14 +90,23 @@ __all__ = [
     "RunStore",
     "RunTask",
     "Scenario",
+    "SchedulerUnreachable",
     "SchemaError",
+    "SettingsError",
+    "StoreIntegrityError",
     "StudyConfig",
+    "StudyFolder",
+    "StudyFolderError",
     "StudyResult",
     "accepts_setting",
+    "check_scheduler",
     "check_schema",
+    "check_settings",
+    "check_writable",
     "coerce",
     "dask_available",
     "dask_client",
+    "default_study_name",
     "empty_table",
     "execute",
     "execute_dask",
@@ -91,6 +116,7 @@ __all__ = [
     "freeze_settings",
     "has_parquet",
     "import_distributed",
+    "preset_names",
     "run_one",
     "run_schema",
     "run_study",
@@ -100,4 +126,5 @@ __all__ = [
     "step_schema",
     "study_tasks",
     "summarise",
+    "takes_preset",
 ]

@@ -20,6 +20,9 @@ from mpc_zoo.simulate import NOISE_MODES
 
 EXECUTORS: tuple[str, ...] = ("serial", "process", "dask")
 DASK_INSTALL_HINT = "pip install mpc_zoo[dask]"
+DEFAULT_OUT_ROOT = "runs"
+"""Where a user's studies go unless ``--out`` says otherwise (git-ignored); the
+committed reference results under ``results/`` are written only when asked for."""
 
 
 # -- scenarios ---------------------------------------------------------------------------
@@ -83,13 +86,16 @@ class StudyConfig:
     settings: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     """Per-controller keyword settings passed to ``controllers.make``."""
     preset: str | None = None
-    """A named settings preset (``mpc_zoo.cec.PRESETS``) given to every controller whose
-    factory takes ``preset``; ``None`` keeps each controller's own default."""
+    """A named settings preset given to every controller whose family knows it (see
+    :func:`takes_preset`); ``None`` keeps each controller's own default."""
     executor: str = "serial"
     jobs: int = 1
-    out_dir: Path = Path("results")
+    out_dir: Path = Path(DEFAULT_OUT_ROOT)
+    """The output root; the study's folder is ``out_dir / name``."""
     name: str = "solver_shootout"
-    """Prefix of the files a :class:`RunStore` writes."""
+    """The study's folder under ``out_dir`` (and its progress bar's label)."""
+    kind: str = "solver_shootout"
+    """Which study this is (``solver_shootout``, ``sweep``, ``tracking``): in the manifest."""
     write_steps: bool = True
     run_timeout_s: float | None = None
     """A run taking longer than this is recorded failed (dask executor)."""
@@ -154,13 +160,72 @@ class StudyConfig:
     def controller_settings(self, name: str) -> dict[str, Any]:
         """The keyword settings ``name`` is built with (preset first, explicit on top)."""
         merged: dict[str, Any] = {}
-        if self.preset is not None and accepts_setting(name, "preset"):
+        if self.preset is not None and takes_preset(name, self.preset):
             merged["preset"] = self.preset
         merged.update(self.settings.get(name, {}))
         return merged
 
     def steps(self) -> int:
         return scenario(self.scenario).problem.n_steps if self.n_steps is None else self.n_steps
+
+    @property
+    def study_dir(self) -> Path:
+        """The folder this study is published in."""
+        return self.out_dir / self.name
+
+    def identity(self) -> dict[str, Any]:
+        """What makes two studies the same study (the manifest compares it): not how or
+        where they execute."""
+        return {
+            "kind": self.kind,
+            "controllers": self.controller_names(),
+            "seeds": list(self.seeds),
+            "scenario": self.scenario,
+            "noise_mode": scenario(self.scenario).noise_mode or self.noise_mode,
+            "n_steps": self.steps(),
+            "settings": {n: self.controller_settings(n) for n in self.controller_names()},
+            "write_steps": self.write_steps,
+        }
+
+    def execution(self) -> dict[str, Any]:
+        """How the study executes (recorded in the manifest, never compared)."""
+        return {
+            "executor": self.executor,
+            "jobs": self.jobs,
+            "retries": self.retries,
+            "run_timeout_s": self.run_timeout_s,
+            "dask_scheduler": self.dask_scheduler,
+        }
+
+
+def default_study_name(kind: str, scenario_name: str, noise_mode: str = "crn") -> str:
+    """The folder name of a study nobody named: its kind and scenario (and noise mode
+    when it is not the default), e.g. ``solver_shootout-course``."""
+    name = f"{kind}-{scenario_name}"
+    if noise_mode != "crn" and scenario(scenario_name).noise_mode is None:
+        name += f"-{noise_mode}-noise"
+    return name
+
+
+def preset_names(name: str) -> tuple[str, ...] | None:
+    """The presets controller ``name``'s family knows (its factory's ``preset_names``);
+    ``None`` when the factory does not say (then only taking ``preset`` is known)."""
+    try:
+        factory = controllers.spec(name).load()
+    except Exception:  # not importable here: the run itself will report why
+        return ()
+    names = getattr(factory, "preset_names", None)
+    return tuple(names) if names is not None else None
+
+
+def takes_preset(name: str, preset: str) -> bool:
+    """Whether a study's ``preset`` goes to controller ``name``: its family knows the
+    name, or (for a factory that does not list its presets) it takes ``preset`` at all,
+    and building it says whether the name is known."""
+    known = preset_names(name)
+    if known is None:
+        return accepts_setting(name, "preset")
+    return preset in known
 
 
 def accepts_setting(name: str, setting: str) -> bool:

@@ -13,14 +13,19 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import signal
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
+from studies.runner.checks import SchedulerUnreachable
 from studies.runner.config import DASK_INSTALL_HINT, EXECUTORS
 from studies.runner.tasks import RunOutcome, RunTask, failed_outcome, run_one
+
+SCHEDULER_CONNECT_TIMEOUT_S = 10.0
+"""How long a client waits for an existing scheduler before the study gives up."""
 
 OutcomeCallback = Callable[[RunOutcome], None]
 
@@ -34,10 +39,30 @@ def execute_serial(tasks: Sequence[RunTask], on_outcome: OutcomeCallback) -> Non
         on_outcome(run_one(task))
 
 
+def _ignore_interrupts() -> None:
+    # Ctrl-C goes to the whole process group: the parent alone handles it (it records
+    # what finished and stops the workers), so workers print no traceback of their own.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _process_pool(jobs: int) -> ProcessPoolExecutor:
     # spawn: workers start clean (no forked solver or thread state) and see only what the
     # task carries, the same contract as dask workers.
-    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+    return ProcessPoolExecutor(
+        max_workers=jobs,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_ignore_interrupts,
+    )
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Shut ``pool`` down without waiting for the runs in flight (after an interrupt)."""
+    processes = list(getattr(pool, "_processes", {}).values())  # no public handle
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.terminate()
+    for process in processes:
+        process.join(timeout=5)
 
 
 def _run_isolated(task: RunTask, attempts: int, retries: int) -> RunOutcome:
@@ -46,12 +71,16 @@ def _run_isolated(task: RunTask, attempts: int, retries: int) -> RunOutcome:
         pool = _process_pool(1)
         try:
             outcome = pool.submit(run_one, task).result()
-            outcome.row["attempts"] = attempt
-            return outcome
         except BrokenProcessPool:
             attempts = attempt
-        finally:
             pool.shutdown(wait=True, cancel_futures=True)
+            continue
+        except BaseException:
+            _stop(pool)
+            raise
+        pool.shutdown(wait=True)
+        outcome.row["attempts"] = attempt
+        return outcome
     return failed_outcome(
         task,
         _lost_message(task, attempts, "the worker process died (BrokenProcessPool)"),
@@ -103,8 +132,10 @@ def execute_process(
                             )
                         )
                 pool = _process_pool(jobs)
-    finally:
-        pool.shutdown(wait=False, cancel_futures=True)
+    except BaseException:  # KeyboardInterrupt, or on_outcome failing: no run is waited for
+        _stop(pool)
+        raise
+    pool.shutdown(wait=True)
 
 
 def import_distributed() -> Any:
@@ -127,13 +158,24 @@ def dask_available() -> bool:
 
 
 @contextlib.contextmanager
-def dask_client(scheduler: str | None, jobs: int, connect_timeout_s: float = 60.0) -> Iterator[Any]:
-    """A client on ``scheduler``, or on a LocalCluster of ``jobs`` one-thread processes."""
+def dask_client(
+    scheduler: str | None, jobs: int, connect_timeout_s: float = SCHEDULER_CONNECT_TIMEOUT_S
+) -> Iterator[Any]:
+    """A client on ``scheduler``, or on a LocalCluster of ``jobs`` one-thread processes.
+
+    A scheduler that does not answer within ``connect_timeout_s`` is a
+    :class:`~studies.runner.checks.SchedulerUnreachable` with a one-line message."""
     import dask
 
     distributed = import_distributed()
     if scheduler is not None:
-        client = distributed.Client(scheduler, timeout=connect_timeout_s)
+        try:
+            client = distributed.Client(scheduler, timeout=connect_timeout_s)
+        except (OSError, TimeoutError) as exc:
+            raise SchedulerUnreachable(
+                f"--dask-scheduler {scheduler}: no scheduler answered within "
+                f"{connect_timeout_s:g} s ({type(exc).__name__})"
+            ) from None
         try:
             yield client
         finally:

@@ -83,7 +83,7 @@ def run_tasks(
     kept = empty_table(schema)
     if store is not None:
         if resume:
-            kept = _comparable(store.load_runs(), tasks, key)
+            kept = _comparable(store.load_for_resume(), tasks, key)
             if retry_failed:
                 kept = kept[kept["status"] == RUN_OK]
             kept = coerce(kept, schema)
