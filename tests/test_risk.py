@@ -1,0 +1,150 @@
+"""mpc_zoo.risk: exact binomial bounds, margins from a risk level, the per-step collision
+probability, each against known values or a Monte-Carlo estimate."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mpc_zoo.model import Problem, signed_distance, step
+from mpc_zoo.risk import (
+    clopper_pearson_lower,
+    clopper_pearson_upper,
+    predicted_position_std,
+    risk_quantile,
+    stage_margins,
+    step_collision_probability,
+)
+
+
+# -- Clopper-Pearson ------------------------------------------------------------------------
+def test_zero_events_one_sided_is_the_closed_form() -> None:
+    # P(0 events | p) = (1 - p)^n = alpha  <=>  p = 1 - alpha^(1/n); the "rule of three"
+    # -ln(alpha) / n = 0.0014979 is its first-order approximation.
+    upper = clopper_pearson_upper(0, 2000)
+    assert upper == pytest.approx(1.0 - 0.05 ** (1 / 2000), rel=1e-9)
+    assert upper == pytest.approx(0.00149674, abs=5e-9)
+    assert upper < -math.log(0.05) / 2000 < 0.0015
+
+
+def test_zero_events_two_sided_matches_the_table_value() -> None:
+    assert clopper_pearson_upper(0, 10, two_sided=True) == pytest.approx(0.30850, abs=5e-6)
+    assert clopper_pearson_upper(0, 10) == pytest.approx(0.25887, abs=5e-6)
+
+
+def test_mid_value_matches_the_classic_interval() -> None:
+    # 5 events in 100 trials: the textbook exact 95 % interval is (0.0164, 0.1128).
+    assert clopper_pearson_lower(5, 100, two_sided=True) == pytest.approx(0.016431, abs=5e-6)
+    assert clopper_pearson_upper(5, 100, two_sided=True) == pytest.approx(0.112835, abs=5e-6)
+
+
+def test_bounds_bracket_the_rate_and_hit_the_edges() -> None:
+    for k, n in [(0, 1), (1, 7), (3, 50), (49, 50), (50, 50)]:
+        lower, upper = clopper_pearson_lower(k, n), clopper_pearson_upper(k, n)
+        assert 0.0 <= lower <= k / n <= upper <= 1.0
+    assert clopper_pearson_lower(0, 30) == 0.0
+    assert clopper_pearson_upper(30, 30) == 1.0
+
+
+@pytest.mark.parametrize(
+    ("k", "n", "confidence", "field"),
+    [(-1, 10, 0.95, "k"), (11, 10, 0.95, "k"), (0, 0, 0.95, "n"), (0, 10, 1.0, "confidence")],
+)
+def test_bad_counts_name_the_field(k: int, n: int, confidence: float, field: str) -> None:
+    with pytest.raises(ValueError, match=rf"^{field} must"):
+        clopper_pearson_upper(k, n, confidence)
+
+
+# -- margins from a risk --------------------------------------------------------------------
+def test_quantile_of_known_risks() -> None:
+    assert risk_quantile(0.0013499) == pytest.approx(3.0, abs=1e-4)
+    assert risk_quantile(0.02275) == pytest.approx(2.0, abs=1e-4)
+    with pytest.raises(ValueError, match=r"^collision_risk must"):
+        risk_quantile(0.0)
+
+
+def test_position_std_grows_as_sqrt_of_steps_then_stops_at_the_cap() -> None:
+    s = predicted_position_std(0.04, 8)
+    assert s == pytest.approx(0.04 * np.sqrt(np.arange(1, 9)))
+    capped = predicted_position_std(0.04, 8, growth_cap=3)
+    assert capped[:3] == pytest.approx(s[:3])
+    assert capped[3:] == pytest.approx(np.full(5, s[2]))
+
+
+def test_margin_matches_monte_carlo_spread_of_the_prediction() -> None:
+    """Open-loop rollouts of the plant at full speed: the prediction's spread along its
+    widest direction is what stage_margins assumes, and a circle whose edge lies the
+    margin away from the prediction, on that side, is hit in about eps of the rollouts
+    (at most eps: the tangent half-space contains the circle)."""
+    problem = Problem()
+    horizon, eps, n = 12, 0.01, 40000
+    sigma_xy, sigma_theta = problem.sigma[0], problem.sigma[2]
+    control = np.array([problem.u_upper[0], 0.3])
+    rng = np.random.default_rng(7)
+    start = np.array([0.0, 0.0, 0.2])
+    x = np.tile(start, (n, 1))
+    nominal = start.copy()
+    positions = np.empty((horizon, n, 2))
+    predictions = np.empty((horizon, 2))
+    for k in range(horizon):
+        x = step(problem, x, control, rng.standard_normal((n, 3)) * problem.sigma_array)
+        nominal = step(problem, nominal, control)
+        positions[k], predictions[k] = x[:, :2], nominal[:2]
+
+    expected = predicted_position_std(
+        sigma_xy, horizon, None, sigma_theta, step_length=control[0] * problem.dt
+    )
+    margins = stage_margins(
+        sigma_xy, horizon, eps, None, sigma_theta, step_length=control[0] * problem.dt
+    )
+    assert margins == pytest.approx(risk_quantile(eps) * expected)
+    radius = 0.5
+    for k in range(horizon):
+        eigenvalues, eigenvectors = np.linalg.eigh(np.cov((positions[k] - predictions[k]).T))
+        assert np.sqrt(eigenvalues[-1]) == pytest.approx(expected[k], rel=0.03)
+        widest = eigenvectors[:, -1]
+        centre = predictions[k] + widest * (radius + margins[k])
+        hit_rate = np.mean(np.hypot(*(positions[k] - centre).T) < radius)
+        # 400 expected hits: a binomial standard error of 5 %; the circle's curvature
+        # makes the true rate a little below eps
+        assert 0.7 * eps < hit_rate < eps * 1.15, (k, hit_rate)
+
+
+def test_bad_margin_inputs_name_the_field() -> None:
+    with pytest.raises(ValueError, match=r"^horizon must"):
+        stage_margins(0.04, 0, 0.01)
+    with pytest.raises(ValueError, match=r"^growth_cap must"):
+        stage_margins(0.04, 5, 0.01, growth_cap=0)
+    with pytest.raises(ValueError, match=r"^sigma_xy must"):
+        stage_margins(-0.04, 5, 0.01)
+
+
+# -- the per-step collision probability -----------------------------------------------------
+def test_step_collision_probability_against_monte_carlo() -> None:
+    problem = Problem()
+    sigma = problem.sigma[0]
+    centre, radius = problem.obstacle_centers[0], problem.obstacle_radii[0]
+    rng = np.random.default_rng(3)
+    noise = rng.standard_normal((400000, 2)) * sigma
+    for distance in (0.52, 0.56, 0.6):
+        predicted = centre + np.array([distance, 0.0])
+        exact = step_collision_probability(
+            problem.obstacle_centers, problem.obstacle_radii, predicted, sigma
+        )
+        inside = signed_distance(problem, predicted + noise) < 0.0
+        estimate = inside.mean()
+        standard_error = math.sqrt(exact * (1 - exact) / noise.shape[0])
+        assert abs(estimate - exact) < 4 * standard_error + 1e-6, (distance, estimate, exact)
+        assert radius < distance
+
+
+def test_step_collision_probability_is_negligible_far_away() -> None:
+    problem = Problem()
+    far = np.array([[0.0, 0.0], [2.5, -2.5]])
+    probability = step_collision_probability(
+        problem.obstacle_centers, problem.obstacle_radii, far, problem.sigma[0]
+    )
+    assert probability.shape == (2,)
+    assert np.all(probability < 1e-30)
