@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.model import Problem
+from mpc_zoo.scenarios import Scenario, load_scenario
 from mpc_zoo.simulate import NOISE_MODES
 
 EXECUTORS: tuple[str, ...] = ("serial", "process", "dask")
@@ -26,40 +26,18 @@ committed reference results under ``results/`` are written only when asked for."
 
 
 # -- scenarios ---------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Scenario:
-    """A named problem and noise setting a study runs on."""
-
-    name: str
-    description: str
-    problem: Problem = field(default_factory=Problem)
-    noise_scale: float = 1.0
-    """Scale of the plant noise; the controllers still see ``problem``'s sigma."""
-    noise_mode: str | None = None
-    """Overrides the study's noise mode when set (``"off"`` for the noise-free scenario)."""
-
-
+# The scenarios are mpc_zoo's (TOML files, mpc_zoo.scenarios); a study names one by its
+# built-in name or by the path of a scenario file.
 SCENARIOS: dict[str, Scenario] = {
-    "course": Scenario("course", "the course problem of PROBLEM.md"),
-    "noise-off": Scenario("noise-off", "the course problem without motion noise", noise_mode="off"),
-    "noise-x2": Scenario(
-        "noise-x2",
-        "plant noise doubled; controllers keep the course sigma (model mismatch)",
-        noise_scale=2.0,
-    ),
-    "noise-x2-known": Scenario(
-        "noise-x2-known",
-        "noise doubled in the problem itself, so noise-aware controllers know it",
-        problem=Problem().with_noise_scale(2.0),
-    ),
+    name: load_scenario(name) for name in ("course", "noise-off", "noise-x2", "noise-x2-known")
 }
+"""The headline scenarios the studies list; every built-in name and any file also work."""
 
 
-def scenario(name: str) -> Scenario:
-    try:
-        return SCENARIOS[name]
-    except KeyError:
-        raise ValueError(f"unknown scenario {name!r}; scenarios: {', '.join(SCENARIOS)}") from None
+def scenario(name_or_path: str) -> Scenario:
+    """The scenario named (built-in) or stored at a path; a ScenarioError (a ValueError)
+    names what is wrong in one line."""
+    return load_scenario(name_or_path)
 
 
 # -- config ------------------------------------------------------------------------------
