@@ -19,8 +19,10 @@ from mpc_zoo.model import (
     outside_map,
     signed_distance,
     stage_cost,
+    step,
     wrap_angle,
 )
+from mpc_zoo.risk import step_collision_probability
 
 if TYPE_CHECKING:
     from mpc_zoo.controllers.base import StepResult
@@ -60,6 +62,7 @@ METRIC_COLUMNS: dict[str, str] = {
     "collision_steps": "int64",
     "max_penetration": "float64",
     "min_clearance": "float64",
+    "expected_collision_steps": "float64",
     "outside_map_steps": "int64",
     "impossible_state_steps": "int64",
     "controls_outside_u": "int64",
@@ -93,6 +96,11 @@ def rollout_metrics(rollout: Episode) -> dict[str, float]:
     flagged (inside an obstacle or outside the map); ``solver_reported_time_median`` is
     the median of the solver's own reported times (NaN when it reports none), kept apart
     from the measured spans. ``noise_floor`` is the floor for this run's own length.
+    ``expected_collision_steps`` sums, over the steps, the exact probability that the
+    plant's noise puts x_{t+1} inside an obstacle given x_t and u_t
+    (:func:`mpc_zoo.risk.step_collision_probability`): the same expectation as
+    ``collision_steps`` with far less spread (NaN where the position noise is not
+    isotropic, 0 without noise).
     """
     from mpc_zoo.controllers.base import Status  # loaded already when a rollout exists
 
@@ -134,6 +142,7 @@ def rollout_metrics(rollout: Episode) -> dict[str, float]:
         "collision_steps": int(np.sum(clearance < 0.0)),
         "max_penetration": float(max(0.0, -clearance.min())),
         "min_clearance": float(clearance.min()),
+        "expected_collision_steps": _expected_collision_steps(rollout),
         "outside_map_steps": int(np.sum(outside_map(problem, nxt))),
         "impossible_state_steps": int(
             sum(bool(getattr(r, "state_flag", "")) for r in rollout.results)
@@ -163,6 +172,21 @@ def rollout_metrics(rollout: Episode) -> dict[str, float]:
         if rollout.noise_mode != "off"
         else 0.0,
     }
+
+
+def _expected_collision_steps(rollout: Episode) -> float:
+    problem = rollout.problem
+    sigma_x, sigma_y = (s * rollout.noise_scale for s in problem.sigma[:2])
+    if rollout.noise_mode == "off" or sigma_x == sigma_y == 0.0:
+        return 0.0
+    if sigma_x != sigma_y:
+        return float("nan")
+    n = rollout.n_steps
+    predicted = step(problem, rollout.states[:n], rollout.controls)  # x_{t+1} without noise
+    probability = step_collision_probability(
+        problem.obstacle_centers, problem.obstacle_radii, predicted, sigma_x
+    )
+    return float(probability.sum())
 
 
 def percentiles(values: np.ndarray) -> dict[str, float]:
