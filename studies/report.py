@@ -240,7 +240,9 @@ def _count(value: Any) -> str:
 
 
 def _ms(value: Any) -> str:
-    return f"{value * 1e3:.3g}" if _finite(value) else NOT_MEASURED
+    """Seconds as milliseconds. A measured span is never exactly 0: 0 is what the step
+    table holds for a controller without that part (the baseline has no solver)."""
+    return f"{value * 1e3:.3g}" if _finite(value) and value > 0 else NOT_MEASURED
 
 
 def _percent(value: Any, digits: int) -> str:
@@ -323,7 +325,10 @@ def _compute_row(name: str, row: Any) -> list[str]:
         _ms(row.solve_time_p95),
         _ms(getattr(row, "solver_reported_time_median", None)),
         _ms(row.build_time_median),
-        _spread(row.iterations_mean, row.iterations_std),
+        # a controller without an iterative solver (baseline, GPI) records 0 iterations
+        _spread(row.iterations_mean, row.iterations_std)
+        if _finite(row.iterations_mean) and row.iterations_mean > 0
+        else NOT_MEASURED,
         setup,
         _positive(row.peak_memory_mb_max, 1),
     ]

@@ -153,12 +153,13 @@ def test_noise_floor_line_follows_the_episode_length_and_mode(tmp_path: Path) ->
 # -- dashes and spreads --------------------------------------------------------------------
 def test_values_not_measured_are_dashes(tmp_path: Path) -> None:
     unmeasured = summary_row(
-        iterations_mean=np.nan,
+        iterations_mean=0.0,  # what a controller without an iterative solver records
         iterations_std=np.nan,
         peak_memory_mb_max=0.0,
         setup_time_mean=0.0,
         setup_time_std=np.nan,
-        solve_time_median=np.nan,
+        solve_time_median=0.0,  # the baseline's: no solver
+        build_time_median=np.nan,
         solver_reported_time_median=np.nan,
         aligned_error_trans_std=np.nan,  # a single seed: no spread
         impossible_state_steps_total=np.nan,
@@ -171,6 +172,7 @@ def test_values_not_measured_are_dashes(tmp_path: Path) -> None:
         "setup [s]",
         "peak memory [MB]",
         "solve median [ms]",
+        "build median [ms]",
         "solver-reported median [ms]",
     ):
         assert compute[column] == dash, column

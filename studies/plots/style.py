@@ -89,7 +89,7 @@ SETTING_UNITS: dict[str, str] = {
     "n_steps": "steps",
     "position_range": "m",
     "collision_margin": "m",
-    "noise_scale": "x course sigma",
+    "noise_scale": "x the course's sigma",
 }
 """Units of the settings a sweep may vary; weights (Q, R, q), gamma and grid sizes have
 none, and say so with "[-]"."""
