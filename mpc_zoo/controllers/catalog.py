@@ -175,6 +175,44 @@ def register_builtin() -> None:
             settings={"preset": "fine", "lookahead": True},
             benchmark_only=True,
         ),
+        # -- the toolkits users would pick instead (mpc_zoo.controllers.peers) ----------
+        # The same CEC problem written in each toolkit; docs/peers.md says how each
+        # formulation differs. acados runs in its own interpreter (its wheel ships a
+        # casadi of its own), behind an import gate that checks that environment.
+        *(
+            ControllerSpec(
+                name=f"peer-rockit-{solver}",
+                factory="mpc_zoo.controllers.peers.rockit_peer:RockitController",
+                description=f"rockit: the CEC Ocp (discrete dynamics, multiple shooting) "
+                f"called each step through ocp.to_function, {solver.upper()}",
+                family="peer",
+                requires=("rockit", "casadi"),
+                settings={"solver": solver},
+                install_hint='pip install -e ".[peers]"',
+            )
+            for solver in ("ipopt", "fatrop")
+        ),
+        ControllerSpec(
+            name="peer-dompc",
+            factory="mpc_zoo.controllers.peers.dompc_peer:DoMPCController",
+            description="do-mpc: discrete Model + MPC, IPOPT, reference as time-varying "
+            "parameters, obstacles as soft set_nl_cons; do-mpc's own (unshifted) warm start",
+            family="peer",
+            requires=("do_mpc", "casadi"),
+            install_hint='pip install -e ".[peers]"',
+        ),
+        *(
+            ControllerSpec(
+                name=f"peer-acados-{mode}",
+                factory="mpc_zoo.controllers.peers.acados_available:AcadosController",
+                description=f"acados {kind}, PARTIAL_CONDENSING_HPIPM, Gauss-Newton "
+                "(NONLINEAR_LS) cost, in acados' own interpreter",
+                family="peer",
+                settings={"mode": mode},
+                install_hint="python -m mpc_zoo.controllers.peers.acados_env",
+            )
+            for mode, kind in (("rti", "SQP_RTI"), ("sqp", "SQP"))
+        ),
     ]
     for entry in entries:
         register(entry, overwrite=True)
