@@ -1,0 +1,592 @@
+"""Safety study: collision risk over many episodes, with exact confidence bounds.
+
+Each controller runs N episodes (fresh seeds) in every scenario and noise mode asked
+for; the report gives, per controller, the collision steps, the episodes with a
+collision, the per-step and per-episode collision probability with exact one-sided
+Clopper-Pearson upper bounds, the expected collision steps (the exact per-step
+probability summed, a far steadier estimate than the count), the smallest clearance and
+its distribution near zero (a figure), the steps outside the map and the tracking error
+paid::
+
+    python -m studies.safety                                  # 1000 episodes, crn + course
+    python -m studies.safety --controllers nlp-fatrop rti-osqp --episodes 300 \\
+        --variant risk:margin_rule=risk --jobs 2              # today's rule vs a variant
+
+``--variant LABEL:KEY=VALUE,...`` runs every controller a second time as
+``CONTROLLER@LABEL`` with those settings on top, on the same seeds, so the report can
+set each variant's risk and error beside its base.
+
+The study lives in its own folder ``<out>/<name>/`` (default ``runs/safety``): one run
+table per scenario and noise mode (``<scenario>-<mode>-noise/runs.csv``), ``summary.csv``,
+``safety.md`` and ``clearance.png``. Exit codes: 0 done, 1 every run failed, 2 bad
+arguments, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo.fileio import replaced_atomically
+from mpc_zoo.risk import clopper_pearson_upper
+from mpc_zoo.simulate import NOISE_MODES
+from studies.cli import (
+    StudyArgumentParser,
+    UsageError,
+    add_execution_arguments,
+    add_folder_arguments,
+    check_before_running,
+    check_controllers,
+    check_name,
+    configure_logging,
+    failure_verdict,
+    interrupted,
+    open_folder,
+    parse_controller_settings,
+    parse_value,
+    preset_receivers,
+    resolve_executor,
+    split_names,
+)
+from studies.report import NOT_MEASURED, PROBLEM_DOC, noise_mode_sentence, provenance
+from studies.runner import (
+    RUN_OK,
+    SCENARIOS,
+    RunStore,
+    StudyConfig,
+    run_study,
+    scenario,
+    study_tasks,
+)
+
+STUDY_KIND = "safety"
+DEFAULT_CONTROLLERS = ("nlp-ipopt", "nlp-fatrop", "rti-osqp", "ltv-osqp")
+"""The controllers the acceptance of the safety issue names."""
+DEFAULT_EPISODES = 1000
+DEFAULT_FIRST_SEED = 10000
+"""Fresh seeds: no setting of the project was chosen on seeds this high."""
+DEFAULT_NEAR_MISS_M = 0.02
+VARIANT_SEPARATOR = "@"
+REPORT_FILE = "safety.md"
+SUMMARY_FILE = "summary.csv"
+FIGURE_STEM = "clearance"
+
+
+# -- variants -------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """Extra settings every controller of the study also runs with, as ``NAME@label``."""
+
+    label: str
+    settings: Mapping[str, Any]
+
+    def name_for(self, controller: str) -> str:
+        return f"{controller}{VARIANT_SEPARATOR}{self.label}"
+
+
+def parse_variant(text: str) -> Variant:
+    """``"risk:margin_rule=risk,collision_risk=0.001"`` to a :class:`Variant`."""
+    label, colon, assignments = text.partition(":")
+    if not colon or not label or not assignments:
+        raise UsageError(f"--variant takes LABEL:KEY=VALUE[,KEY=VALUE...], got {text!r}")
+    if not label.replace("_", "").replace("-", "").isalnum():
+        raise UsageError(f"--variant {text!r}: the label may hold letters, digits, '_', '-'")
+    settings: dict[str, Any] = {}
+    for assignment in assignments.split(","):
+        key, equals, value = assignment.partition("=")
+        if not equals or not key.strip():
+            raise UsageError(f"--variant {text!r}: {assignment!r} is not KEY=VALUE")
+        settings[key.strip()] = parse_value(value.strip())
+    return Variant(label=label, settings=settings)
+
+
+def register_variant(controller: str, variant: Variant) -> str:
+    """Register ``controller@label``: the controller's own entry under a new name (its
+    settings travel in the study config, so the manifest and the run table hold them)."""
+    base = controllers.spec(controller)
+    name = variant.name_for(controller)
+    described = ", ".join(f"{k}={v!r}" for k, v in variant.settings.items())
+    controllers.register(
+        dataclasses.replace(
+            base,
+            name=name,
+            description=f"{base.description} [variant {variant.label}: {described}]",
+        ),
+        overwrite=True,
+    )
+    return name
+
+
+def base_of(name: str) -> str:
+    """The controller a (possibly variant) name runs: ``nlp-fatrop@risk`` -> ``nlp-fatrop``."""
+    return name.split(VARIANT_SEPARATOR, 1)[0]
+
+
+# -- the study ------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class SafetyStudy:
+    """The parts of a safety study: one :class:`StudyConfig` per scenario and noise mode."""
+
+    parts: tuple[StudyConfig, ...]
+    variants: tuple[Variant, ...]
+    confidence: float
+    near_miss_m: float
+
+    def identity(self) -> dict[str, Any]:
+        return {
+            "kind": STUDY_KIND,
+            "parts": {part.name: part.identity() for part in self.parts},
+            "confidence": self.confidence,
+            "near_miss_m": self.near_miss_m,
+        }
+
+    @property
+    def first(self) -> StudyConfig:
+        return self.parts[0]
+
+
+def part_name(scenario_name: str, noise_mode: str) -> str:
+    """The folder of one part: ``course-crn-noise``."""
+    return f"{scenario_name}-{noise_mode}-noise"
+
+
+def build_study(args: argparse.Namespace) -> SafetyStudy:
+    """The study the arguments describe, every part checked; a :class:`UsageError` for
+    any mistake."""
+    names = split_names(args.controllers) or list(DEFAULT_CONTROLLERS)
+    check_controllers(names)
+    if args.episodes < 1:
+        raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.first_seed < 0:
+        raise UsageError(f"--first-seed must be >= 0, got {args.first_seed}")
+    if not 0.0 < args.confidence < 1.0:
+        raise UsageError(f"--confidence must be in (0, 1), got {args.confidence}")
+    if not np.isfinite(args.near_miss) or args.near_miss <= 0.0:
+        raise UsageError(f"--near-miss must be a positive distance in metres, got {args.near_miss}")
+    for name in args.scenarios:
+        try:
+            scenario(name)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+    executor = resolve_executor(args.executor, args.jobs)
+    preset_receivers(names, args.preset)
+    settings = parse_controller_settings(args.set, allowed=names)
+    variants = tuple(parse_variant(text) for text in args.variant)
+    labels = [v.label for v in variants]
+    if len(set(labels)) != len(labels):
+        raise UsageError(f"--variant labels must differ, got {', '.join(labels)}")
+    all_names = list(names)
+    for variant in variants:
+        for name in names:
+            variant_name = register_variant(name, variant)
+            settings[variant_name] = {**settings.get(name, {}), **variant.settings}
+            all_names.append(variant_name)
+    seeds = tuple(range(args.first_seed, args.first_seed + args.episodes))
+    study_name = check_name(args.name or STUDY_KIND)
+    parts: list[StudyConfig] = []
+    seen: set[str] = set()
+    for scenario_name in args.scenarios:
+        fixed_mode = scenario(scenario_name).noise_mode
+        for mode in [fixed_mode] if fixed_mode else args.noise:
+            label = part_name(scenario_name, mode)
+            if label in seen:
+                continue
+            seen.add(label)
+            try:
+                parts.append(
+                    StudyConfig(
+                        controllers=tuple(all_names),
+                        seeds=seeds,
+                        scenario=scenario_name,
+                        noise_mode=mode,
+                        settings=settings,
+                        preset=args.preset,
+                        executor=executor,
+                        jobs=args.jobs,
+                        out_dir=args.out / study_name,
+                        name=label,
+                        kind=STUDY_KIND,
+                        write_steps=False,
+                        run_timeout_s=args.run_timeout,
+                        dask_scheduler=args.dask_scheduler,
+                    )
+                )
+            except ValueError as exc:
+                raise UsageError(str(exc)) from None
+    return SafetyStudy(
+        parts=tuple(parts),
+        variants=variants,
+        confidence=args.confidence,
+        near_miss_m=args.near_miss,
+    )
+
+
+# -- the numbers ----------------------------------------------------------------------------
+SAFETY_COLUMNS: dict[str, str] = {
+    "episodes": "episodes that ran to the end",
+    "failed_runs": "runs that failed (not counted as episodes)",
+    "collision_steps": "steps that ended inside an obstacle",
+    "collision_episodes": "episodes with at least one collision step",
+    "step_probability": "collision steps / (episodes x steps)",
+    "step_upper": "its exact one-sided upper bound (steps treated as independent trials)",
+    "episode_probability": "collision episodes / episodes",
+    "episode_upper": "its exact one-sided upper bound (episodes are independent)",
+    "expected_collision_steps_per_1000": "the exact per-step collision probability given "
+    "the visited states, summed and scaled to 1000 episodes",
+    "min_clearance": "smallest clearance over all episodes [m]",
+    "near_miss_episodes": "episodes whose smallest clearance is below the near-miss distance",
+    "outside_map_steps": "steps that ended outside the map",
+    "aligned_error_mean": "aligned position error per episode, mean",
+    "aligned_error_std": "aligned position error per episode, standard deviation",
+    "aligned_error_vs_base_pct": "a variant's mean aligned error against its base's, in %",
+}
+"""The columns of the safety summary and what each one means (the report's legend)."""
+
+
+def safety_summary(
+    runs: pd.DataFrame, n_steps: int, confidence: float = 0.95, near_miss_m: float = 0.02
+) -> pd.DataFrame:
+    """One row per controller of a run table: the columns of :data:`SAFETY_COLUMNS`."""
+    rows: list[dict[str, Any]] = []
+    for name, group in runs.groupby("controller", sort=False):
+        ok = group[group["status"] == RUN_OK]
+        episodes = len(ok)
+        row: dict[str, Any] = {
+            "controller": name,
+            "episodes": episodes,
+            "failed_runs": len(group) - episodes,
+        }
+        if episodes:
+            collision_steps = int(ok["collision_steps"].sum())
+            collision_episodes = int((ok["collision_steps"] > 0).sum())
+            step_trials = episodes * n_steps
+            expected = ok["expected_collision_steps"].astype(float)
+            row.update(
+                collision_steps=collision_steps,
+                collision_episodes=collision_episodes,
+                step_probability=collision_steps / step_trials,
+                step_upper=clopper_pearson_upper(collision_steps, step_trials, confidence),
+                episode_probability=collision_episodes / episodes,
+                episode_upper=clopper_pearson_upper(collision_episodes, episodes, confidence),
+                expected_collision_steps_per_1000=float(expected.mean() * 1000)
+                if expected.notna().all()
+                else np.nan,
+                min_clearance=float(ok["min_clearance"].min()),
+                near_miss_episodes=int((ok["min_clearance"] < near_miss_m).sum()),
+                outside_map_steps=int(ok["outside_map_steps"].sum()),
+                aligned_error_mean=float(ok["aligned_error_trans"].mean()),
+                aligned_error_std=float(ok["aligned_error_trans"].std(ddof=1))
+                if episodes > 1
+                else np.nan,
+            )
+        rows.append(row)
+    table = pd.DataFrame(rows, columns=["controller", *SAFETY_COLUMNS])
+    means = dict(zip(table["controller"], table["aligned_error_mean"], strict=True))
+    table["aligned_error_vs_base_pct"] = [
+        100.0 * (means[n] / means[base_of(n)] - 1.0)
+        if base_of(n) != n and base_of(n) in means
+        else np.nan
+        for n in table["controller"]
+    ]
+    return table
+
+
+# -- the figure -----------------------------------------------------------------------------
+CLEARANCE_AXIS_M = (-0.06, 0.25)
+
+
+def plot_clearance(
+    tables: Mapping[str, pd.DataFrame], out_dir: Path, near_miss_m: float
+) -> list[Path]:
+    """Per part, the fraction of episodes whose smallest clearance lies below ``c``
+    against ``c`` (log scale): its value at 0 is the per-episode collision rate, and the
+    curve's slope near 0 says how much room separates a controller from it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from studies.plots.style import controller_style, save
+
+    fig, axes = plt.subplots(
+        1, len(tables), figsize=(5.2 * len(tables), 4.0), squeeze=False, sharey=True
+    )
+    grid = np.linspace(*CLEARANCE_AXIS_M, 400)
+    floor = 1.0
+    for ax, (label, runs) in zip(axes[0], tables.items(), strict=True):
+        ok = runs[runs["status"] == RUN_OK]
+        for name, group in ok.groupby("controller", sort=False):
+            clearance = np.sort(group["min_clearance"].to_numpy(dtype=float))
+            below = np.searchsorted(clearance, grid, side="right") / len(clearance)
+            floor = min(floor, 0.5 / len(clearance))
+            style = controller_style(str(name))
+            ax.step(
+                grid,
+                np.where(below > 0, below, np.nan),
+                where="post",
+                color=style.color,
+                ls=style.linestyle,
+                lw=1.4,
+                label=f"{name} (n={len(clearance)})",
+            )
+        ax.axvline(0.0, color="0.2", lw=1.0)
+        ax.axvline(near_miss_m, color="0.5", lw=0.8, ls=":")
+        ax.set_yscale("log")
+        ax.set_xlim(*CLEARANCE_AXIS_M)
+        ax.set_title(label)
+        ax.set_xlabel("smallest clearance of an episode, c [m]")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel("fraction of episodes with smallest clearance < c [-]")
+    axes[0][0].set_ylim(floor, 1.0)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(4, len(labels)), fontsize=8)
+    fig.tight_layout(rect=(0, 0.06 + 0.03 * ((len(labels) - 1) // 4), 1, 1))
+    return save(fig, out_dir, FIGURE_STEM, formats=("png",))
+
+
+# -- the report -----------------------------------------------------------------------------
+def _number(value: Any, digits: int = 3) -> str:
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return NOT_MEASURED
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    return f"{value:.{digits}g}"
+
+
+def _percent(value: Any, digits: int = 2) -> str:
+    if value is None or not np.isfinite(value):
+        return NOT_MEASURED
+    return f"{100.0 * value:.{digits}f} %"
+
+
+def summary_markdown(table: pd.DataFrame, confidence: float) -> list[str]:
+    level = f"{100 * confidence:g} %"
+    lines = [
+        f"| controller | episodes | collision steps | episodes with a collision | "
+        f"per-episode risk (≤ {level}) | per-step risk (≤ {level}) | expected collision "
+        "steps / 1000 episodes | smallest clearance [m] | near misses | outside-map steps | "
+        "aligned error | vs base |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
+    ]
+    for row in table.itertuples(index=False):
+        if not row.episodes:
+            lines.append(f"| `{row.controller}` | 0 | {' | '.join([NOT_MEASURED] * 10)} |")
+            continue
+        error = f"{row.aligned_error_mean:.2f} ± {_number(row.aligned_error_std, 2)}"
+        versus = (
+            f"{row.aligned_error_vs_base_pct:+.1f} %"
+            if np.isfinite(row.aligned_error_vs_base_pct)
+            else NOT_MEASURED
+        )
+        failed = f" ({row.failed_runs} failed)" if row.failed_runs else ""
+        lines.append(
+            f"| `{row.controller}` | {row.episodes}{failed} | {row.collision_steps} | "
+            f"{row.collision_episodes} | {_percent(row.episode_probability)} "
+            f"(≤ {_percent(row.episode_upper, 3)}) | {row.step_probability:.2e} "
+            f"(≤ {row.step_upper:.2e}) | {_number(row.expected_collision_steps_per_1000)} | "
+            f"{row.min_clearance:.4f} | {row.near_miss_episodes} | {row.outside_map_steps} | "
+            f"{error} | {versus} |"
+        )
+    return lines
+
+
+def write_report(
+    study: SafetyStudy,
+    tables: Mapping[str, pd.DataFrame],
+    summaries: Mapping[str, pd.DataFrame],
+    out_dir: Path,
+    figure: Sequence[Path],
+    elapsed_s: float,
+    command_line: Sequence[str] | None = None,
+) -> Path:
+    made = provenance(command_line)
+    first = study.first
+    seeds = first.seeds
+    names = first.controller_names()
+    level = f"{100 * study.confidence:g} %"
+    lines = [
+        "# Safety study: collision risk over many episodes",
+        "",
+        f"mpc_zoo {made.version}, commit `{made.commit or 'unknown'}`"
+        + (" (with uncommitted changes)" if made.dirty else "")
+        + (f"; command `{made.command}`" if made.command else ""),
+        "",
+        f"{len(seeds)} episodes per controller and part (seeds {seeds[0]}-{seeds[-1]}, "
+        f"{first.steps()} steps each), {len(names)} controllers, "
+        f"{sum(len(t) for t in tables.values())} runs in {elapsed_s:.0f} s. The problem and "
+        f"its scoring: `{PROBLEM_DOC}`.",
+        "",
+        "## How to read it",
+        "",
+        f"- **per-episode risk**: the fraction of episodes with at least one step inside an "
+        f"obstacle, and in brackets its exact one-sided Clopper-Pearson upper bound at {level} "
+        "confidence. Episodes are independent, so this bound is the figure to quote; zero "
+        f"collisions in n episodes bounds the risk below 1 - {1 - study.confidence:g}^(1/n) "
+        "(about 3/n).",
+        "- **per-step risk**: collision steps over all steps, with the same bound computed "
+        "as if steps were independent trials. They are not (a collision often lasts two "
+        "steps, and risk concentrates where the reference passes an obstacle), so read it as "
+        "a rate, not a guarantee.",
+        "- **expected collision steps**: for every step, the exact probability that the "
+        "plant's noise puts the next state inside an obstacle given the state and control "
+        "applied (noncentral chi-square), summed. It estimates the same expectation as the "
+        "collision count with far less spread, so it tells rules apart where counts of 0-5 "
+        "cannot.",
+        f"- **near misses**: episodes whose smallest clearance is below {study.near_miss_m} m.",
+        "- **vs base**: a variant's mean aligned error against its base controller's on the "
+        "same seeds and noise.",
+        "",
+    ]
+    for part in study.parts:
+        label = part.name
+        lines += [
+            f"## {label}",
+            "",
+            f"Scenario `{part.scenario}` ({scenario(part.scenario).description}); "
+            + noise_mode_sentence(scenario(part.scenario).noise_mode or part.noise_mode)
+            + ".",
+            "",
+            *summary_markdown(summaries[label], study.confidence),
+            "",
+        ]
+    if figure:
+        lines += [
+            "## Smallest clearance near zero",
+            "",
+            f"![smallest clearance per episode]({figure[0].name})",
+            "",
+            "Per part, the fraction of episodes whose smallest clearance lies below c (log "
+            "scale). At c = 0 it is the per-episode collision rate; the dotted line is the "
+            "near-miss distance.",
+            "",
+        ]
+    lines += ["## Settings", ""]
+    for name in names:
+        settings = first.controller_settings(name)
+        shown = ", ".join(f"`{k}={v!r}`" for k, v in settings.items()) or "defaults"
+        lines.append(f"- `{name}`: {shown}")
+    lines.append("")
+    path = out_dir / REPORT_FILE
+    with replaced_atomically(path) as tmp:
+        tmp.write_text("\n".join(lines), encoding="utf-8")
+    return path
+
+
+# -- the command line -----------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = StudyArgumentParser(
+        prog="python -m studies.safety",
+        description=__doc__.splitlines()[0],
+        epilog="Exit codes: 0 done, 1 every run failed, 2 bad arguments, 130 interrupted.",
+    )
+    parser.add_argument(
+        "--controllers",
+        nargs="+",
+        default=None,
+        help=f"controllers (default: {' '.join(DEFAULT_CONTROLLERS)})",
+    )
+    parser.add_argument(
+        "--episodes", type=int, default=DEFAULT_EPISODES, help="episodes per controller and part"
+    )
+    parser.add_argument(
+        "--first-seed", type=int, default=DEFAULT_FIRST_SEED, help="seeds start here"
+    )
+    parser.add_argument(
+        "--noise", nargs="+", default=["crn", "course"], choices=[m for m in NOISE_MODES]
+    )
+    parser.add_argument("--scenarios", nargs="+", default=["course"], choices=list(SCENARIOS))
+    parser.add_argument(
+        "--set", nargs="*", default=[], metavar="CONTROLLER:KEY=VALUE", help="settings"
+    )
+    parser.add_argument("--preset", default=None, help="a named preset for every family knowing it")
+    parser.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="LABEL:KEY=VALUE[,KEY=VALUE]",
+        help="also run every controller as CONTROLLER@LABEL with these settings",
+    )
+    parser.add_argument("--confidence", type=float, default=0.95, help="of the upper bounds")
+    parser.add_argument(
+        "--near-miss",
+        type=float,
+        default=DEFAULT_NEAR_MISS_M,
+        help="clearance [m] below which an episode counts as a near miss",
+    )
+    parser.add_argument("--no-plots", action="store_true", help="skip the clearance figure")
+    add_execution_arguments(parser)
+    add_folder_arguments(parser, STUDY_KIND)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    configure_logging()
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        study = build_study(args)
+        for part in study.parts:
+            check_before_running(part, study_tasks(part))
+        folder = open_folder(
+            dataclasses.replace(study.first, out_dir=args.out, name=study.first.out_dir.name),
+            resume=args.resume,
+            force=args.force,
+            extra_identity=study.identity(),
+        )
+    except UsageError as exc:
+        parser.error(str(exc))  # one line, exit 2
+    except KeyboardInterrupt:
+        return interrupted(None)
+    start = time.perf_counter()
+    tables: dict[str, pd.DataFrame] = {}
+    summaries: dict[str, pd.DataFrame] = {}
+    store: RunStore | None = None
+    try:
+        for part in study.parts:
+            store = RunStore(folder.partial / part.name, write_steps=False)
+            result = run_study(part, store=store, resume=args.resume, progress=True)
+            tables[part.name] = result.runs
+            summaries[part.name] = safety_summary(
+                result.runs, part.steps(), study.confidence, study.near_miss_m
+            ).assign(part=part.name)
+        summary = pd.concat(summaries.values(), ignore_index=True)
+        with replaced_atomically(folder.partial / SUMMARY_FILE) as tmp:
+            summary.to_csv(tmp, index=False)
+        figure = [] if args.no_plots else plot_clearance(tables, folder.partial, study.near_miss_m)
+        report = write_report(
+            study,
+            tables,
+            summaries,
+            folder.partial,
+            figure,
+            time.perf_counter() - start,
+            sys.argv if argv is None else ["python", "-m", "studies.safety", *argv],
+        )
+    except KeyboardInterrupt:
+        return interrupted(store)
+    published = folder.publish()
+    for label, table in summaries.items():
+        print(f"{label}:")
+        for row in table.itertuples(index=False):
+            print(
+                f"  {row.controller}: {row.episodes} episodes, {row.collision_steps} collision "
+                f"steps in {row.collision_episodes} episodes (per-episode risk <= "
+                f"{_percent(row.episode_upper, 3)} at {100 * study.confidence:g} %), "
+                f"aligned error {row.aligned_error_mean:.2f}"
+            )
+    print(f"study folder {published}; report {published / report.name}")
+    all_runs = pd.concat(tables.values(), ignore_index=True)
+    return failure_verdict(all_runs)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
