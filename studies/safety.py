@@ -126,6 +126,11 @@ def register_variant(controller: str, variant: Variant) -> str:
     return name
 
 
+def variant_of(name: str) -> str:
+    """The variant label of a name (``nlp-fatrop@risk`` -> ``risk``; "" for a base)."""
+    return name.partition(VARIANT_SEPARATOR)[2]
+
+
 def base_of(name: str) -> str:
     """The controller a (possibly variant) name runs: ``nlp-fatrop@risk`` -> ``nlp-fatrop``."""
     return name.split(VARIANT_SEPARATOR, 1)[0]
@@ -157,6 +162,12 @@ class SafetyStudy:
 def part_name(scenario_name: str, noise_mode: str) -> str:
     """The folder of one part: ``course-crn-noise``."""
     return f"{scenario_name}-{noise_mode}-noise"
+
+
+def part_title(label: str) -> str:
+    """``course-crn-noise`` as a heading: ``course, crn noise``."""
+    scenario_name, _, mode = label.removesuffix("-noise").rpartition("-")
+    return f"{scenario_name}, {mode} noise"
 
 
 def build_study(args: argparse.Namespace) -> SafetyStudy:
@@ -302,6 +313,7 @@ def safety_summary(
 
 # -- the figure -----------------------------------------------------------------------------
 CLEARANCE_AXIS_M = (-0.06, 0.25)
+VARIANT_LINESTYLES = ("-", "--", ":", "-.")
 
 
 def plot_clearance(
@@ -317,6 +329,8 @@ def plot_clearance(
 
     from studies.plots.style import controller_style, save
 
+    names = [str(n) for runs in tables.values() for n in runs["controller"].unique()]
+    variant_labels = sorted({variant_of(n) for n in names}, key=lambda v: (v != "", v))
     fig, axes = plt.subplots(
         1, len(tables), figsize=(5.2 * len(tables), 4.0), squeeze=False, sharey=True
     )
@@ -328,13 +342,16 @@ def plot_clearance(
             clearance = np.sort(group["min_clearance"].to_numpy(dtype=float))
             below = np.searchsorted(clearance, grid, side="right") / len(clearance)
             floor = min(floor, 0.5 / len(clearance))
-            style = controller_style(str(name))
+            # a variant takes its base's colour and a line style of its own, so that each
+            # pair reads as one controller under two rules
+            style = controller_style(base_of(str(name)))
+            variant_index = variant_labels.index(variant_of(str(name)))
             ax.step(
                 grid,
                 np.where(below > 0, below, np.nan),
                 where="post",
                 color=style.color,
-                ls=style.linestyle,
+                ls=VARIANT_LINESTYLES[variant_index % len(VARIANT_LINESTYLES)],
                 lw=1.4,
                 label=f"{name} (n={len(clearance)})",
             )
@@ -342,10 +359,10 @@ def plot_clearance(
         ax.axvline(near_miss_m, color="0.5", lw=0.8, ls=":")
         ax.set_yscale("log")
         ax.set_xlim(*CLEARANCE_AXIS_M)
-        ax.set_title(label)
+        ax.set_title(part_title(label))
         ax.set_xlabel("smallest clearance of an episode, c [m]")
         ax.grid(True, which="both", alpha=0.3)
-    axes[0][0].set_ylabel("fraction of episodes with smallest clearance < c [-]")
+    axes[0][0].set_ylabel("episodes with smallest clearance < c [fraction]")
     axes[0][0].set_ylim(floor, 1.0)
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=min(4, len(labels)), fontsize=8)
@@ -449,7 +466,7 @@ def write_report(
     for part in study.parts:
         label = part.name
         lines += [
-            f"## {label}",
+            f"## {part_title(label)}",
             "",
             f"Scenario `{part.scenario}` ({scenario(part.scenario).description}); "
             + noise_mode_sentence(scenario(part.scenario).noise_mode or part.noise_mode)

@@ -1,0 +1,150 @@
+"""studies.safety: the summary's counts and bounds, the command line end to end (on the
+fast proportional baseline, which does collide), and its one-line errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo.risk import clopper_pearson_upper
+from studies.cli import UsageError
+from studies.safety import (
+    SAFETY_COLUMNS,
+    base_of,
+    main,
+    parse_variant,
+    part_title,
+    safety_summary,
+    variant_of,
+)
+
+
+def _runs(controller: str, collision_steps: list[int], errors: list[float]) -> pd.DataFrame:
+    n = len(collision_steps)
+    return pd.DataFrame(
+        {
+            "controller": controller,
+            "status": "ok",
+            "seed": np.arange(n),
+            "collision_steps": collision_steps,
+            "min_clearance": [
+                -0.01 if c else 0.05 + 0.01 * i for i, c in enumerate(collision_steps)
+            ],
+            "expected_collision_steps": [0.5 * c for c in collision_steps],
+            "outside_map_steps": 0,
+            "aligned_error_trans": errors,
+        }
+    )
+
+
+def test_summary_counts_bounds_and_cost_against_the_base() -> None:
+    base = _runs("nlp-fatrop", [0, 2, 0, 0, 1], [22.0, 22.0, 22.0, 22.0, 22.0])
+    variant = _runs("nlp-fatrop@risk", [0, 0, 0, 0, 0], [22.44] * 5)
+    failed = pd.DataFrame({"controller": ["nlp-fatrop@risk"], "status": ["failed"], "seed": [9]})
+    table = safety_summary(pd.concat([base, variant, failed]), n_steps=240, near_miss_m=0.02)
+    assert list(table.columns) == ["controller", *SAFETY_COLUMNS]
+    rows = table.set_index("controller")
+    b, v = rows.loc["nlp-fatrop"], rows.loc["nlp-fatrop@risk"]
+    assert (b.episodes, b.collision_steps, b.collision_episodes) == (5, 3, 2)
+    assert b.episode_probability == pytest.approx(0.4)
+    assert b.episode_upper == pytest.approx(clopper_pearson_upper(2, 5))
+    assert b.step_upper == pytest.approx(clopper_pearson_upper(3, 5 * 240))
+    assert b.expected_collision_steps_per_1000 == pytest.approx(300.0)
+    assert b.min_clearance == pytest.approx(-0.01)
+    assert b.near_miss_episodes == 2
+    assert np.isnan(b.aligned_error_vs_base_pct)
+    assert (v.episodes, v.failed_runs, v.collision_episodes) == (5, 1, 0)
+    assert v.episode_upper == pytest.approx(1 - 0.05 ** (1 / 5))
+    assert v.aligned_error_vs_base_pct == pytest.approx(2.0)
+
+
+def test_variant_names_and_parsing() -> None:
+    variant = parse_variant("risk:margin_rule=risk,collision_risk=0.001")
+    assert variant.label == "risk"
+    assert dict(variant.settings) == {"margin_rule": "risk", "collision_risk": 0.001}
+    assert variant.name_for("rti-osqp") == "rti-osqp@risk"
+    assert (base_of("rti-osqp@risk"), variant_of("rti-osqp@risk")) == ("rti-osqp", "risk")
+    assert (base_of("rti-osqp"), variant_of("rti-osqp")) == ("rti-osqp", "")
+    assert part_title("noise-x2-course-noise") == "noise-x2, course noise"
+    for bad in ("risk", "risk:", ":a=1", "risk:margin_rule", "r/s:a=1"):
+        with pytest.raises(UsageError, match="--variant"):
+            parse_variant(bad)
+
+
+def test_the_study_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    try:
+        code = main(
+            [
+                "--controllers",
+                "baseline-p",
+                "--episodes",
+                "3",
+                "--first-seed",
+                "10",
+                "--noise",
+                "course",
+                "crn",
+                "--variant",
+                "slow:k_v=0.3",
+                "--jobs",
+                "1",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+    finally:
+        controllers.unregister("baseline-p@slow", missing_ok=True)
+    assert code == 0
+    folder = tmp_path / "safety"
+    for name in ("safety.md", "summary.csv", "clearance.png", "manifest.json"):
+        assert (folder / name).is_file(), name
+    summary = pd.read_csv(folder / "summary.csv")
+    assert set(summary["part"]) == {"course-course-noise", "course-crn-noise"}
+    for part, rows in summary.groupby("part"):
+        runs = pd.read_csv(folder / part / "runs.csv")
+        assert len(runs) == 6 and set(runs["seed"]) == {10, 11, 12}
+        for row in rows.itertuples():
+            own = runs[runs["controller"] == row.controller]
+            assert row.collision_steps == own["collision_steps"].sum()
+            assert row.collision_episodes == (own["collision_steps"] > 0).sum()
+            assert row.episode_upper == pytest.approx(
+                clopper_pearson_upper(row.collision_episodes, 3)
+            )
+    # the baseline collides on these seeds: the report must say so, with its bound
+    base = summary[
+        (summary["controller"] == "baseline-p") & (summary["part"] == "course-course-noise")
+    ]
+    assert int(base["collision_steps"].iloc[0]) > 0
+    report = (folder / "safety.md").read_text(encoding="utf-8")
+    assert "## course, course noise" in report and "`baseline-p@slow`: `k_v=0.3`" in report
+    assert "Clopper-Pearson" in report
+    assert "study folder" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("arguments", "message"),
+    [
+        (["--episodes", "0"], "--episodes must be >= 1"),
+        (["--controllers", "nosuch"], "unknown controller"),
+        (["--variant", "risk"], "--variant takes LABEL"),
+        (["--confidence", "1.5"], "--confidence must be in (0, 1)"),
+        (["--controllers", "baseline-p", "--variant", "bad:nonexistent=1"], "nonexistent"),
+        (["--controllers", "baseline-p", "--set", "rti-osqp:horizon=3"], "rti-osqp"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], arguments: list[str], message: str
+) -> None:
+    try:
+        with pytest.raises(SystemExit) as exit_info:
+            main([*arguments, "--out", str(tmp_path), "--jobs", "1"])
+    finally:
+        controllers.unregister("baseline-p@bad", missing_ok=True)
+    assert exit_info.value.code == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and message in error
+    assert not (tmp_path / "safety").exists()
