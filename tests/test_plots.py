@@ -238,7 +238,7 @@ def test_trajectories_show_one_controller_per_family_clipped_to_the_map(
 ) -> None:
     plots.plot_trajectories(steps, problem, tmp_path)
     (ax,) = figures["trajectories"].axes
-    lines = {line.get_label(): line for line in ax.get_lines()}
+    lines = {str(line.get_label()): line for line in ax.get_lines()}
     robots = {label: line for label, line in lines.items() if ": " in label}
     shown = {label.split(": ", 1)[1].split(" (")[0] for label in robots}
     assert shown == {"baseline-p", "nlp-ipopt", "rti-osqp", "gpi"}  # first of each family
@@ -246,13 +246,17 @@ def test_trajectories_show_one_controller_per_family_clipped_to_the_map(
         name = label.split(": ", 1)[1].split(" (")[0]
         assert line.get_color() == plots.controller_style(name).color
         # clipped to the map frame (a rectangle clips through the clip box)
-        clip = line.get_clip_box().transformed(ax.transData.inverted())
+        box = line.get_clip_box()
+        assert box is not None, name
+        clip = box.transformed(ax.transData.inverted())
         np.testing.assert_allclose(clip.get_points(), [problem.map_min, problem.map_max])
     baseline = next(label for label in robots if "baseline-p" in label)
     assert "off the map" in baseline and "collision step" in baseline
     x, _ = robots[baseline].get_data()
     assert np.max(x) > problem.map_max[0]  # the data leave the map; the clip hides that
-    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    legend_artist = ax.get_legend()
+    assert legend_artist is not None
+    legend = [t.get_text() for t in legend_artist.get_texts()]
     assert "leaves the map" in legend
 
 
@@ -264,13 +268,15 @@ def test_position_error_shows_each_members_difference_to_its_family_reference(
     difference_axes = [ax for ax in fig.axes if ax.get_ylabel().startswith("minus nlp-ipopt")]
     assert len(difference_axes) == 1
     (curve,) = [
-        line for line in difference_axes[0].get_lines() if line.get_label().startswith("nlp-fat")
+        line
+        for line in difference_axes[0].get_lines()
+        if str(line.get_label()).startswith("nlp-fat")
     ]
     by_seed = steps.pivot_table(index="t", columns=["controller", "seed"], values="pos_error")
     expected = (by_seed["nlp-fatrop"] - by_seed["nlp-ipopt"]).mean(axis=1).to_numpy()
-    np.testing.assert_allclose(curve.get_ydata(), expected, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(curve.get_ydata(), dtype=float), expected, atol=1e-12)
     mean_abs = np.abs((by_seed["nlp-fatrop"] - by_seed["nlp-ipopt"]).to_numpy()).mean()
-    assert f"mean |diff| {mean_abs:.2g} m" in curve.get_label()
+    assert f"mean |diff| {mean_abs:.2g} m" in str(curve.get_label())
 
 
 def test_error_vs_time_zooms_on_the_cec_cluster(
@@ -308,4 +314,4 @@ def test_gif_legend_lies_below_the_map(
     assert "[m]" in ax.get_xlabel() and "[m]" in ax.get_ylabel()
     gif = plots.animate_rollout(steps, problem, tmp_path / "run.gif", "nlp-ipopt", 0, stride=10)
     with Image.open(gif) as image:
-        assert image.n_frames == len(range(0, N_STEPS + 1, 10))
+        assert getattr(image, "n_frames", 1) == len(range(0, N_STEPS + 1, 10))

@@ -15,9 +15,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 from matplotlib.animation import FuncAnimation, PillowWriter
+from matplotlib.artist import Artist
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
+from matplotlib.typing import RcKeyType
 
 from mpc_zoo.model import Problem, reference
 from studies.plots.style import (
@@ -205,7 +207,7 @@ def plot_trajectory_grid(
         return save(fig, out_dir, stem)
 
 
-ANIMATION_STYLE = {**STYLE, "savefig.bbox": None}
+ANIMATION_STYLE: dict[RcKeyType, Any] = {**STYLE, "savefig.bbox": None}
 """A GIF's frames must all have the same size: no tight bounding box."""
 
 
@@ -248,7 +250,7 @@ def rollout_animation(
         handles, labels = ax.get_legend_handles_labels()
         fig.legend(handles, labels, loc="lower center", ncol=2, frameon=False)
 
-        def update(k: int) -> tuple[object, ...]:
+        def update(k: int) -> tuple[Artist, ...]:
             trail.set_data(xs[: k + 1], ys[: k + 1])
             ref_dot.set_data([refs[k, 0]], [refs[k, 1]])
             arrow.set_offsets([[xs[k], ys[k]]])

@@ -19,12 +19,13 @@ import pandas as pd
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
+from matplotlib.typing import RcKeyType
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.model import Problem, reference
 
 FORMATS: tuple[str, ...] = ("png", "pdf")
-STYLE = {
+STYLE: dict[RcKeyType, Any] = {
     "font.size": 9,
     "axes.titlesize": 9,
     "axes.labelsize": 9,
