@@ -205,3 +205,29 @@ def test_scenario_validates_in_code_too():
     with pytest.raises(ScenarioError, match="noise_scale"):
         Scenario("x", noise_scale=math.nan)
     assert not Scenario("x", problem=Problem(reference=Samples(points=((0, 0), (1, 1))))).periodic
+
+
+FAMILY_REPRESENTATIVES = ("baseline-p", "nlp-ipopt", "rti-osqp", "sqp-osqp", "ltv-osqp", "gpi")
+"""One controller per family (the others of a family share its formulation)."""
+
+
+@pytest.mark.parametrize("layout", ["no-obstacle", "a-dozen-obstacles", "square-reference"])
+@pytest.mark.parametrize("name", FAMILY_REPRESENTATIVES)
+def test_every_family_runs_any_number_of_obstacles_and_other_references(name, layout):
+    import mpc_zoo.controllers as controllers
+    from mpc_zoo.simulate import simulate
+    from tests.conftest import make_fast
+
+    if name not in controllers.available():
+        pytest.skip(f"{name} is not installed here")
+    problem = {
+        "no-obstacle": Problem(obstacles=()),
+        "a-dozen-obstacles": load_scenario("obstacles-dozen").problem,
+        "square-reference": load_scenario("ref-square").problem,  # GPI: periodic, not Lissajous
+    }[layout]
+    rollout = simulate(make_fast(name, problem), problem=problem, seed=0, n_steps=6)
+    assert [str(r.status) for r in rollout.results] == ["ok"] * 6
+    assert np.all(rollout.controls >= problem.u_lower) and np.all(
+        rollout.controls <= problem.u_upper
+    )
+    assert rollout.metrics()["collision_steps"] == 0
