@@ -178,9 +178,11 @@ class StudyConfig:
 
 def default_study_name(kind: str, scenario_name: str, noise_mode: str = "crn") -> str:
     """The folder name of a study nobody named: its kind and scenario (and noise mode
-    when it is not the default), e.g. ``solver_shootout-course``."""
-    name = f"{kind}-{scenario_name}"
-    if noise_mode != "crn" and scenario(scenario_name).noise_mode is None:
+    when it is not the default), e.g. ``solver_shootout-course``; a scenario given as a
+    file is named by its ``name`` key, not its path."""
+    scen = scenario(scenario_name)
+    name = f"{kind}-{scen.name}"
+    if noise_mode != "crn" and scen.noise_mode is None:
         name += f"-{noise_mode}-noise"
     return name
 
