@@ -69,12 +69,12 @@ def test_every_registered_controller_has_its_own_colour_and_marker() -> None:
 
 
 def test_a_family_shares_a_line_style_and_families_differ() -> None:
-    by_family: dict[str, set[object]] = {}
+    styles = list(plots.FAMILY_LINESTYLES.values())
+    assert len({repr(s) for s in styles}) == len(styles)
     for name in controllers.registered(include_benchmark=True):
-        key = plots.family_of(name)
-        by_family.setdefault(key, set()).add(repr(plots.controller_style(name).linestyle))
-    assert all(len(found) == 1 for found in by_family.values())
-    assert len({next(iter(found)) for found in by_family.values()}) == len(by_family)
+        family = plots.family_of(name)
+        if family in plots.FAMILY_LINESTYLES:  # a family made up by a test draws solid
+            assert plots.controller_style(name).linestyle == plots.FAMILY_LINESTYLES[family]
 
 
 def test_styles_do_not_move_when_a_controller_is_registered() -> None:

@@ -42,11 +42,11 @@ TIME_FLOOR_S = 1e-7
 
 PALETTE: tuple[str, ...] = (
     # Slot i goes to the i-th registered controller (catalog order: baseline, the NLPs, the
-    # RTI/SQP QPs, the cvxpy LTV QPs, GPI). tab10 first, so the headline controllers get
-    # its familiar colours; the rest were picked greedily from the xkcd colours (lightness
-    # 25-68, chroma >= 30) to be as far as possible, in CIE94 delta E, from those already
-    # chosen; every pair is at least 12 apart. Reordered by hand so that neighbours in the
-    # catalog (members of one family) never share a hue.
+    # RTI/SQP QPs, the cvxpy LTV QPs, GPI, the peer toolkits). tab10 first, so the headline
+    # controllers get its familiar colours; the rest were picked greedily from the xkcd
+    # colours (lightness 25-70, chroma >= 25) to be as far as possible, in CIE94 delta E,
+    # from those already chosen; every pair is at least 12 apart. The first 20 were
+    # reordered by hand so that neighbours in the catalog never share a hue.
     "#000000",  # baseline-p
     "#1f77b4",  # nlp-ipopt
     "#ff7f0e",  # nlp-fatrop
@@ -66,17 +66,33 @@ PALETTE: tuple[str, ...] = (
     "#044a05",  # gpi
     "#8c564b",  # gpi-lookahead
     "#004577",  # gpi-fine
-    "#820747",
+    "#820747",  # the peer toolkits from here on, in their registration order
+    "#01c08d",
+    "#da467d",
+    "#ae8b0c",
+    "#01889f",
+    "#60460f",
+    "#be6400",
+    "#8fb67b",
+    "#0652ff",
+    "#7a9703",
+    "#895b7b",
+    "#287c37",
+    "#069af3",
 )
-MARKER_SHAPES: tuple[str, ...] = ("o", "s", "D", "^", "v", "<", ">", "p", "h", "P", "X", "*")
-"""Slot i gets shape i mod 12, filled for the first 12 slots and open for the next 12, so
-that (shape, fill) is unique over 24 slots: more than the palette's 20."""
+MARKER_SHAPES: tuple[str, ...] = (
+    *("o", "s", "D", "^", "v", "<", ">", "p"),
+    *("h", "P", "X", "*", "d", "8", "H"),
+)
+"""Slot i gets shape i mod 15, filled for the first 15 slots and open for the next 15, so
+that (shape, fill) is unique over 30 slots (the colour, over the palette's 32)."""
 FAMILY_LINESTYLES: dict[str, Any] = {
     "baseline": (0, (1, 1.5)),
     "cec-nlp": "-",
     "sqp": (0, (5, 1.5)),
     "cec-ltv": (0, (6, 1.5, 1.5, 1.5)),
     "gpi": (0, (2, 1.5, 2, 1.5, 6, 1.5)),
+    "peer": (0, (3, 1, 1, 1, 1, 1)),
 }
 """One line style per family, so that a family can be told apart even in greyscale."""
 
