@@ -45,11 +45,19 @@ Solving
 -------
 The MDP is time-periodic: states at ``t`` only lead to ``t + 1``. A *backward sweep*
 updating ``V_t`` from the freshly updated ``V_{t+1}`` for ``t = n_t - 1 .. 0`` contracts
-the error by ``gamma ** n_t`` (0.006 for the seed), so both policy evaluation (sweeps of
-the fixed policy) and value iteration converge in a handful of sweeps. Policy
-improvement computes all Q-values per ``t`` with small dense matrix products per axis
-(the 1-D kernels scattered into ``n x n`` matrices), which is what makes a full Bellman
-backup over 29 million state-control pairs take about a second.
+the error by ``gamma ** n_t`` (0.006 for the seed), so value iteration and policy
+evaluation converge in a handful of sweeps. Policy iteration starts from value iteration
+(backward sweeps until the Bellman residual is below ``tol``), then evaluates and
+improves the greedy policy until it is stable; value iteration stops at ``tol`` and
+takes the greedy policy of its values.
+
+One backup computes the Q-values of every grid state and control at one ``t`` with
+three batched matrix products over the separable kernel (:class:`_QOperator`): the
+heading stencil only reaches a few neighbouring headings, so the two position products
+run over those (6 of 10 on the seed grid) rather than over all 11 turn rates, and the
+last product, over the heading, leaves the controls adjacent in memory so that the
+minimum over them is one contiguous reduction. The control cost rides along in that
+last product as extra columns.
 
 Tables and solutions are cached on disk (``MPC_ZOO_CACHE``, default
 ``~/.cache/mpc_zoo``), keyed by a hash of the settings that determine them and
@@ -62,9 +70,11 @@ import hashlib
 import json
 import math
 import time
+import tracemalloc
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -72,7 +82,6 @@ from scipy.special import ndtr
 from tqdm.auto import tqdm
 
 from mpc_zoo.cache import cache_dir, exclusive
-from mpc_zoo.cec import PRESETS as CEC_PRESETS
 from mpc_zoo.fileio import replaced_atomically
 from mpc_zoo.model import (
     FloatArray,
@@ -86,9 +95,9 @@ from mpc_zoo.model import (
     state_cost,
     wrap_angle,
 )
-from mpc_zoo.presets import resolve_preset
+from mpc_zoo.presets import COST_WEIGHTS, DEFAULT_PRESET, resolve_preset
 
-CACHE_VERSION = "gpi-1"
+CACHE_VERSION = "gpi-2"
 """Bumped whenever the table or solution format or meaning changes."""
 
 KERNELS = ("smoothed", "gaussian")
@@ -96,6 +105,7 @@ COLLISION_RULES = ("cost", "forbid")
 ALGORITHMS = ("policy_iteration", "value_iteration")
 SPACINGS = ("tanh", "uniform")
 
+T = TypeVar("T")
 IndexArray = NDArray[np.uint16]
 WeightArray = NDArray[np.float32]
 
@@ -117,8 +127,10 @@ class GPISettings:
     """Linear-speed controls, uniform over [u_min[0], u_max[0]] (ends included)."""
     n_omega: int = 11
     """Turn-rate controls, uniform over [u_min[1], u_max[1]] (ends included)."""
-    position_range: float = 3.0
-    """Half-width L of the position-error grid [-L, L] (errors beyond are clipped)."""
+    position_range: float | None = None
+    """Half-width L of the position-error grid [-L, L] (errors beyond are clipped); None
+    takes half the map's larger side (3.0 for the course map): the widest error a robot
+    half a map away from its reference can have."""
     spacing: str = "tanh"
     """``"tanh"``: ``g(u) = S * artanh(u tanh(beta)) / beta`` on uniform ``u`` in
     [-1, 1] (S = position_range or pi), the uniform grid of tanh-space mapped back, so
@@ -141,7 +153,9 @@ class GPISettings:
     collision_cost: float = 100.0
     """Extra stage cost of an unsafe state (both rules)."""
     gamma: float | None = None
-    """Discount factor; None takes the problem's."""
+    """Discount factor; None takes the problem's. The presets take it, like ``Q``, ``R``
+    and ``q``, from the shared :data:`mpc_zoo.presets.COST_WEIGHTS`; the fields are here
+    so that a study can override one weight."""
     Q: tuple[tuple[float, float], tuple[float, float]] | None = None
     """Position-error weight; None takes the problem's."""
     R: tuple[tuple[float, float], tuple[float, float]] | None = None
@@ -149,14 +163,14 @@ class GPISettings:
     q: float | None = None
     """Heading-error weight; None takes the problem's."""
     algorithm: str = "policy_iteration"
-    """``"policy_iteration"`` or ``"value_iteration"``."""
+    """``"policy_iteration"`` or ``"value_iteration"`` (module docstring)."""
     tol: float = 1e-6
     """Stop when the Bellman residual ``max |T V - V|`` falls below this (PI also stops
-    when the policy is stable)."""
+    when the policy is stable); PI's value-iteration start stops here too."""
     eval_tol: float = 1e-9
     """Policy evaluation stops when a backward sweep changes V by less than this."""
     max_iterations: int = 200
-    """Most improvement steps (PI) or sweeps (VI)."""
+    """Most improvement steps (PI) or sweeps (VI, and PI's value-iteration start)."""
     max_eval_sweeps: int = 100
     """Most backward sweeps per policy evaluation."""
 
@@ -166,7 +180,12 @@ class GPISettings:
         for name in ("n_x", "n_y", "n_theta", "n_v", "n_omega"):
             _check_int(self, name, 2, 65535)
         for name in ("position_range", "position_concentration", "theta_concentration"):
-            value = float(getattr(self, name))
+            if getattr(self, name) is None and name == "position_range":
+                continue
+            try:
+                value = float(getattr(self, name))
+            except (TypeError, ValueError):
+                raise ValueError(f"{name} must be a number, got {getattr(self, name)!r}") from None
             if not math.isfinite(value) or value <= 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
             object.__setattr__(self, name, value)
@@ -235,21 +254,16 @@ def _check_choice(settings: GPISettings, name: str, choices: tuple[str, ...]) ->
         raise ValueError(f"{name} must be one of {choices}, got {value!r}")
 
 
-_TUNED = CEC_PRESETS["tuned"]
-TUNED_WEIGHTS: dict[str, Any] = {"Q": _TUNED.Q, "R": _TUNED.R, "q": _TUNED.q}
-"""The CEC controllers' tuned weights (mpc_zoo.cec, "tuned"): position error weighs more
-than effort, so the policy keeps pace with the reference instead of trading lag for
-speed cost. With the seed's Q = R = I the optimal policy lags by design."""
-
 PRESETS: dict[str, GPISettings] = {
     # The seed report's configuration: (100, 21, 21, 10) states, (6, 11) controls and the
-    # problem's (seed) weights.
-    "seed": GPISettings(),
-    # The seed grid with the tuned weights.
-    "tuned": GPISettings(**TUNED_WEIGHTS),
+    # seed cost weights (the problem's own).
+    "seed": GPISettings(**COST_WEIGHTS["seed"].stage_fields()),
+    # The seed grid with the shared tuned weights (mpc_zoo.presets): position error weighs
+    # more than effort, so the policy keeps pace with the reference instead of trading
+    # lag for speed cost. With the seed's Q = R = I the optimal policy lags by design.
+    "tuned": GPISettings(**COST_WEIGHTS["tuned"].stage_fields()),
     # About 11x the states and 3.5x the controls of the seed grid, tuned weights. Value
-    # iteration: it reaches the same policy as policy iteration (tests) in a third of
-    # the sweeps, because each backward sweep contracts by gamma ** n_t.
+    # iteration: it reaches the same policy as policy iteration (tests).
     "fine": GPISettings(
         n_x=31,
         n_y=31,
@@ -257,25 +271,34 @@ PRESETS: dict[str, GPISettings] = {
         n_v=11,
         n_omega=21,
         algorithm="value_iteration",
-        **TUNED_WEIGHTS,
+        **COST_WEIGHTS["tuned"].stage_fields(),
     ),
-    # For tests: small enough to build and solve in about a second.
+    # For tests: small enough to build and solve in a fraction of a second.
     "tiny": GPISettings(
-        n_x=7, n_y=7, n_theta=6, n_v=3, n_omega=5, stencil=(3, 3, 2), algorithm="value_iteration"
+        n_x=7,
+        n_y=7,
+        n_theta=6,
+        n_v=3,
+        n_omega=5,
+        stencil=(3, 3, 2),
+        algorithm="value_iteration",
+        **COST_WEIGHTS["seed"].stage_fields(),
     ),
 }
 
 
-def resolve_settings(preset: str | GPISettings = "seed", **overrides: Any) -> GPISettings:
+def resolve_settings(preset: str | GPISettings = DEFAULT_PRESET, **overrides: Any) -> GPISettings:
     """A :class:`GPISettings` from a preset name (or instance) and field overrides."""
     return resolve_preset(GPISettings, PRESETS, preset, overrides, "GPI")
 
 
 def bind(problem: Problem, settings: GPISettings) -> tuple[Problem, GPISettings]:
-    """Resolve the problem-dependent defaults: ``n_t`` and the cost weights.
+    """Resolve the problem-dependent defaults: ``n_t``, ``position_range`` and the cost
+    weights.
 
     Returns the problem whose weights the MDP uses (the given one with ``Q``, ``R``, ``q``
-    and ``gamma`` replaced where the settings set them) and settings with ``n_t`` filled.
+    and ``gamma`` replaced where the settings set them) and settings with ``n_t`` and
+    ``position_range`` filled.
     """
     period = problem.reference_period
     if period is None:
@@ -292,7 +315,15 @@ def bind(problem: Problem, settings: GPISettings) -> tuple[Problem, GPISettings]
     }
     if problem.gamma >= 1.0 and "gamma" not in costs:
         raise ValueError("gamma must be < 1 for the infinite-horizon MDP; set gamma")
-    return replace(problem, **costs), replace(settings, n_t=n_t)
+    bound = replace(settings, n_t=n_t, position_range=position_range(problem, settings))
+    return replace(problem, **costs), bound
+
+
+def position_range(problem: Problem, settings: GPISettings) -> float:
+    """The settings' ``position_range``, or half the map's larger side when it is None."""
+    if settings.position_range is not None:
+        return settings.position_range
+    return 0.5 * max(hi - lo for lo, hi in zip(problem.map_min, problem.map_max, strict=True))
 
 
 # -- grids ------------------------------------------------------------------------------
@@ -324,6 +355,7 @@ def _spaced(u: FloatArray, scale: float, spacing: str, concentration: float) -> 
 def make_grids(problem: Problem, settings: GPISettings) -> Grids:
     """The state and control grids (position and heading denser near zero for "tanh")."""
     s = settings
+    half_width = position_range(problem, s)
     u_x = np.linspace(-1.0, 1.0, s.n_x)
     u_y = np.linspace(-1.0, 1.0, s.n_y)
     # Periodic heading grid: u_j = 2 j / n with j symmetric about 0, so it always holds
@@ -333,8 +365,8 @@ def make_grids(problem: Problem, settings: GPISettings) -> Grids:
     theta = _spaced(u_th, math.pi, s.spacing, s.theta_concentration)
     theta[0] = max(theta[0], -math.pi)
     return Grids(
-        x=_spaced(u_x, s.position_range, s.spacing, s.position_concentration),
-        y=_spaced(u_y, s.position_range, s.spacing, s.position_concentration),
+        x=_spaced(u_x, half_width, s.spacing, s.position_concentration),
+        y=_spaced(u_y, half_width, s.spacing, s.position_concentration),
         theta=theta,
         v=np.linspace(problem.u_min[0], problem.u_max[0], s.n_v),
         omega=np.linspace(problem.u_min[1], problem.u_max[1], s.n_omega),
@@ -359,7 +391,9 @@ def _node_coord(nodes: FloatArray, j: NDArray[np.intp], periodic: bool) -> Float
     n = len(nodes)
     if periodic:
         return nodes[np.mod(j, n)] + 2.0 * math.pi * np.floor_divide(j, n)
-    return nodes[np.clip(j, 0, n - 1)]
+    # np.minimum/np.maximum rather than np.clip: the same numbers, with less overhead
+    # for the lookahead's small arrays (here and below).
+    return nodes[np.minimum(np.maximum(j, 0), n - 1)]
 
 
 def axis_weights(
@@ -382,8 +416,9 @@ def axis_weights(
         # Below the first node the bracket is (last node - 2 pi, first node).
         lower = np.searchsorted(nodes, means, side="right") - 1
     else:
-        means = np.clip(means, nodes[0], nodes[-1])
-        lower = np.clip(np.searchsorted(nodes, means, side="right") - 1, 0, n - 2)
+        means = np.minimum(np.maximum(means, nodes[0]), nodes[-1])
+        lower = np.searchsorted(nodes, means, side="right") - 1
+        lower = np.minimum(np.maximum(lower, 0), n - 2)
     if k % 2 == 1:
         left = _node_coord(nodes, lower, periodic)
         right = _node_coord(nodes, lower + 1, periodic)
@@ -392,7 +427,7 @@ def axis_weights(
     else:
         start = lower - k // 2 + 1
     if not periodic:
-        start = np.clip(start, 0, n - k)
+        start = np.minimum(np.maximum(start, 0), n - k)
     window = start[..., None] + np.arange(k)
     coords = _node_coord(nodes, window, periodic)
     sig = max(float(sigma), 1e-12)
@@ -427,23 +462,30 @@ def _hat_expectations(
 ) -> FloatArray:
     """``E[phi_j(mean + w)]`` for the hat basis ``phi_j`` of each window node."""
     n = len(nodes)
-    prev = _node_coord(nodes, window - 1, periodic)
-    nxt = _node_coord(nodes, window + 1, periodic)
-    a = (prev - mean) / sigma
-    b = (coords - mean) / sigma
-    c = (nxt - mean) / sigma
-    pdf_a, pdf_b, pdf_c = (np.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi) for z in (a, b, c))
-    cdf_a, cdf_b, cdf_c = ndtr(a), ndtr(b), ndtr(c)
+    k = window.shape[-1]
+    # The Gaussian's density and distribution at the window's nodes and the one beyond
+    # each end, evaluated once: node j's hat reads them at j - 1, j and j + 1, so the
+    # neighbours share them (k + 2 evaluations instead of 3 k; the same numbers).
+    ext = np.concatenate([window[..., :1] - 1, window, window[..., -1:] + 1], axis=-1)
+    ext_coords = _node_coord(nodes, ext, periodic)
+    z = (ext_coords - mean) / sigma
+    pdf = np.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi)
+    cdf = ndtr(z)
+    prev, nxt = ext_coords[..., :k], ext_coords[..., 2:]
+    pdf_a, pdf_b, pdf_c = pdf[..., :k], pdf[..., 1 : k + 1], pdf[..., 2:]
+    cdf_a, cdf_b, cdf_c = cdf[..., :k], cdf[..., 1 : k + 1], cdf[..., 2:]
     with np.errstate(divide="ignore", invalid="ignore"):
         rise = ((mean - prev) * (cdf_b - cdf_a) + sigma * (pdf_a - pdf_b)) / (coords - prev)
         fall = ((nxt - mean) * (cdf_c - cdf_b) - sigma * (pdf_b - pdf_c)) / (nxt - coords)
     if not periodic:
         # The end nodes' basis functions stay 1 beyond the grid (partition of unity).
+        # Their neighbour beyond the grid is the node itself, so these are the only
+        # entries whose division above was by zero.
         first = window == 0
         last = window == n - 1
         rise = np.where(first, cdf_b, rise)
         fall = np.where(last, 1.0 - cdf_b, fall)
-    return np.clip(np.nan_to_num(rise) + np.nan_to_num(fall), 0.0, None)
+    return np.maximum(rise + fall, 0.0)
 
 
 # -- tables -----------------------------------------------------------------------------
@@ -471,6 +513,9 @@ class MDPTables:
     collision_cost: float
     forbid: bool
     build_time: float = 0.0
+    """Seconds the build took (stored with the tables, so a cached copy keeps it)."""
+    build_peak_memory: float = 0.0
+    """Peak traced memory of the build (bytes), measured by :func:`load_or_solve`."""
 
     @property
     def n_t(self) -> int:
@@ -602,6 +647,17 @@ def transition_rows(
 
 
 # -- Bellman operators ------------------------------------------------------------------
+# The solver keeps values and policies in its own layout, ``(n_t, n_theta, n_y, n_x)``,
+# in which the batched products below need no large transposes; the public layout of
+# :class:`Solution` is ``(n_t, n_x, n_y, n_theta)``. Swapping axes 1 and 3 converts
+# either way.
+def _to_solver_layout(array: NDArray[Any]) -> NDArray[Any]:
+    return np.ascontiguousarray(array.transpose(0, 3, 2, 1))
+
+
+_to_public_layout = _to_solver_layout
+
+
 def _dense(index: IndexArray, weight: WeightArray, n: int) -> FloatArray:
     """Scatter a 1-D stencil (..., m, k) into dense rows (..., m, n)."""
     out = np.zeros((*index.shape[:-1], n))
@@ -609,50 +665,136 @@ def _dense(index: IndexArray, weight: WeightArray, n: int) -> FloatArray:
     return out
 
 
-class _Backup:
-    """Expected next values E[V_{t+1}] for all grid states and controls at one ``t``."""
+def _cyclic_windows(reach: NDArray[np.bool_]) -> tuple[NDArray[np.intp], int]:
+    """The smallest cyclic window holding every True entry of each row of ``reach``
+    (shape ``(..., n)``): its start per row, and the widest window's width."""
+    n = reach.shape[-1]
+    counts = np.concatenate([np.zeros((*reach.shape[:-1], 1), int), reach, reach], axis=-1)
+    counts = np.cumsum(counts, axis=-1)
+    starts = np.arange(n)[:, None]
+    widths = np.arange(1, n + 1)[None, :]
+    # held[..., s, w - 1]: entries inside the window of width w starting at s
+    held = counts[..., starts + widths] - counts[..., starts]
+    covers = held == reach.sum(axis=-1)[..., None, None]
+    width = np.argmax(covers.any(axis=-2), axis=-1) + 1  # a full-width window always covers
+    start = np.argmax(np.take_along_axis(covers, (width - 1)[..., None, None], axis=-1)[..., 0], -1)
+    return start, int(width.max())
+
+
+class _Stencils:
+    """Dense blocks of one axis's 1-D kernels, filled per time step from the stencil.
+
+    Scattering the ``k`` weights of each row into a reused buffer costs a fraction of the
+    product they feed, and keeps the solver's memory at the size of the tables instead of
+    a dense copy for every time step (about 356 MB for the "fine" grid).
+    """
+
+    def __init__(
+        self, index: IndexArray, weight: WeightArray, n: int, order: tuple[int, ...]
+    ) -> None:
+        """``index``/``weight``: ``(n_t, *rows, k)``; the dense block ``(*rows, n)`` is
+        stored with its axes permuted by ``order``."""
+        n_t = index.shape[0]
+        block = (*index.shape[1:-1], n)
+        rows = np.arange(int(np.prod(block[:-1]))).reshape(*block[:-1], 1)
+        entries = (rows * n + index.astype(np.intp)).reshape(n_t, -1)
+        coords = np.unravel_index(entries, block)
+        self.buffer = np.zeros(tuple(block[axis] for axis in order))
+        self.flat_index = np.ravel_multi_index(
+            tuple(coords[axis] for axis in order), self.buffer.shape
+        )
+        self.weight = weight.reshape(n_t, -1).astype(float)
+
+    def at(self, t: int) -> FloatArray:
+        """The dense blocks of time step ``t`` (overwritten by the next call)."""
+        flat = self.buffer.reshape(-1)
+        flat.fill(0.0)
+        flat[self.flat_index[t]] = self.weight[t]
+        return self.buffer
+
+
+class _QOperator:
+    """Q-values of every grid state and control at one time step, by three products.
+
+    ``q_values(t, V_{t+1})`` is ``gamma E[V_{t+1}(e')] + l_u(u)`` (without the state
+    cost) with shape ``(n_theta, n_v * n_omega, n_y * n_x)``, controls in the public
+    order ``v * n_omega + omega``. For the "cost" rule it is computed as
+
+    1. ``P[th, k, y', x'] = V_{t+1}[h(th, k), y', x']`` over the ``K`` headings ``h``
+       that the heading stencil reaches from ``th`` (with any turn rate);
+    2. the x kernel, then the y kernel, as batched matrix products per ``(th, v)``:
+       ``G[th, v, k, y, x]``, the expectation over the position noise;
+    3. one product per ``(th, v)`` of ``[gamma T_theta | l_u(v, .)]`` with ``[G ; 1]``,
+       which sums over the heading stencil and adds the control cost in one pass.
+
+    Under "forbid" the last product gives the plain expectations; the rule, ``gamma``
+    and the control cost are then applied elementwise.
+    """
 
     def __init__(self, tables: MDPTables) -> None:
-        self.tables = tables
-        self.nx, self.ny, self.nth = tables.shape[1:]
-        self.nv, self.nw = tables.control_cost.shape
+        n_t, nx, ny, nth = tables.shape
+        nv, nw = tables.control_cost.shape
+        self.n_t, self.n_theta, self.n_y, self.n_x = n_t, nth, ny, nx
+        self.n_v, self.n_omega, self.n_controls = nv, nw, nv * nw
+        self.gamma = tables.gamma
+        self.forbid = tables.forbid
+        self.control_cost = tables.control_cost.astype(float)  # (v, w)
+        # x kernel as (th, v, x', x) (right factor), y kernel as (th, v, y, y') (left).
+        self.x_kernel = _Stencils(tables.x_index, tables.x_weight, nx, (1, 2, 3, 0))
+        self.y_kernel = _Stencils(tables.y_index, tables.y_weight, ny, (1, 2, 0, 3))
+        theta = _dense(tables.theta_index, tables.theta_weight, nth)  # (t, th, w, th')
+        start, width = _cyclic_windows((theta > 0.0).any(axis=2))
+        self.width = width
+        self.headings = (start[..., None] + np.arange(width)) % nth  # (t, th, K)
+        reached = np.take_along_axis(theta, self.headings[:, :, None, :], axis=-1)
+        self.theta_op = np.zeros((n_t, nth, nv, nw, width + 1))
+        if self.forbid:
+            self.theta_op[..., :width] = reached[:, :, None]
+        else:
+            self.theta_op[..., :width] = self.gamma * reached[:, :, None]
+            self.theta_op[..., width] = self.control_cost
+        # [G ; 1]: the first K rows are refilled per step, the last carries the cost.
+        self.stacked = np.zeros((nth, nv, width + 1, ny, nx))
+        self.stacked[:, :, width] = 1.0
+        state = tables.state_cost.astype(float).transpose(2, 1, 0)  # (th, y, x)
+        unsafe = tables.unsafe.transpose(0, 2, 1)  # (t, y, x)
+        self.state_cost = state[None] + tables.collision_cost * unsafe[:, None]
+        self.safe = (~unsafe).astype(float)
 
-    def operators(self, t: int) -> tuple[FloatArray, FloatArray, FloatArray]:
-        tb = self.tables
-        # (n_th, n_v, n_x, n_x'), (n_th, n_v, n_y, n_y'), (n_w, n_th, n_th')
-        tx = _dense(tb.x_index[t], tb.x_weight[t], self.nx).transpose(1, 2, 0, 3)
-        ty = _dense(tb.y_index[t], tb.y_weight[t], self.ny).transpose(1, 2, 0, 3)
-        tth = _dense(tb.theta_index[t], tb.theta_weight[t], self.nth).transpose(1, 0, 2)
-        return tx, ty, tth
+    @property
+    def state_shape(self) -> tuple[int, int, int, int]:
+        return (self.n_t, self.n_theta, self.n_y, self.n_x)
 
-    def expected(self, t: int, v_next: FloatArray) -> FloatArray:
-        """E[V_{t+1}(e')] with shape (n_x, n_y, n_theta, n_v, n_omega)."""
-        tx, ty, tth = self.operators(t)
-        if not self.tables.forbid:
-            return self._contract(tx, ty, tth, v_next)
-        safe = (~self.tables.unsafe[(t + 1) % self.tables.n_t]).astype(float)
-        plain = self._contract(tx, ty, tth, v_next)
-        num = self._contract(tx, ty, tth, v_next * safe[..., None])
-        mass = self._mass(tx, ty, safe)
+    def q_values(self, t: int, v_next: FloatArray) -> FloatArray:
+        """``gamma E[V_{t+1}] + l_u`` for every state and control (class docstring)."""
+        if not self.forbid:
+            return self._heading_product(t, v_next)
+        safe = self.safe[(t + 1) % self.n_t]
+        by_control = (self.n_theta, self.n_v, self.n_omega, self.n_y * self.n_x)
+        plain = self._heading_product(t, v_next).reshape(by_control)
+        kept = self._heading_product(t, v_next * safe).reshape(by_control)
+        mass = self._position_mass(t, safe)  # (th, v, 1, y x): the same for every omega
         ok = mass > 1e-12
-        return np.where(ok, num / np.where(ok, mass, 1.0), plain)
+        expected = np.where(ok, kept / np.where(ok, mass, 1.0), plain)
+        q = self.gamma * expected + self.control_cost[None, :, :, None]
+        return q.reshape(self.n_theta, self.n_controls, -1)
 
-    def _contract(
-        self, tx: FloatArray, ty: FloatArray, tth: FloatArray, v_next: FloatArray
-    ) -> FloatArray:
-        nx, ny, nth, nv, nw = self.nx, self.ny, self.nth, self.nv, self.nw
-        # theta: a[x', y', w, th] = sum_th' tth[w, th, th'] v[x', y', th']
-        a = np.tensordot(v_next, tth, axes=([2], [2]))
-        a = a.transpose(3, 1, 0, 2).reshape(nth, 1, ny, nx * nw)  # (th, 1, y', x' w)
-        b = np.matmul(ty, a)  # (th, v, y, x' w)
-        b = b.reshape(nth, nv, ny, nx, nw).transpose(0, 1, 3, 2, 4).reshape(nth, nv, nx, ny * nw)
-        c = np.matmul(tx, b).reshape(nth, nv, nx, ny, nw)  # (th, v, x, y, w)
-        return c.transpose(2, 3, 0, 1, 4)
+    def _heading_product(self, t: int, v_next: FloatArray) -> FloatArray:
+        nth, ny, nx, nv, width = self.n_theta, self.n_y, self.n_x, self.n_v, self.width
+        reached = v_next[self.headings[t]].reshape(nth, 1, width * ny, nx)  # (th, 1, K y', x')
+        after_x = np.matmul(reached, self.x_kernel.at(t)).reshape(nth, nv, width, ny, nx)
+        # One (y, y') block per (th, v), the same for every reached heading k.
+        np.matmul(self.y_kernel.at(t)[:, :, None], after_x, out=self.stacked[:, :, :width])
+        stacked = self.stacked.reshape(nth, nv, width + 1, ny * nx)
+        q = np.matmul(self.theta_op[t], stacked)  # (th, v, w, y x)
+        return q.reshape(nth, self.n_controls, ny * nx)
 
-    def _mass(self, tx: FloatArray, ty: FloatArray, safe: FloatArray) -> FloatArray:
-        b = np.matmul(ty, safe.T[None, None])  # (th, v, y, x')
-        c = np.matmul(tx, b.transpose(0, 1, 3, 2))  # (th, v, x, y)
-        return c.transpose(2, 3, 0, 1)[..., None]  # (x, y, th, v, 1)
+    def _position_mass(self, t: int, safe: FloatArray) -> FloatArray:
+        """Probability of a safe next position, per ``(th, v, y, x)``, as (th, v, 1, y x)."""
+        nth, ny, nx, nv = self.n_theta, self.n_y, self.n_x, self.n_v
+        after_x = np.matmul(safe, self.x_kernel.at(t))  # (th, v, y', x)
+        mass = np.matmul(self.y_kernel.at(t), after_x)  # (th, v, y, x)
+        return mass.reshape(nth, nv, 1, ny * nx)
 
 
 @dataclass
@@ -665,62 +807,68 @@ class Solution:
     value: NDArray[np.float64]
     """(n_t, n_x, n_y, n_theta)."""
     residuals: list[float] = field(default_factory=list)
-    """Bellman residual max |T V - V| per improvement step (PI) or sweep (VI)."""
+    """Bellman residual max |T V - V| per value-iteration sweep (PI's start included),
+    then, for PI, per improvement step."""
     iterations: int = 0
+    """Improvement steps (PI) or value-iteration sweeps (VI)."""
     eval_sweeps: int = 0
+    """Backward sweeps of policy evaluation (PI)."""
+    value_sweeps: int = 0
+    """Value-iteration sweeps (VI, or PI's start)."""
     converged: bool = False
     solve_time: float = 0.0
+    """Seconds the solve took (stored with the solution, so a cached copy keeps it)."""
+    solve_peak_memory: float = 0.0
+    """Peak traced memory of the solve (bytes), measured by :func:`load_or_solve`."""
 
 
-def _greedy_sweep(
-    tables: MDPTables, value: FloatArray, backup: _Backup, gauss_seidel: bool, bar: Any
-) -> tuple[FloatArray, NDArray[np.intp], NDArray[np.intp], float]:
-    """One Bellman backup of every state: new values, greedy policy and residual."""
-    n_t = tables.n_t
-    new = value.copy() if gauss_seidel else np.empty_like(value)
-    pol = np.empty((*value.shape, 2), dtype=np.intp)
-    nv, nw = tables.control_cost.shape
-    for t in range(n_t - 1, -1, -1):
-        source = new if gauss_seidel else value
-        q = tables.stage_cost_t(t) + tables.gamma * backup.expected(t, source[(t + 1) % n_t])
-        flat = q.reshape(*q.shape[:3], nv * nw)
-        best = np.argmin(flat, axis=-1)
-        new[t] = np.take_along_axis(flat, best[..., None], axis=-1)[..., 0]
-        pol[t, ..., 0], pol[t, ..., 1] = np.divmod(best, nw)
-        bar.update()
-    residual = float(np.max(np.abs(new - value)))
-    return new, pol[..., 0], pol[..., 1], residual
+def _value_sweep(op: _QOperator, value: FloatArray) -> float:
+    """One backward (Gauss-Seidel in time) value-iteration sweep, in place; its residual."""
+    residual = 0.0
+    for t in range(op.n_t - 1, -1, -1):
+        best = op.q_values(t, value[(t + 1) % op.n_t]).min(axis=1)
+        updated = best.reshape(value.shape[1:]) + op.state_cost[t]
+        residual = max(residual, float(np.max(np.abs(updated - value[t]))))
+        value[t] = updated
+    return residual
+
+
+def _greedy_sweep(op: _QOperator, value: FloatArray) -> tuple[FloatArray, NDArray[np.intp], float]:
+    """One Bellman backup of every state from ``value`` (Jacobi): the new values, the
+    greedy policy (control index ``v * n_omega + w``) and the residual.
+
+    Ties go to the lowest index, as ``argmin`` would (the mask is cheaper: ``argmin``
+    over a middle axis copies the array).
+    """
+    new = np.empty_like(value)
+    policy = np.empty(value.shape, dtype=np.intp)
+    order = np.arange(op.n_controls)[None, :, None]
+    for t in range(op.n_t - 1, -1, -1):
+        q = op.q_values(t, value[(t + 1) % op.n_t])
+        best = q.min(axis=1)
+        first = np.where(q == best[:, None], order, op.n_controls).min(axis=1)
+        new[t] = best.reshape(value.shape[1:]) + op.state_cost[t]
+        policy[t] = first.reshape(value.shape[1:])
+    return new, policy, float(np.max(np.abs(new - value)))
 
 
 def _evaluate(
-    tables: MDPTables,
-    value: FloatArray,
-    policy_v: NDArray[np.intp],
-    policy_w: NDArray[np.intp],
-    settings: GPISettings,
-    backup: _Backup,
+    op: _QOperator, value: FloatArray, policy: NDArray[np.intp], settings: GPISettings
 ) -> tuple[FloatArray, int]:
-    """Policy evaluation by backward (Gauss-Seidel in time) sweeps.
-
-    The policy's expected next value is read off the all-controls backup: its dense
-    per-axis products are several times faster than gathering the policy's own stencil.
-    """
-    n_t = tables.n_t
-    nw = tables.control_cost.shape[1]
-    chosen = (policy_v * nw + policy_w)[..., None]
-    cost = np.empty(value.shape)
-    for t in range(n_t):
-        flat = tables.stage_cost_t(t).reshape(*value.shape[1:], -1)
-        cost[t] = np.take_along_axis(flat, chosen[t], axis=-1)[..., 0]
+    """Policy evaluation by backward (Gauss-Seidel in time) sweeps until a sweep changes
+    V by less than ``eval_tol``; the policy's Q-value is read off the all-controls
+    product, which is a few dense products, far cheaper than gathering its stencil."""
+    n_cells = op.n_y * op.n_x
+    theta = np.arange(op.n_theta)[:, None, None]
+    cell = np.arange(n_cells).reshape(1, op.n_y, op.n_x)
+    chosen = (theta * op.n_controls + policy) * n_cells + cell  # into q.ravel()
     value = value.copy()
     sweeps = 0
     for sweeps in range(1, settings.max_eval_sweeps + 1):  # noqa: B007 - reported
         change = 0.0
-        for t in range(n_t - 1, -1, -1):
-            expected = backup.expected(t, value[(t + 1) % n_t])
-            flat = expected.reshape(*value.shape[1:], -1)
-            nxt = np.take_along_axis(flat, chosen[t], axis=-1)[..., 0]
-            updated = cost[t] + tables.gamma * nxt
+        for t in range(op.n_t - 1, -1, -1):
+            q = op.q_values(t, value[(t + 1) % op.n_t])
+            updated = op.state_cost[t] + np.take(q, chosen[t])
             change = max(change, float(np.max(np.abs(updated - value[t]))))
             value[t] = updated
         if change < settings.eval_tol:
@@ -729,58 +877,62 @@ def _evaluate(
 
 
 def solve(tables: MDPTables, settings: GPISettings, progress: bool | None = None) -> Solution:
-    """Policy iteration (default) or value iteration; residual recorded per iteration."""
+    """Policy iteration (default) or value iteration (module docstring), the residual
+    recorded per sweep and per improvement step."""
     start = time.perf_counter()
-    backup = _Backup(tables)
-    value = np.zeros(tables.shape)
+    op = _QOperator(tables)
+    value = np.zeros(op.state_shape)
     residuals: list[float] = []
-    eval_sweeps = 0
+    bar = tqdm(
+        desc=f"GPI {settings.algorithm}", unit="sweep", disable=_disable(progress), leave=False
+    )
     converged = False
-    bar = tqdm(desc=f"GPI {settings.algorithm}", unit="t", disable=_disable(progress), leave=False)
-    if settings.algorithm == "value_iteration":
-        for _ in range(settings.max_iterations):
-            value, pol_v, pol_w, residual = _greedy_sweep(tables, value, backup, True, bar)
-            residuals.append(residual)
-            bar.set_postfix(residual=f"{residual:.2e}")
-            if residual < settings.tol:
-                converged = True
-                break
-        # The policy greedy with respect to the converged values (a Jacobi backup).
-        _, pol_v, pol_w, _ = _greedy_sweep(tables, value, backup, False, bar)
-    else:
-        # Start from the greedy policy of one backward (Gauss-Seidel) sweep from V = 0:
-        # it already sees a whole period ahead, unlike the myopic policy of V = 0.
-        start_value, _, _, _ = _greedy_sweep(tables, value, backup, True, bar)
-        _, pol_v, pol_w, _ = _greedy_sweep(tables, start_value, backup, False, bar)
-        value = start_value
-        for _ in range(settings.max_iterations):
-            value, sweeps = _evaluate(tables, value, pol_v, pol_w, settings, backup)
+    # Value iteration: all of VI, and PI's start (its greedy policy is usually optimal
+    # already, so PI then needs one evaluation and one improvement step to confirm it).
+    for _ in range(settings.max_iterations):
+        residuals.append(_value_sweep(op, value))
+        bar.update()
+        bar.set_postfix(residual=f"{residuals[-1]:.2e}")
+        if residuals[-1] < settings.tol:
+            converged = True
+            break
+    value_sweeps = len(residuals)
+    eval_sweeps = improvements = 0
+    # The policy greedy with respect to the values (a Jacobi backup).
+    _, policy, _ = _greedy_sweep(op, value)
+    bar.update()
+    if settings.algorithm == "policy_iteration":
+        converged = False
+        for improvements in range(1, settings.max_iterations + 1):  # noqa: B007 - reported
+            value, sweeps = _evaluate(op, value, policy, settings)
             eval_sweeps += sweeps
-            _, new_v, new_w, residual = _greedy_sweep(tables, value, backup, False, bar)
+            _, improved, residual = _greedy_sweep(op, value)
             residuals.append(residual)
+            bar.update(sweeps + 1)
             bar.set_postfix(residual=f"{residual:.2e}")
-            stable = np.array_equal(new_v, pol_v) and np.array_equal(new_w, pol_w)
-            pol_v, pol_w = new_v, new_w
+            stable = np.array_equal(improved, policy)
+            policy = improved
             if stable or residual < settings.tol:
                 converged = True
                 break
     bar.close()
+    policy_v, policy_w = np.divmod(_to_public_layout(policy), op.n_omega)
     return Solution(
-        policy_v=pol_v.astype(np.uint16),
-        policy_w=pol_w.astype(np.uint16),
-        value=value,
+        policy_v=policy_v.astype(np.uint16),
+        policy_w=policy_w.astype(np.uint16),
+        value=_to_public_layout(value),
         residuals=residuals,
-        iterations=len(residuals),
+        iterations=improvements if settings.algorithm == "policy_iteration" else value_sweeps,
         eval_sweeps=eval_sweeps,
+        value_sweeps=value_sweeps,
         converged=converged,
         solve_time=time.perf_counter() - start,
     )
 
 
 def bellman_residual(tables: MDPTables, value: FloatArray) -> float:
-    """``max |T V - V|`` over all states."""
-    with tqdm(disable=True) as bar:
-        _, _, _, residual = _greedy_sweep(tables, value, _Backup(tables), False, bar)
+    """``max |T V - V|`` over all states (``value`` in the public layout)."""
+    _, _, residual = _greedy_sweep(_QOperator(tables), _to_solver_layout(value))
     return residual
 
 
@@ -861,6 +1013,7 @@ def _tables_to_arrays(tables: MDPTables, key: str) -> dict[str, NDArray[Any]]:
         "unsafe": tables.unsafe,
         "scalars": np.array([tables.gamma, tables.collision_cost, float(tables.forbid)]),
         "build_time": np.array(tables.build_time),
+        "build_peak_memory": np.array(tables.build_peak_memory),
     }
 
 
@@ -881,12 +1034,81 @@ def _tables_from_arrays(a: dict[str, NDArray[Any]]) -> MDPTables:
         collision_cost=collision_cost,
         forbid=bool(forbid),
         build_time=float(a["build_time"]),
+        build_peak_memory=float(a["build_peak_memory"]),
     )
+
+
+def _solution_to_arrays(solution: Solution, key: str) -> dict[str, NDArray[Any]]:
+    return {
+        "key": np.array(key),
+        "policy_v": solution.policy_v,
+        "policy_w": solution.policy_w,
+        "value": solution.value,
+        "residuals": np.array(solution.residuals, dtype=float),
+        "counts": np.array(
+            [
+                solution.iterations,
+                solution.eval_sweeps,
+                solution.value_sweeps,
+                int(solution.converged),
+            ]
+        ),
+        "solve_time": np.array(solution.solve_time),
+        "solve_peak_memory": np.array(solution.solve_peak_memory),
+    }
+
+
+def _solution_from_arrays(a: dict[str, NDArray[Any]]) -> Solution:
+    iterations, eval_sweeps, value_sweeps, converged = (int(c) for c in a["counts"])
+    return Solution(
+        policy_v=a["policy_v"],
+        policy_w=a["policy_w"],
+        value=a["value"],
+        residuals=[float(r) for r in a["residuals"]],
+        iterations=iterations,
+        eval_sweeps=eval_sweeps,
+        value_sweeps=value_sweeps,
+        converged=bool(converged),
+        solve_time=float(a["solve_time"]),
+        solve_peak_memory=float(a["solve_peak_memory"]),
+    )
+
+
+def _read_entry(path: Path, key: str, convert: Callable[[dict[str, NDArray[Any]]], T]) -> T | None:
+    """The cache entry at ``path``, or None when it is missing, corrupt or foreign."""
+    arrays = _load(path, key)
+    if arrays is None:
+        return None
+    try:
+        return convert(arrays)
+    except (KeyError, TypeError, ValueError):
+        return None  # an entry without the fields this version writes is rebuilt
+
+
+class _MemoryTrace:
+    """Peak traced memory (tracemalloc, bytes) above the level when tracing began, per
+    phase: :meth:`phase_peak` returns the peak since the previous call and restarts."""
+
+    def __init__(self) -> None:
+        self._own = not tracemalloc.is_tracing()
+        if self._own:
+            tracemalloc.start()
+        self._base = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+
+    def phase_peak(self) -> float:
+        peak = tracemalloc.get_traced_memory()[1] - self._base
+        tracemalloc.reset_peak()
+        return float(max(peak, 0))
+
+    def close(self) -> None:
+        if self._own:
+            tracemalloc.stop()
 
 
 @dataclass
 class SolvedMDP:
-    """Tables and solution, with where they came from."""
+    """Tables and solution, with where they came from and what they cost."""
 
     problem: Problem
     """The cost problem (weights from the settings)."""
@@ -898,7 +1120,31 @@ class SolvedMDP:
     build_time: float
     """Seconds spent building the tables in this call (0 when loaded)."""
     solve_time: float
+    """Seconds spent solving in this call (0 when loaded)."""
     load_time: float
+    peak_memory: float
+    """Peak traced memory of this call (bytes): loading, building and solving."""
+
+    @property
+    def cold_build_time(self) -> float:
+        """Seconds the tables took when they were built, here or for the cache."""
+        return self.tables.build_time
+
+    @property
+    def cold_solve_time(self) -> float:
+        """Seconds the solution took when it was computed, here or for the cache."""
+        return self.solution.solve_time
+
+    @property
+    def cold_setup_time(self) -> float:
+        """Seconds a call without the cache takes to build and solve (the cold figures)."""
+        return self.tables.build_time + self.solution.solve_time
+
+    @property
+    def cold_peak_memory(self) -> float:
+        """Peak traced memory (bytes) of building and solving without the cache: the
+        larger phase, each measured when it ran and stored with its cache entry."""
+        return max(self.tables.build_peak_memory, self.solution.solve_peak_memory)
 
 
 def load_or_solve(
@@ -927,50 +1173,35 @@ def _load_or_solve(
     solution_key = cache_key(problem, bound, "solution")
     tables_path = directory / f"gpi-tables-{tables_key}.npz"
     solution_path = directory / f"gpi-solution-{solution_key}.npz"
-    load_start = time.perf_counter()
-    tables = solution = None
-    if cache:
-        arrays = _load(tables_path, tables_key)
-        tables = _tables_from_arrays(arrays) if arrays is not None else None
-        arrays = _load(solution_path, solution_key) if tables is not None else None
-        if arrays is not None:
-            solution = Solution(
-                policy_v=arrays["policy_v"],
-                policy_w=arrays["policy_w"],
-                value=arrays["value"],
-                residuals=[float(r) for r in arrays["residuals"]],
-                iterations=int(arrays["counts"][0]),
-                eval_sweeps=int(arrays["counts"][1]),
-                converged=bool(arrays["counts"][2]),
-                solve_time=float(arrays["solve_time"]),
-            )
-    load_time = time.perf_counter() - load_start
-    tables_cached = tables is not None
-    solution_cached = solution is not None
-    build_time = solve_time = 0.0
-    if tables is None:
-        tables = build_tables(cost_problem, bound, progress)
-        build_time = tables.build_time
+    trace = _MemoryTrace()
+    try:
+        load_start = time.perf_counter()
+        tables = solution = None
         if cache:
-            _save(tables_path, _tables_to_arrays(tables, tables_key))
-    if solution is None:
-        solution = solve(tables, bound, progress)
-        solve_time = solution.solve_time
-        if cache:
-            _save(
-                solution_path,
-                {
-                    "key": np.array(solution_key),
-                    "policy_v": solution.policy_v,
-                    "policy_w": solution.policy_w,
-                    "value": solution.value,
-                    "residuals": np.array(solution.residuals, dtype=float),
-                    "counts": np.array(
-                        [solution.iterations, solution.eval_sweeps, int(solution.converged)]
-                    ),
-                    "solve_time": np.array(solution.solve_time),
-                },
-            )
+            tables = _read_entry(tables_path, tables_key, _tables_from_arrays)
+            if tables is not None:
+                solution = _read_entry(solution_path, solution_key, _solution_from_arrays)
+        load_time = time.perf_counter() - load_start
+        peak = trace.phase_peak()
+        tables_cached = tables is not None
+        solution_cached = solution is not None
+        build_time = solve_time = 0.0
+        if tables is None:
+            tables = build_tables(cost_problem, bound, progress)
+            tables.build_peak_memory = trace.phase_peak()
+            peak = max(peak, tables.build_peak_memory)
+            build_time = tables.build_time
+            if cache:
+                _save(tables_path, _tables_to_arrays(tables, tables_key))
+        if solution is None:
+            solution = solve(tables, bound, progress)
+            solution.solve_peak_memory = trace.phase_peak()
+            peak = max(peak, solution.solve_peak_memory)
+            solve_time = solution.solve_time
+            if cache:
+                _save(solution_path, _solution_to_arrays(solution, solution_key))
+    finally:
+        trace.close()
     return SolvedMDP(
         problem=cost_problem,
         settings=bound,
@@ -981,4 +1212,5 @@ def _load_or_solve(
         build_time=build_time,
         solve_time=solve_time,
         load_time=load_time,
+        peak_memory=peak,
     )

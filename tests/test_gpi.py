@@ -134,7 +134,9 @@ def test_policy_and_value_iteration_reach_the_same_policy(problem: Problem, rule
     np.testing.assert_array_equal(pi.policy_v, vi.policy_v)
     np.testing.assert_array_equal(pi.policy_w, vi.policy_w)
     assert gpi.bellman_residual(tables, vi.value) < 1e-8
-    assert len(pi.residuals) == pi.iterations and pi.residuals[-1] < pi.residuals[0]
+    assert len(pi.residuals) == pi.value_sweeps + pi.iterations
+    assert len(vi.residuals) == vi.value_sweeps == vi.iterations
+    assert pi.iterations >= 1 and pi.eval_sweeps >= 1 and pi.residuals[-1] < pi.residuals[0]
 
 
 def test_solution_is_a_fixed_point_of_the_bellman_operator(tiny) -> None:
@@ -154,6 +156,11 @@ def test_cache_is_reused_and_rebuilt(problem, tmp_path, monkeypatch) -> None:
     assert len(files) == 2 and not any(name.endswith(".tmp") for name in files)
     again = gpi.load_or_solve(problem, settings, progress=False)
     assert again.tables_cached and again.solution_cached and again.build_time == 0.0
+    assert again.solve_time == 0.0
+    # The cold figures travel with the cache entries: the same whether built or loaded.
+    assert first.cold_peak_memory > 0.0 and first.cold_setup_time > 0.0
+    for name in ("cold_build_time", "cold_solve_time", "cold_setup_time", "cold_peak_memory"):
+        assert getattr(again, name) == getattr(first, name), name
     np.testing.assert_array_equal(again.solution.value, first.solution.value)
     np.testing.assert_array_equal(again.tables.x_weight, first.tables.x_weight)
     # A solver setting changes the solution key only: the tables are reused.
@@ -205,6 +212,8 @@ def test_a_corrupt_cache_file_is_rebuilt(problem, tmp_path, monkeypatch) -> None
         ("algorithm", "q_learning"),
         ("gamma", 1.0),
         ("position_concentration", 0.0),
+        ("position_range", -1.0),
+        ("position_range", "wide"),
         ("tol", -1.0),
         ("max_iterations", 0),
     ],
@@ -240,6 +249,9 @@ def test_controller_tracks_and_reports_its_setup(problem: Problem, lookahead: bo
     info = ctrl.setup_info
     for key in ("setup_time", "build_time", "solve_time", "peak_memory", "iterations"):
         assert info[key] > 0
+    assert info["cold_setup_time"] == pytest.approx(info["build_time"] + info["solve_time"])
+    assert info["cold_peak_memory"] <= info["peak_memory"]
+    assert info["loaded_from_cache"] == 0.0
     rollout = simulate(ctrl, seed=0, n_steps=40)
     metrics = rollout.metrics()
     assert metrics["n_failed"] == 0

@@ -8,18 +8,24 @@ Two ways to turn the grid solution into a control for a continuous error state:
   uses the MDP's own 1-D kernels at the continuous mean ``error_step(t, e, u)``. For the
   default "smoothed" kernel that is the exact Gaussian expectation of the multilinearly
   interpolated value function (heading wrapped), so the lookahead is the MDP's Bellman
-  operator evaluated off the grid.
+  operator evaluated off the grid. It is separable like the MDP: the position mean
+  depends on the speed only and the heading mean on the turn rate only, so the kernels
+  are built for the distinct speeds and turn rates (11 and 21) rather than for every
+  candidate (231), and the expectation is two small products.
+
+The controller's presets are :data:`mpc_zoo.gpi.PRESETS` (``preset_names``), "tuned" by
+default like every family's (:mod:`mpc_zoo.presets`).
 """
 
 from __future__ import annotations
 
 import time
-import tracemalloc
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
-from mpc_zoo.controllers.base import Controller, Status, StepResult
+from mpc_zoo import gpi
+from mpc_zoo.controllers.base import Controller, ControllerError, Status, StepResult
 from mpc_zoo.gpi import (
     GPISettings,
     SolvedMDP,
@@ -29,17 +35,20 @@ from mpc_zoo.gpi import (
     resolve_settings,
 )
 from mpc_zoo.model import FloatArray, Problem, control_cost, error_state, error_step
+from mpc_zoo.presets import DEFAULT_PRESET
 
 
 class GPIController(Controller):
     """Control from the solved time-periodic error-state MDP."""
 
     name = "gpi"
+    preset_names: ClassVar[tuple[str, ...]] = tuple(gpi.PRESETS)
+    """The presets this family accepts (:data:`mpc_zoo.gpi.PRESETS`)."""
 
     def __init__(
         self,
         problem: Problem | None = None,
-        preset: str | GPISettings = "seed",
+        preset: str | GPISettings = DEFAULT_PRESET,
         lookahead: bool = False,
         lookahead_controls: tuple[int, int] = (11, 21),
         cache: bool = True,
@@ -67,18 +76,14 @@ class GPIController(Controller):
     # -- set-up --------------------------------------------------------------------------
     def _setup(self) -> None:
         start = time.perf_counter()
-        tracing = tracemalloc.is_tracing()
-        if not tracing:
-            tracemalloc.start()
-        tracemalloc.reset_peak()
-        try:
-            self.mdp: SolvedMDP = load_or_solve(
-                self.problem, self.settings, cache=self.cache, progress=self.progress
+        if self.problem.reference_period is None:
+            raise ControllerError(
+                "GPI needs a periodic reference: its MDP is time-periodic, and this "
+                "reference never repeats"
             )
-            _, peak = tracemalloc.get_traced_memory()
-        finally:
-            if not tracing:
-                tracemalloc.stop()
+        self.mdp: SolvedMDP = load_or_solve(
+            self.problem, self.settings, cache=self.cache, progress=self.progress
+        )
         mdp = self.mdp
         lo, hi = self.problem.u_lower, self.problem.u_upper
         v = np.linspace(lo[0], hi[0], self.lookahead_controls[0])
@@ -89,18 +94,30 @@ class GPIController(Controller):
         vv, ww = np.meshgrid(v, w, indexing="ij")
         self._candidates = np.stack([vv.ravel(), ww.ravel()], axis=-1)
         self._candidate_cost = control_cost(mdp.problem, self._candidates)
+        # One control per distinct speed (turn rate 0), then one per distinct turn rate
+        # (speed 0): the position means depend on the speed only, the heading mean on
+        # the turn rate only (mpc_zoo.model.error_step).
+        self._n_speeds = len(v)
+        self._axis_controls = np.concatenate(
+            [np.stack([v, np.zeros_like(v)], -1), np.stack([np.zeros_like(w), w], -1)]
+        )
         self.setup_info = {
             "setup_time": time.perf_counter() - start,
             "build_time": mdp.build_time,
             "solve_time": mdp.solve_time,
             "load_time": mdp.load_time,
-            # What building and solving took when it was done, cached or not: the figures
-            # a comparison wants even when this run only read the cache.
-            "cold_build_time": float(mdp.tables.build_time),
-            "cold_solve_time": float(mdp.solution.solve_time),
-            "peak_memory": float(peak),
+            "peak_memory": mdp.peak_memory,
+            # What building and solving took when it was done, here or when the cache
+            # entry was written: the figures a comparison wants whether or not this run
+            # only read the cache.
+            "cold_build_time": mdp.cold_build_time,
+            "cold_solve_time": mdp.cold_solve_time,
+            "cold_setup_time": mdp.cold_setup_time,
+            "cold_peak_memory": mdp.cold_peak_memory,
+            "loaded_from_cache": float(mdp.tables_cached and mdp.solution_cached),
             "iterations": float(mdp.solution.iterations),
             "eval_sweeps": float(mdp.solution.eval_sweeps),
+            "value_sweeps": float(mdp.solution.value_sweeps),
             "bellman_residual": float(mdp.solution.residuals[-1]),
             "tables_cached": float(mdp.tables_cached),
             "solution_cached": float(mdp.solution_cached),
@@ -150,20 +167,22 @@ class GPIController(Controller):
         sigma = self.problem.sigma
         kx, ky, kth = settings.stencil
         k_next = (t + 1) % tables.n_t
-        means = error_step(self.problem, t, e, self._candidates)
-        ix, wx = axis_weights(grids.x, means[:, 0], sigma[0], kx, False, settings.kernel)
-        iy, wy = axis_weights(grids.y, means[:, 1], sigma[1], ky, False, settings.kernel)
-        ith, wth = axis_weights(grids.theta, means[:, 2], sigma[2], kth, True, settings.kernel)
-        jx = ix[:, :, None, None]
-        jy = iy[:, None, :, None]
-        prob = wx[:, :, None, None] * wy[:, None, :, None] * wth[:, None, None, :]
-        values = self.mdp.solution.value[k_next][jx, jy, ith[:, None, None, :]]
+        means = error_step(self.problem, t, e, self._axis_controls)
+        n_v = self._n_speeds
+        ix, wx = axis_weights(grids.x, means[:n_v, 0], sigma[0], kx, False, settings.kernel)
+        iy, wy = axis_weights(grids.y, means[:n_v, 1], sigma[1], ky, False, settings.kernel)
+        ith, wth = axis_weights(grids.theta, means[n_v:, 2], sigma[2], kth, True, settings.kernel)
+        position = wx[:, :, None] * wy[:, None, :]  # (v, kx, ky)
+        jx, jy = ix[:, :, None], iy[:, None, :]
         if tables.forbid:
             safe = ~tables.unsafe[k_next][jx, jy]
-            kept = np.where(safe, prob, 0.0)
-            mass = kept.sum(axis=(1, 2, 3), keepdims=True)
-            prob = np.where(mass > 1e-12, kept / np.where(mass > 1e-12, mass, 1.0), prob)
-        expected = np.einsum("mijk,mijk->m", prob, values)
-        q = self._candidate_cost + tables.gamma * expected
+            kept = np.where(safe, position, 0.0)
+            mass = kept.sum(axis=(1, 2), keepdims=True)
+            ok = mass > 1e-12
+            position = np.where(ok, kept / np.where(ok, mass, 1.0), position)
+        values = self.mdp.solution.value[k_next][jx, jy]  # (v, kx, ky, n_theta)
+        by_heading = np.einsum("vij,vijh->vh", position, values)
+        expected = np.einsum("wk,vwk->vw", wth, by_heading[:, ith])  # (v, omega)
+        q = self._candidate_cost + tables.gamma * expected.reshape(-1)
         best = int(np.argmin(q))
         return self._candidates[best].copy(), float(q[best])
