@@ -3,7 +3,7 @@ qpbenchmark scores QP solvers over a test set.
 
 ```bash
 python -m studies.suite                                   # standard suite, seeds 0-4
-python -m studies.suite --quick                           # 1 seed, 40 steps
+python -m studies.suite --quick                           # 1 seed, 40 steps, quick-tagged
 python -m studies.suite --scenarios course ref-square my.toml --controllers nlp-ipopt rti-osqp
 ```
 
@@ -44,6 +44,7 @@ from mpc_zoo.fileio import replaced_atomically
 from mpc_zoo.model import reference
 from mpc_zoo.scenarios import (
     DEFAULT_SUITE,
+    QUICK_TAG,
     Scenario,
     ScenarioError,
     load_scenario,
@@ -562,8 +563,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--quick",
         action="store_true",
-        help=f"smoke run: seed {QUICK_SEEDS[0]}, {QUICK_STEPS} steps, "
-        "in its own folder (<name>-quick)",
+        help=f"smoke run: seed {QUICK_SEEDS[0]}, {QUICK_STEPS} steps, the scenarios tagged "
+        f"{QUICK_TAG!r} (all when none is), in its own folder (<name>-quick)",
     )
     parser.add_argument(
         "--set", nargs="+", default=[], metavar="CONTROLLER:KEY=VALUE", help="controller settings"
@@ -582,9 +583,13 @@ def selected_scenarios(args: argparse.Namespace) -> list[Scenario]:
     try:
         if args.scenarios:
             return [load_scenario(name) for name in args.scenarios]
-        return suite_scenarios(args.suite)
+        scenarios = suite_scenarios(args.suite)
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
+    if args.quick:  # the smoke run: one scenario per varied dimension, where tagged
+        tagged = [s for s in scenarios if QUICK_TAG in s.tags]
+        return tagged or scenarios
+    return scenarios
 
 
 def plan_from_args(args: argparse.Namespace) -> SuitePlan:

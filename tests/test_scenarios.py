@@ -124,6 +124,7 @@ def test_round_trip_of_every_reference_kind(tmp_path):
             Problem(reference=reference, obstacles=(), n_steps=7, Q=((2.0, 0.5), (0.5, 1.0))),
             noise_scale=0.5,
             noise_mode="course",
+            tags=("quick", "mine"),
         )
         assert load_scenario(_write(tmp_path, scenario.to_toml())) == scenario
 
@@ -176,6 +177,8 @@ def test_builtin_spiral_reads_its_csv():
             "points_file cannot be read",
         ),
         ('name = "x"\nproblem = 3', r"\[problem\] must be a table"),
+        ('name = "x"\ntags = "quick"', "tags must be a list of words"),
+        ('name = "x"\ntags = ["two words"]', "tags must be a list of words"),
     ],
 )
 def test_a_bad_file_gets_one_line_naming_the_key(tmp_path, text, message):

@@ -141,6 +141,17 @@ def test_bad_arguments_are_one_line_and_exit_2(argv, message, tmp_path, capsys):
     assert not any(tmp_path.iterdir())  # nothing written
 
 
+def test_quick_takes_the_tagged_scenarios_and_named_ones_stay_as_given():
+    parser = suite.build_parser()
+    quick = suite.selected_scenarios(parser.parse_args(["--quick"]))
+    names = [s.name for s in quick]
+    assert "course" in names and 5 <= len(names) < len(suite_scenarios("standard"))
+    assert all("quick" in s.tags for s in quick)
+    given = suite.selected_scenarios(parser.parse_args(["--quick", "--scenarios", "start-far"]))
+    assert [s.name for s in given] == ["start-far"]
+    assert len(suite.selected_scenarios(parser.parse_args([]))) == len(suite_scenarios("standard"))
+
+
 def test_listing_names_every_scenario():
     text = suite.listing("standard")
     assert all(s.name in text for s in suite_scenarios("standard"))

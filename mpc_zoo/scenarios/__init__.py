@@ -6,6 +6,7 @@ A scenario file (read with the standard library's ``tomllib``)::
     description = "..."                 # optional
     noise_scale = 1.0                   # plant noise relative to problem.sigma (optional)
     noise_mode = "off"                  # optional: overrides the study's noise mode
+    tags = ["quick"]                    # optional: labels a study can select by
     [problem]                           # any field of mpc_zoo.Problem; omitted = course value
     dt = 0.5
     obstacles = [ { center = [-2.0, -2.0], radius = 0.5 } ]
@@ -46,7 +47,9 @@ SUITES_DIR = Path(__file__).resolve().parent
 """Each sub-folder holding TOML files is a suite named by the folder."""
 DEFAULT_SUITE = "standard"
 _NAME = re.compile(r"[A-Za-z0-9_.-]+")
-_TOP_LEVEL_KEYS = ("name", "description", "noise_scale", "noise_mode", "problem")
+_TOP_LEVEL_KEYS = ("name", "description", "noise_scale", "noise_mode", "tags", "problem")
+QUICK_TAG = "quick"
+"""The tag of the scenarios a suite's smoke run (``studies.suite --quick``) takes."""
 
 
 class ScenarioError(ValueError):
@@ -64,6 +67,8 @@ class Scenario:
     """Scale of the plant noise; the controllers still see ``problem``'s sigma."""
     noise_mode: str | None = None
     """Overrides the study's noise mode when set (``"off"`` for the noise-free scenario)."""
+    tags: tuple[str, ...] = ()
+    """Labels a study can select scenarios by (``"quick"``: the smoke run's subset)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not _NAME.fullmatch(self.name):
@@ -82,6 +87,14 @@ class Scenario:
             raise ScenarioError(
                 f"noise_mode must be one of {', '.join(NOISE_MODES)}, got {self.noise_mode!r}"
             )
+        tags = self.tags
+        if isinstance(tags, str) or not all(
+            isinstance(tag, str) and _NAME.fullmatch(tag) for tag in tags
+        ):
+            raise ScenarioError(
+                f"tags must be a list of words (letters, digits, '_', '.', '-'), got {tags!r}"
+            )
+        object.__setattr__(self, "tags", tuple(tags))
 
     @property
     def periodic(self) -> bool:
@@ -96,6 +109,8 @@ class Scenario:
         data["noise_scale"] = self.noise_scale
         if self.noise_mode is not None:
             data["noise_mode"] = self.noise_mode
+        if self.tags:
+            data["tags"] = list(self.tags)
         data["problem"] = self.problem.to_dict()
         return data
 
@@ -132,6 +147,7 @@ def scenario_from_dict(
             problem=problem,
             noise_scale=data.get("noise_scale", 1.0),
             noise_mode=data.get("noise_mode"),
+            tags=data.get("tags", ()),
         )
     except ScenarioError as exc:
         raise ScenarioError(f"{source}: {exc}") from None
@@ -320,6 +336,7 @@ def _value(value: Any) -> str:
 
 __all__ = [
     "DEFAULT_SUITE",
+    "QUICK_TAG",
     "SUITES_DIR",
     "Scenario",
     "ScenarioError",
