@@ -302,6 +302,9 @@ def test_cold_setup_keys_missing_are_dashes_and_plain_controllers_get_no_row(
     assert row["cold setup [s]"] == row["cold peak memory [MB]"] == report.NOT_MEASURED
     with pytest.raises(AssertionError):
         table_row(text, "`nlp-ipopt`", "cold build [s]")
+    only_flag = {"gpi": {"setup_info": {"cold_setup_time": 3.0, "loaded_from_cache": 1.0}}}
+    text = write(tmp_path, summary_table({"gpi": summary_row()}), controller_info=only_flag)
+    assert table_row(text, "`gpi`", "cold build [s]")["this run"] == "loaded from cache"
 
 
 # -- citations and sections ----------------------------------------------------------------

@@ -1,0 +1,123 @@
+"""The Markdown report of a study, built from its tables (in the manner of qpbenchmark).
+
+The header states what made the numbers (mpc_zoo version, git commit, the command line)
+and where (date, machine, Python, every solver library's version); then the settings, the
+accuracy table with the noise floor of ``docs/problem.md`` as a reference line and the
+baseline's course-error reproduction check, compute (with each controller's one-off setup),
+reliability and the figures. Each section is one function; :func:`write_report` joins them.
+
+A value that was not measured (no peak memory recorded, no solver iterations, a single
+seed's spread) is a dash, never 0.
+
+- :mod:`studies.report.provenance`: what made the study and where it ran;
+- :mod:`studies.report.tables`: the summary tables and how numbers are written;
+- :mod:`studies.report.sections`: one function per section.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from mpc_zoo.fileio import replaced_atomically
+from mpc_zoo.model import Problem, noise_floor
+from studies.report.provenance import (
+    LIBRARIES,
+    Provenance,
+    command_text,
+    course_reproduction,
+    cpu_model,
+    environment,
+    library_versions,
+    provenance,
+    qpsolvers_backends,
+)
+from studies.report.sections import (
+    COURSE_REFERENCE,
+    NOISE_MODE_SENTENCES,
+    PROBLEM_DOC,
+    accuracy_section,
+    compute_section,
+    figures_section,
+    header_section,
+    noise_mode_sentence,
+    reliability_section,
+    settings_section,
+)
+from studies.report.tables import (
+    NOT_MEASURED,
+    accuracy_table,
+    compute_table,
+    markdown_table,
+    reliability_table,
+)
+
+__all__ = [
+    "COURSE_REFERENCE",
+    "LIBRARIES",
+    "NOISE_MODE_SENTENCES",
+    "NOT_MEASURED",
+    "PROBLEM_DOC",
+    "Provenance",
+    "accuracy_section",
+    "accuracy_table",
+    "command_text",
+    "compute_section",
+    "compute_table",
+    "course_reproduction",
+    "cpu_model",
+    "environment",
+    "figures_section",
+    "header_section",
+    "library_versions",
+    "markdown_table",
+    "noise_mode_sentence",
+    "provenance",
+    "qpsolvers_backends",
+    "reliability_section",
+    "reliability_table",
+    "settings_section",
+    "write_report",
+]
+
+
+def write_report(
+    path: Path,
+    title: str,
+    summary: pd.DataFrame,
+    runs: pd.DataFrame,
+    config_lines: Sequence[str],
+    controller_info: Mapping[str, Mapping[str, Any]],
+    figures: Mapping[str, Path],
+    problem: Problem,
+    noise_scale: float = 1.0,
+    noise_off: bool = False,
+    env: Mapping[str, Any] | None = None,
+    reproduction: tuple[float, float] | None = None,
+    elapsed_s: float | None = None,
+    command_line: Sequence[str] | None = None,
+    noise_mode: str | None = None,
+    made_by: Provenance | None = None,
+) -> Path:
+    """Write the Markdown report; figures are linked relative to the report's folder.
+
+    ``command_line`` is the ``sys.argv`` that started the study; ``noise_mode`` the mode
+    the runs used (its meaning becomes the first settings line); ``made_by`` overrides the
+    provenance found from ``command_line`` and the checkout (tests pass a fixed one)."""
+    env = dict(env or environment())
+    made_by = made_by or provenance(command_line)
+    floor = 0.0 if noise_off or noise_mode == "off" else noise_floor(problem) * noise_scale
+    lines = [
+        *header_section(title, env, made_by, elapsed_s),
+        *settings_section(config_lines, controller_info, noise_mode),
+        *accuracy_section(summary, problem, floor, reproduction),
+        *compute_section(summary, controller_info),
+        *reliability_section(summary, runs),
+        *figures_section(figures, path.parent),
+    ]
+    with replaced_atomically(path) as tmp:
+        tmp.write_text("\n".join(lines), encoding="utf-8")
+    return path

@@ -1,0 +1,154 @@
+"""What made a study and where it ran: mpc_zoo's version, the git commit, the command
+line, the machine and every solver library's version."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import importlib.metadata
+import os
+import platform
+import shlex
+import subprocess
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import mpc_zoo
+from mpc_zoo.model import Problem
+
+LIBRARIES: tuple[str, ...] = (
+    "casadi",
+    "cvxpy",
+    "osqp",
+    "clarabel",
+    "qpsolvers",
+    "daqp",
+    "piqp",
+    "proxsuite",
+    "highspy",
+    "quadprog",
+    "ecos",
+    "scs",
+    "numpy",
+    "scipy",
+    "pandas",
+    "matplotlib",
+    "dask",
+    "distributed",
+)
+"""Packages whose versions every report states (solvers first)."""
+
+
+# -- what made the study -------------------------------------------------------------------
+@dataclass(frozen=True)
+class Provenance:
+    """The code that produced a study and how it was started."""
+
+    version: str
+    commit: str | None
+    """The git commit of the checkout holding ``mpc_zoo``; None outside a git checkout."""
+    dirty: bool | None
+    """Whether tracked files differed from that commit; None when unknown."""
+    command: str | None
+    """The command line, as it could be typed again; None when not given."""
+
+
+def command_text(argv: Sequence[str]) -> str:
+    """``sys.argv`` as a command to type again: a ``studies`` module run as a script
+    (``python -m studies.x`` makes argv[0] the module's file) is written back as ``-m``."""
+    if not argv:
+        return ""
+    first = Path(argv[0])
+    if first.suffix == ".py" and first.parent.name == "studies":
+        head = ["python", "-m", f"studies.{first.stem}"]
+    else:
+        head = [argv[0]]
+    return shlex.join([*head, *argv[1:]])
+
+
+def _git(root: Path, *args: str) -> str | None:
+    try:
+        done = subprocess.run(
+            ["git", "-C", str(root), *args],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=False,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout if done.returncode == 0 else None
+
+
+def provenance(command_line: Sequence[str] | None = None, root: Path | None = None) -> Provenance:
+    """mpc_zoo's version, the git commit of the checkout it was imported from (``root``),
+    whether tracked files were modified, and the command line."""
+    root = Path(mpc_zoo.__file__).resolve().parents[1] if root is None else root
+    commit = _git(root, "rev-parse", "HEAD")
+    # Untracked files are left out: a study writing its outputs inside the checkout would
+    # otherwise make every report say "dirty".
+    status = _git(root, "status", "--porcelain", "--untracked-files=no") if commit else None
+    return Provenance(
+        version=mpc_zoo.__version__,
+        commit=commit.strip() if commit else None,
+        dirty=None if status is None else bool(status.strip()),
+        command=command_text(command_line) if command_line is not None else None,
+    )
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as handle:
+            for line in handle:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def library_versions(names: Sequence[str] = LIBRARIES) -> dict[str, str]:
+    versions = {}
+    for name in names:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def qpsolvers_backends() -> list[str]:
+    try:
+        import qpsolvers
+
+        return sorted(qpsolvers.available_solvers)
+    except ImportError:
+        return []
+
+
+def environment() -> dict[str, Any]:
+    """Where and with what the study ran."""
+    try:
+        affinity = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        affinity = os.cpu_count() or 0
+    return {
+        "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
+        "cpu": cpu_model(),
+        "cores": os.cpu_count() or 0,
+        "usable_cores": affinity,
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+        "libraries": library_versions(),
+        "qpsolvers_backends": qpsolvers_backends(),
+    }
+
+
+def course_reproduction(problem: Problem | None = None) -> tuple[float, float]:
+    """Run baseline-p in the public course loop, seed 10: docs/problem.md's check figure."""
+    import mpc_zoo.controllers as controllers
+    from mpc_zoo.simulate import course_loop
+
+    return course_loop(controllers.make("baseline-p", problem=problem), problem=problem, seed=10)
