@@ -54,6 +54,9 @@ from mpc_zoo.model import CONTROL_DIM, STATE_DIM, FloatArray, Problem
 MODES: dict[str, str] = {"rti": "SQP_RTI", "sqp": "SQP"}
 """This controller's modes and acados' NLP solver types."""
 
+GLOBALIZATIONS: tuple[str, ...] = ("FIXED_STEP", "MERIT_BACKTRACKING")
+"""acados' SQP step strategies (full steps, or a line search on an L1 merit function)."""
+
 ACADOS_STATUS: dict[int, str] = {
     -1: "worker error",
     0: "ACADOS_SUCCESS",
@@ -156,13 +159,19 @@ class AcadosController(PeerController):
         preset: str | cec.CECSettings = cec.DEFAULT_PRESET,
         mode: str = "rti",
         max_iter: int = 50,
+        globalization: str = "FIXED_STEP",
         **cec_overrides: Any,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
         if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1:
             raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+        if globalization not in GLOBALIZATIONS:
+            raise ValueError(
+                f"globalization must be one of {', '.join(GLOBALIZATIONS)}, got {globalization!r}"
+            )
         self.mode = mode
+        self.globalization = globalization
         self.max_iter = int(max_iter)
         self.name = f"peer-acados-{mode}"
         self._worker: _Worker | None = None
@@ -190,6 +199,7 @@ class AcadosController(PeerController):
             "u_upper": problem.u_upper.tolist(),
             "nlp_solver_type": MODES[self.mode],
             "max_iter": self.max_iter,
+            "globalization": self.globalization,
             "tol": PEER_TOLERANCE,
             "packages": list(acados_env.ACADOS_PACKAGES),
             "worker_build": acados_worker.BUILD_VERSION,

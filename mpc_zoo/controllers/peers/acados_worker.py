@@ -256,6 +256,7 @@ def build_solver(setup: dict[str, Any]) -> tuple[Any, float]:
     options.hessian_approx = "GAUSS_NEWTON"
     options.print_level = 0
     if setup["nlp_solver_type"] == "SQP":
+        options.globalization = setup.get("globalization", "FIXED_STEP")
         options.nlp_solver_max_iter = int(setup["max_iter"])
         tol = float(setup["tol"])
         options.nlp_solver_tol_stat = options.nlp_solver_tol_eq = tol

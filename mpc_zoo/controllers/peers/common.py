@@ -35,7 +35,7 @@ class PeerSolution:
     """A toolkit's plan for one step."""
 
     states: FloatArray
-    """x_0 .. x_T, (T+1, 3)."""
+    """x_0 .. x_T as the toolkit predicts them, (T+1, 3)."""
     controls: FloatArray
     """u_0 .. u_{T-1}, (T, 2)."""
     status: str
@@ -120,9 +120,9 @@ class PeerController(PlanningController):
                 solver_status=exc.status,
             )
         T = self.settings.horizon
-        states = np.asarray(solution.states, dtype=float).reshape(T + 1, STATE_DIM)
+        toolkit_states = np.asarray(solution.states, dtype=float).reshape(T + 1, STATE_DIM)
         controls = np.asarray(solution.controls, dtype=float).reshape(T, CONTROL_DIM)
-        if not (np.all(np.isfinite(states)) and np.all(np.isfinite(controls))):
+        if not (np.all(np.isfinite(toolkit_states)) and np.all(np.isfinite(controls))):
             return self.fall_back(
                 t,
                 x,
@@ -131,6 +131,14 @@ class PeerController(PlanningController):
                 iterations=solution.iterations,
                 solver_status=solution.status,
             )
+        # The plan is the shared model's rollout of the toolkit's controls, as for the
+        # project's own controllers: one RTI iteration leaves gaps between the toolkit's
+        # states and its dynamics, which the rollout closes. The gap is reported: for a
+        # converged solve it shows that the toolkit's model is the project's.
+        states = self.cec.rollout(x, controls)
+        info = {"dynamics_gap": float(np.max(np.abs(toolkit_states - states)))}
+        if solution.cost is not None:
+            info["cost"] = solution.cost
         self.keep_plan(t, states, controls)
         result = StepResult(
             control=controls[0].copy(),
@@ -139,7 +147,7 @@ class PeerController(PlanningController):
             plan_states=states,
             plan_controls=controls,
             solver_status=solution.status,
-            info={"cost": solution.cost} if solution.cost is not None else {},
+            info=info,
         )
         return times.apply(result)
 
