@@ -409,6 +409,8 @@ def axis_weights(
     ``means`` may have any shape. Non-periodic axes clip the mean to the grid range;
     the periodic axis (heading) wraps it to [-pi, pi).
     """
+    # The lookahead calls this every step on a few dozen means, so it counts numpy calls:
+    # indices that are in range by construction are not clipped again.
     n = len(nodes)
     means = np.asarray(means, dtype=float)
     if periodic:
@@ -420,23 +422,29 @@ def axis_weights(
         lower = np.searchsorted(nodes, means, side="right") - 1
         lower = np.minimum(np.maximum(lower, 0), n - 2)
     if k % 2 == 1:
-        left = _node_coord(nodes, lower, periodic)
-        right = _node_coord(nodes, lower + 1, periodic)
+        if periodic:
+            left = _node_coord(nodes, lower, periodic)
+            right = _node_coord(nodes, lower + 1, periodic)
+        else:  # lower is in [0, n - 2]
+            left, right = nodes[lower], nodes[lower + 1]
         centre = np.where(means - left <= right - means, lower, lower + 1)
         start = centre - k // 2
     else:
         start = lower - k // 2 + 1
     if not periodic:
         start = np.minimum(np.maximum(start, 0), n - k)
-    window = start[..., None] + np.arange(k)
-    coords = _node_coord(nodes, window, periodic)
+    # The window and the node beyond each end (the hat basis reads its neighbours).
+    extended = start[..., None] + np.arange(-1, k + 1)
+    extended_coords = _node_coord(nodes, extended, periodic)
+    window = extended[..., 1:-1]
+    coords = extended_coords[..., 1:-1]
     sig = max(float(sigma), 1e-12)
     m = means[..., None]
     if kernel == "gaussian":
         logw = -0.5 * ((coords - m) / sig) ** 2
         w = np.exp(logw - logw.max(axis=-1, keepdims=True))
     elif kernel == "smoothed":
-        w = _hat_expectations(nodes, window, coords, m, sig, periodic)
+        w = _hat_expectations(n, window, extended_coords, m, sig, periodic)
     else:
         raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
     total = w.sum(axis=-1, keepdims=True)
@@ -453,27 +461,28 @@ def axis_weights(
 
 
 def _hat_expectations(
-    nodes: FloatArray,
+    n: int,
     window: NDArray[np.intp],
-    coords: FloatArray,
+    extended_coords: FloatArray,
     mean: FloatArray,
     sigma: float,
     periodic: bool,
 ) -> FloatArray:
-    """``E[phi_j(mean + w)]`` for the hat basis ``phi_j`` of each window node."""
-    n = len(nodes)
+    """``E[phi_j(mean + w)]`` for the hat basis ``phi_j`` of each window node, from the
+    coordinates of the window and of the node beyond each end (``k + 2``)."""
     k = window.shape[-1]
-    # The Gaussian's density and distribution at the window's nodes and the one beyond
-    # each end, evaluated once: node j's hat reads them at j - 1, j and j + 1, so the
-    # neighbours share them (k + 2 evaluations instead of 3 k; the same numbers).
-    ext = np.concatenate([window[..., :1] - 1, window, window[..., -1:] + 1], axis=-1)
-    ext_coords = _node_coord(nodes, ext, periodic)
-    z = (ext_coords - mean) / sigma
+    # The Gaussian's density and distribution at those nodes, evaluated once: node j's
+    # hat reads them at j - 1, j and j + 1, so the neighbours share them.
+    z = (extended_coords - mean) / sigma
     pdf = np.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi)
     cdf = ndtr(z)
-    prev, nxt = ext_coords[..., :k], ext_coords[..., 2:]
-    pdf_a, pdf_b, pdf_c = pdf[..., :k], pdf[..., 1 : k + 1], pdf[..., 2:]
-    cdf_a, cdf_b, cdf_c = cdf[..., :k], cdf[..., 1 : k + 1], cdf[..., 2:]
+    prev, coords, nxt = (
+        extended_coords[..., :k],
+        extended_coords[..., 1:-1],
+        extended_coords[..., 2:],
+    )
+    pdf_a, pdf_b, pdf_c = pdf[..., :k], pdf[..., 1:-1], pdf[..., 2:]
+    cdf_a, cdf_b, cdf_c = cdf[..., :k], cdf[..., 1:-1], cdf[..., 2:]
     with np.errstate(divide="ignore", invalid="ignore"):
         rise = ((mean - prev) * (cdf_b - cdf_a) + sigma * (pdf_a - pdf_b)) / (coords - prev)
         fall = ((nxt - mean) * (cdf_c - cdf_b) - sigma * (pdf_b - pdf_c)) / (nxt - coords)
@@ -481,10 +490,8 @@ def _hat_expectations(
         # The end nodes' basis functions stay 1 beyond the grid (partition of unity).
         # Their neighbour beyond the grid is the node itself, so these are the only
         # entries whose division above was by zero.
-        first = window == 0
-        last = window == n - 1
-        rise = np.where(first, cdf_b, rise)
-        fall = np.where(last, 1.0 - cdf_b, fall)
+        rise = np.where(window == 0, cdf_b, rise)
+        fall = np.where(window == n - 1, 1.0 - cdf_b, fall)
     return np.maximum(rise + fall, 0.0)
 
 

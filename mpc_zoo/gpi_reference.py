@@ -1,13 +1,15 @@
-"""The straightforward GPI solver that :mod:`mpc_zoo.gpi` replaced, kept as a reference.
+"""The straightforward GPI solver and lookahead that the fast ones replaced, kept as
+references.
 
 It is the solver the seed report's figures came from: one dense all-controls backup
 per time step (the 1-D kernels scattered into ``n x n`` matrices, contracted axis by
 axis with the axes moved between products), policy iteration from the greedy policy of
 one backward sweep, and policy evaluation that reads the policy's Q-value off the
-all-controls backup. It is about four times slower than :func:`mpc_zoo.gpi.solve`.
-Two uses: the tests check that the fast solver reaches the same policy on every grid
-and collision rule they try, and ``studies.bench_gpi`` times it as the same-run
-baseline. It is not registered as a controller.
+all-controls backup; and the lookahead that builds the kernels for every candidate
+control. Two uses: the tests check that the fast solver reaches the same policy on every
+grid and collision rule they try and that the fast lookahead picks the same control,
+and ``studies.bench_gpi`` times both as the same-run baselines. Neither is registered as
+a controller.
 """
 
 from __future__ import annotations
@@ -17,8 +19,8 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
-from mpc_zoo.gpi import GPISettings, MDPTables, Solution, _dense
-from mpc_zoo.model import FloatArray
+from mpc_zoo.gpi import GPISettings, MDPTables, Solution, SolvedMDP, _dense, axis_weights
+from mpc_zoo.model import FloatArray, Problem, error_step
 
 
 class _Backup:
@@ -162,6 +164,41 @@ def solve(tables: MDPTables, settings: GPISettings) -> Solution:
         residuals=residuals,
         iterations=len(residuals),
         eval_sweeps=eval_sweeps,
+        value_sweeps=len(residuals) if settings.algorithm == "value_iteration" else 0,
         converged=converged,
         solve_time=time.perf_counter() - start,
     )
+
+
+def per_candidate_lookahead(
+    mdp: SolvedMDP,
+    problem: Problem,
+    candidates: FloatArray,
+    candidate_cost: FloatArray,
+    t: int,
+    e: FloatArray,
+) -> tuple[int, float]:
+    """The previous lookahead of :class:`mpc_zoo.controllers.gpi.GPIController`: the 1-D
+    kernels at every candidate's mean and the joint expectation over the whole stencil.
+    Returns the best candidate's index and its Q-value."""
+    tables, settings = mdp.tables, mdp.settings
+    grids, sigma = tables.grids, problem.sigma
+    kx, ky, kth = settings.stencil
+    k_next = (t + 1) % tables.n_t
+    means = error_step(problem, t, e, candidates)
+    ix, wx = axis_weights(grids.x, means[:, 0], sigma[0], kx, False, settings.kernel)
+    iy, wy = axis_weights(grids.y, means[:, 1], sigma[1], ky, False, settings.kernel)
+    ith, wth = axis_weights(grids.theta, means[:, 2], sigma[2], kth, True, settings.kernel)
+    jx = ix[:, :, None, None]
+    jy = iy[:, None, :, None]
+    prob = wx[:, :, None, None] * wy[:, None, :, None] * wth[:, None, None, :]
+    values = mdp.solution.value[k_next][jx, jy, ith[:, None, None, :]]
+    if tables.forbid:
+        safe = ~tables.unsafe[k_next][jx, jy]
+        kept = np.where(safe, prob, 0.0)
+        mass = kept.sum(axis=(1, 2, 3), keepdims=True)
+        prob = np.where(mass > 1e-12, kept / np.where(mass > 1e-12, mass, 1.0), prob)
+    expected = np.einsum("mijk,mijk->m", prob, values)
+    q = candidate_cost + tables.gamma * expected
+    best = int(np.argmin(q))
+    return best, float(q[best])

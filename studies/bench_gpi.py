@@ -1,15 +1,34 @@
-"""GPI benchmark: time and memory to build and solve the error-state MDP per preset.
+"""GPI benchmark: the cold build and solve of the error-state MDP per preset, and the
+lookahead controller's time per step, each against the previous implementation in the
+same run.
 
-Each preset runs in a fresh process without the cache, so the figures are a cold build
-and solve, and the process's peak resident memory belongs to that preset alone::
+::
 
-    python -m studies.bench_gpi                      # seed, tuned and fine presets
+    python -m studies.bench_gpi                          # seed and tuned presets
+    python -m studies.bench_gpi --presets seed tuned fine --repeats 1
     python -m studies.bench_gpi --presets seed --set algorithm=value_iteration
+    python -m studies.bench_gpi --no-baseline            # the fast code only
+
+Build and solve: every preset and repeat runs in a fresh process without the cache, so
+each figure is a cold build and solve (``gpi.load_or_solve(cache=False)``), and the
+process's peak resident memory belongs to that run alone. The baseline is the previous
+solver (:func:`mpc_zoo.gpi_reference.solve`) on the same tables, run alternately with
+the fast one so that the machine's slow spells hit both alike; the two policies are
+compared action by action.
+
+Per step: ``gpi-lookahead`` episodes (seed 10, crn noise, every step after the first),
+alternating with the same controller running the previous per-candidate lookahead
+(:func:`mpc_zoo.gpi_reference.per_candidate_lookahead`); their controls are compared.
+
+Targets (issue 17, on the project's 2-core machine): build + solve of the seed grid
+(100x21x21x10 states, 6x11 controls) <= 2 s cold, with the same policy as the previous
+solver; ``gpi-lookahead`` median <= 0.3 ms per step.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import multiprocessing
 import resource
 import sys
@@ -20,9 +39,17 @@ from typing import Any
 
 import numpy as np
 
-from mpc_zoo import gpi
-from mpc_zoo.model import Problem
+from mpc_zoo import gpi, gpi_reference
+from mpc_zoo.controllers.gpi import GPIController
+from mpc_zoo.model import FloatArray, Problem
+from mpc_zoo.simulate import simulate
 from studies.cli import parse_settings
+
+SOLVERS = ("fast", "previous")
+SEED_GRID = (100, 21, 21, 10, 6, 11)
+"""(n_t, n_x, n_y, n_theta, n_v, n_omega) of the seed grid."""
+TARGET_SEED_GRID_S = 2.0
+TARGET_LOOKAHEAD_MS = 0.3
 
 
 def _peak_rss_bytes() -> int:
@@ -30,64 +57,200 @@ def _peak_rss_bytes() -> int:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
-def run_preset(preset: str, overrides: dict[str, Any], progress: bool) -> dict[str, Any]:
-    """Build and solve one preset from scratch; meant to run in a fresh process."""
+def _policy_digest(solution: gpi.Solution) -> str:
+    blob = (
+        solution.policy_v.astype(np.uint16).tobytes()
+        + solution.policy_w.astype(np.uint16).tobytes()
+    )
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def run_preset(
+    preset: str, overrides: dict[str, Any], solver: str, progress: bool
+) -> dict[str, Any]:
+    """Build and solve one preset from scratch with ``solver`` ("fast" or "previous");
+    meant to run in a fresh process."""
     problem = Problem()
     settings = gpi.resolve_settings(preset, **overrides)
     rss_before = _peak_rss_bytes()
     tracemalloc.start()
     start = time.perf_counter()
-    mdp = gpi.load_or_solve(problem, settings, cache=False, progress=progress)
+    if solver == "fast":
+        mdp = gpi.load_or_solve(problem, settings, cache=False, progress=progress)
+        tables, solution, bound = mdp.tables, mdp.solution, mdp.settings
+        build_s, solve_s = mdp.build_time, mdp.solve_time
+    else:
+        cost_problem, bound = gpi.bind(problem, settings)
+        tables = gpi.build_tables(cost_problem, bound, progress=progress)
+        solution = gpi_reference.solve(tables, bound)
+        build_s, solve_s = tables.build_time, solution.solve_time
     total = time.perf_counter() - start
     _, traced_peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    s = mdp.settings
-    sol = mdp.solution
+    s = bound
     return {
         "preset": preset,
+        "solver": solver,
+        "grid": (s.n_t, s.n_x, s.n_y, s.n_theta, s.n_v, s.n_omega),
         "states": f"{s.n_t}x{s.n_x}x{s.n_y}x{s.n_theta}",
         "controls": f"{s.n_v}x{s.n_omega}",
-        "pairs": int(np.prod(mdp.tables.shape)) * s.n_v * s.n_omega,
         "algorithm": s.algorithm,
-        "build_s": mdp.build_time,
-        "solve_s": mdp.solve_time,
+        "build_s": build_s,
+        "solve_s": solve_s,
         "total_s": total,
-        "iterations": sol.iterations,
-        "eval_sweeps": sol.eval_sweeps,
-        "residual": sol.residuals[-1],
-        "converged": sol.converged,
-        "tables_MB": mdp.tables.nbytes / 2**20,
-        "traced_peak_MB": traced_peak / 2**20,
-        "peak_rss_MB": _peak_rss_bytes() / 2**20,
-        "rss_before_MB": rss_before / 2**20,
+        "iterations": solution.iterations,
+        "value_sweeps": solution.value_sweeps,
+        "eval_sweeps": solution.eval_sweeps,
+        "residual": solution.residuals[-1],
+        "policy": _policy_digest(solution),
+        "tables_MiB": tables.nbytes / 2**20,
+        "traced_peak_MiB": traced_peak / 2**20,
+        "peak_rss_MiB": _peak_rss_bytes() / 2**20,
+        "rss_before_MiB": rss_before / 2**20,
     }
+
+
+class PerCandidateLookahead(GPIController):
+    """``gpi-lookahead`` with the previous lookahead: the baseline of the per-step rows."""
+
+    def _lookahead(self, t: int, e: FloatArray) -> tuple[FloatArray, float]:
+        best, q = gpi_reference.per_candidate_lookahead(
+            self.mdp, self.problem, self._candidates, self._candidate_cost, t, e
+        )
+        return self._candidates[best].copy(), q
+
+
+def lookahead_episode(solver: str, seed: int) -> tuple[FloatArray, FloatArray]:
+    """One ``gpi-lookahead`` episode: the step times after the first (s) and the controls."""
+    kind = GPIController if solver == "fast" else PerCandidateLookahead
+    ctrl = kind(preset="tuned", lookahead=True, progress=False)
+    frame = simulate(ctrl, seed=seed, noise="crn").to_frame()
+    return frame["step_time"].to_numpy()[1:], frame[["v", "omega"]].to_numpy()
+
+
+def _stats_ms(times: FloatArray) -> str:
+    ms = 1e3 * np.asarray(times)
+    return f"{np.median(ms):.3f} / {np.percentile(ms, 95):.3f} / {ms.max():.3f}"
+
+
+def _verdict(ok: bool) -> str:
+    return "met" if ok else "MISSED"
+
+
+def _describe(preset: str, solver: str, mine: list[dict[str, Any]]) -> str:
+    """One line per preset and solver: medians over the repeats, counts of the last run."""
+    total = np.array([r["total_s"] for r in mine])
+    build = np.median([r["build_s"] for r in mine])
+    solve = np.median([r["solve_s"] for r in mine])
+    last = mine[-1]
+    return (
+        f"  {preset:>6} {solver:>8}: {last['states']} states x {last['controls']} controls, "
+        f"{last['algorithm']}: build {build:.2f} s, solve {solve:.2f} s, total "
+        f"{np.median(total):.2f} s [{total.min():.2f}, {total.max():.2f}]; "
+        f"{last['value_sweeps']} value sweeps, {last['iterations']} iterations, "
+        f"{last['eval_sweeps']} evaluation sweeps, residual {last['residual']:.1e}; "
+        f"tables {last['tables_MiB']:.1f} MiB, traced peak {last['traced_peak_MiB']:.0f} MiB, "
+        f"peak RSS {last['peak_rss_MiB']:.0f} MiB"
+    )
+
+
+def report_builds(rows: list[dict[str, Any]], presets: list[str], repeats: int) -> list[str]:
+    """Print the build + solve rows and the baseline ratio; return the target lines."""
+    print(f"\nBuild + solve, cold (no cache); median over {repeats} run(s), [min, max]:")
+    targets = []
+    for preset in presets:
+        medians: dict[str, float] = {}
+        for solver in SOLVERS:
+            mine = [r for r in rows if r["preset"] == preset and r["solver"] == solver]
+            if mine:
+                medians[solver] = float(np.median([r["total_s"] for r in mine]))
+                print(_describe(preset, solver, mine), flush=True)
+        same = len({r["policy"] for r in rows if r["preset"] == preset}) == 1
+        if "previous" in medians:
+            ratio = medians["previous"] / medians["fast"]
+            print(
+                f"  {preset:>6}: fast is {ratio:.1f}x faster than the previous solver; "
+                f"same policy in every run: {'yes' if same else 'NO'}"
+            )
+        grid = next(r["grid"] for r in rows if r["preset"] == preset)
+        if grid != SEED_GRID:
+            continue
+        total = medians["fast"]
+        targets.append(
+            f"seed grid build + solve <= {TARGET_SEED_GRID_S:.0f} s cold ({preset}): "
+            f"{total:.2f} s, {_verdict(total <= TARGET_SEED_GRID_S)}"
+        )
+        if "previous" in medians:
+            targets.append(
+                f"seed grid policy the previous solver's to the last action ({preset}): "
+                f"{_verdict(same)}"
+            )
+    return targets
+
+
+def report_lookahead(solvers: tuple[str, ...], episodes: int, seed: int) -> list[str]:
+    """Run the lookahead episodes round-robin, print their step times; the target line."""
+    print(f"\ngpi-lookahead per step, seed {seed}, {episodes} episode(s) each, in ms:")
+    times: dict[str, list[FloatArray]] = {s: [] for s in solvers}
+    controls: dict[str, list[FloatArray]] = {s: [] for s in solvers}
+    for episode in range(episodes):
+        for solver in solvers:
+            step_times, used = lookahead_episode(solver, seed)
+            times[solver].append(step_times)
+            controls[solver].append(used)
+        print(f"  episode {episode + 1}/{episodes} done", flush=True)
+    pooled = {s: np.concatenate(times[s]) for s in solvers}
+    print(f"  {'':>24}  median / p95 / max")
+    for solver in solvers:
+        label = "separable" if solver == "fast" else "per-candidate (previous)"
+        print(f"  {label:>24}: {_stats_ms(pooled[solver])}")
+    median_ms = 1e3 * float(np.median(pooled["fast"]))
+    if "previous" in pooled:
+        pairs = zip(controls["fast"], controls["previous"], strict=True)
+        same = all(np.array_equal(a, b) for a, b in pairs)
+        ratio = np.median(pooled["previous"]) / np.median(pooled["fast"])
+        print(
+            f"  separable is {ratio:.1f}x faster than the per-candidate lookahead; "
+            f"same controls: {'yes' if same else 'NO'}"
+        )
+    return [
+        f"gpi-lookahead median <= {TARGET_LOOKAHEAD_MS} ms: {median_ms:.3f} ms, "
+        f"{_verdict(median_ms <= TARGET_LOOKAHEAD_MS)}"
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--presets", nargs="+", default=["seed", "tuned", "fine"])
+    parser.add_argument("--presets", nargs="+", default=["seed", "tuned"])
     parser.add_argument("--set", nargs="*", default=[], help="GPI settings key=value")
+    parser.add_argument("--repeats", type=int, default=3, help="cold runs per preset and solver")
+    parser.add_argument("--episodes", type=int, default=3, help="lookahead episodes per solver")
+    parser.add_argument("--seed", type=int, default=10, help="seed of the lookahead episodes")
+    parser.add_argument("--no-baseline", action="store_true", help="skip the previous code")
     parser.add_argument("--progress", action="store_true", help="show progress bars")
     args = parser.parse_args(argv)
+    if args.repeats < 1 or args.episodes < 0:
+        parser.error("--repeats must be >= 1 and --episodes >= 0")
     overrides = parse_settings(args.set)
     for preset in args.presets:  # fail early on a bad name, before any long build
         gpi.resolve_settings(preset, **overrides)
+    solvers = SOLVERS[:1] if args.no_baseline else SOLVERS
     context = multiprocessing.get_context("spawn")
-    rows = []
-    for preset in args.presets:
+    # Alternating fast and previous runs, so that slow spells of the machine hit both.
+    runs = [(p, s) for p in args.presets for _ in range(args.repeats) for s in solvers]
+    rows: list[dict[str, Any]] = []
+    for i, (preset, solver) in enumerate(runs, start=1):
+        print(f"[{i}/{len(runs)}] {preset}, {solver} solver ...", end=" ", flush=True)
         with ProcessPoolExecutor(1, mp_context=context) as pool:
-            row = pool.submit(run_preset, preset, overrides, args.progress).result()
+            row = pool.submit(run_preset, preset, overrides, solver, args.progress).result()
+        print(f"{row['total_s']:.2f} s", flush=True)
         rows.append(row)
-        print(
-            f"{row['preset']:>6}: {row['states']} states x {row['controls']} controls "
-            f"({row['pairs'] / 1e6:.1f} M pairs), {row['algorithm']}: "
-            f"build {row['build_s']:.2f} s, solve {row['solve_s']:.2f} s, "
-            f"total {row['total_s']:.2f} s, {row['iterations']} iterations "
-            f"({row['eval_sweeps']} evaluation sweeps), residual {row['residual']:.1e}, "
-            f"tables {row['tables_MB']:.1f} MiB, traced peak {row['traced_peak_MB']:.0f} MiB, "
-            f"peak RSS {row['peak_rss_MB']:.0f} MiB",
-            flush=True,
-        )
+    targets = report_builds(rows, args.presets, args.repeats)
+    if args.episodes:
+        targets += report_lookahead(solvers, args.episodes, args.seed)
+    print("\nTargets:")
+    for line in targets:
+        print(f"  {line}")
     return 0
 
 

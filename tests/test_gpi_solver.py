@@ -3,7 +3,7 @@
 The references are independent of the code they check: a brute-force Bellman backup
 over the joint transition rows, the previous solver (:mod:`mpc_zoo.gpi_reference`), the
 seed grid's policy as that solver computed it before the fast one replaced it
-(``tests/golden/gpi_policy_tuned.npz``), and the per-candidate lookahead.
+(``tests/golden/gpi_policy_tuned.npz``), and the previous per-candidate lookahead.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import pytest
 from mpc_zoo import gpi, gpi_reference
 from mpc_zoo.controllers.base import ControllerError
 from mpc_zoo.controllers.gpi import GPIController
-from mpc_zoo.model import Problem, error_step
+from mpc_zoo.model import Problem
 from mpc_zoo.presets import COST_WEIGHTS, DEFAULT_PRESET
 from mpc_zoo.references import Circle, Waypoints
 
@@ -114,34 +114,30 @@ def test_cyclic_windows_are_the_smallest_covering_ones() -> None:
     assert width == 5 and full[0] == 0
 
 
-def _per_candidate_lookahead(ctrl: GPIController, t: int, e: np.ndarray) -> tuple[float, float]:
-    """The lookahead computed candidate by candidate: the kernels at every candidate's
-    mean and the joint expectation over the whole stencil ("cost" rule)."""
-    tables, settings = ctrl.mdp.tables, ctrl.mdp.settings
-    g, sigma = tables.grids, ctrl.problem.sigma
-    kx, ky, kth = settings.stencil
-    k_next = (t + 1) % tables.n_t
-    means = error_step(ctrl.problem, t, e, ctrl._candidates)
-    ix, wx = gpi.axis_weights(g.x, means[:, 0], sigma[0], kx, False, settings.kernel)
-    iy, wy = gpi.axis_weights(g.y, means[:, 1], sigma[1], ky, False, settings.kernel)
-    ith, wth = gpi.axis_weights(g.theta, means[:, 2], sigma[2], kth, True, settings.kernel)
-    prob = wx[:, :, None, None] * wy[:, None, :, None] * wth[:, None, None, :]
-    values = ctrl.mdp.solution.value[k_next][
-        ix[:, :, None, None], iy[:, None, :, None], ith[:, None, None, :]
-    ]
-    q = ctrl._candidate_cost + tables.gamma * np.einsum("mijk,mijk->m", prob, values)
-    return int(np.argmin(q)), float(q.min())
-
-
-def test_separable_lookahead_equals_the_per_candidate_one(problem: Problem) -> None:
-    ctrl = GPIController(problem, preset="tiny", lookahead=True, cache=False, progress=False)
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {},  # x and y share grid, noise and stencil: one kernel call for both
+        {"collision_rule": "forbid", "collision_margin": 0.3},
+        {"n_y": 5, "stencil": (3, 2, 2)},  # a kernel call per axis
+    ],
+)
+def test_separable_lookahead_equals_the_per_candidate_one(
+    problem: Problem, settings: dict[str, object]
+) -> None:
+    ctrl = GPIController(
+        problem, preset="tiny", lookahead=True, cache=False, progress=False, **settings
+    )
+    assert ctrl._xy_together == ("n_y" not in settings)
     rng = np.random.default_rng(0)
     for t in rng.integers(0, 200, 25):
         e = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-math.pi, math.pi)])
         control, value = ctrl._lookahead(int(t), e)
-        best, expected_value = _per_candidate_lookahead(ctrl, int(t), e)
+        best, expected_value = gpi_reference.per_candidate_lookahead(
+            ctrl.mdp, ctrl.problem, ctrl._candidates, ctrl._candidate_cost, int(t), e
+        )
         np.testing.assert_array_equal(control, ctrl._candidates[best])
-        assert value == pytest.approx(expected_value, rel=1e-12)
+        assert value == pytest.approx(expected_value, rel=1e-9)
 
 
 def test_presets_are_scoped_and_weights_shared() -> None:

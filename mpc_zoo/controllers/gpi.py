@@ -101,6 +101,12 @@ class GPIController(Controller):
         self._axis_controls = np.concatenate(
             [np.stack([v, np.zeros_like(v)], -1), np.stack([np.zeros_like(w), w], -1)]
         )
+        # When x and y share their grid, noise and stencil (the seed grid does), one
+        # kernel call serves both: the lookahead's cost is mostly numpy's per-call cost.
+        grids, sigma, stencil = mdp.tables.grids, self.problem.sigma, mdp.settings.stencil
+        self._xy_together = bool(
+            np.array_equal(grids.x, grids.y) and sigma[0] == sigma[1] and stencil[0] == stencil[1]
+        )
         self.setup_info = {
             "setup_time": time.perf_counter() - start,
             "build_time": mdp.build_time,
@@ -169,8 +175,15 @@ class GPIController(Controller):
         k_next = (t + 1) % tables.n_t
         means = error_step(self.problem, t, e, self._axis_controls)
         n_v = self._n_speeds
-        ix, wx = axis_weights(grids.x, means[:n_v, 0], sigma[0], kx, False, settings.kernel)
-        iy, wy = axis_weights(grids.y, means[:n_v, 1], sigma[1], ky, False, settings.kernel)
+        if self._xy_together:
+            position_means = means[:n_v, :2].T.reshape(-1)  # x means, then y means
+            index, weight = axis_weights(
+                grids.x, position_means, sigma[0], kx, False, settings.kernel
+            )
+            ix, iy, wx, wy = index[:n_v], index[n_v:], weight[:n_v], weight[n_v:]
+        else:
+            ix, wx = axis_weights(grids.x, means[:n_v, 0], sigma[0], kx, False, settings.kernel)
+            iy, wy = axis_weights(grids.y, means[:n_v, 1], sigma[1], ky, False, settings.kernel)
         ith, wth = axis_weights(grids.theta, means[n_v:, 2], sigma[2], kth, True, settings.kernel)
         position = wx[:, :, None] * wy[:, None, :]  # (v, kx, ky)
         jx, jy = ix[:, :, None], iy[:, None, :]
