@@ -534,8 +534,8 @@ class MDPTables:
 
     @property
     def nbytes(self) -> int:
-        arrays = (self.x_index, self.x_weight, self.y_index, self.y_weight)
-        arrays += (self.theta_index, self.theta_weight, self.state_cost, self.control_cost)
+        arrays: list[NDArray[Any]] = [self.x_index, self.x_weight, self.y_index, self.y_weight]
+        arrays += [self.theta_index, self.theta_weight, self.state_cost, self.control_cost]
         return int(sum(a.nbytes for a in arrays) + self.unsafe.nbytes)
 
     def stage_cost_t(self, t: int) -> FloatArray:
@@ -556,7 +556,7 @@ def build_tables(
     start = time.perf_counter()
     s = settings
     g = make_grids(problem, s)
-    t = np.arange(s.n_t)
+    t = np.arange(settings.n_t)
     sigma = problem.sigma
     kx, ky, kth = s.stencil
     zeros = np.zeros(1)
@@ -750,7 +750,7 @@ class _QOperator:
         self.x_kernel = _Stencils(tables.x_index, tables.x_weight, nx, (1, 2, 3, 0))
         self.y_kernel = _Stencils(tables.y_index, tables.y_weight, ny, (1, 2, 0, 3))
         theta = _dense(tables.theta_index, tables.theta_weight, nth)  # (t, th, w, th')
-        start, width = _cyclic_windows((theta > 0.0).any(axis=2))
+        start, width = _cyclic_windows(np.asarray((theta > 0.0).any(axis=2)))
         self.width = width
         self.headings = (start[..., None] + np.arange(width)) % nth  # (t, th, K)
         reached = np.take_along_axis(theta, self.headings[:, :, None, :], axis=-1)
@@ -984,7 +984,9 @@ def cache_key(problem: Problem, settings: GPISettings, what: str) -> str:
 
 def _save(path: Path, arrays: dict[str, NDArray[Any]]) -> None:
     with replaced_atomically(path) as tmp, open(tmp, "wb") as handle:
-        np.savez(handle, **arrays)
+        # numpy's stubs read **arrays as possibly filling allow_pickle (numpy >= 2.1);
+        # passing it would store an array of that name on numpy 1.26.
+        np.savez(handle, **arrays)  # type: ignore[arg-type]
 
 
 def _load(path: Path, key: str) -> dict[str, NDArray[Any]] | None:
