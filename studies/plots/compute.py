@@ -15,8 +15,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 from matplotlib.axes import Axes
+from matplotlib.axis import Axis
 from matplotlib.patches import Rectangle
-from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
 from studies.plots.style import (
     STYLE,
@@ -184,12 +185,19 @@ def _label_points(ax: Axes, points: Sequence[_ErrorPoint]) -> None:
         )
 
 
+def _plain_log_axis(axis: Axis) -> None:
+    """Ticks at 1, 2 and 5 per decade written as plain numbers, no minor labels: the
+    default labels the minor ticks of a short log range, and they overlap."""
+    axis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
+    axis.set_minor_formatter(NullFormatter())
+
+
 def _log_ticks(ax: Axes) -> None:
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.yaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
-    ax.yaxis.set_major_formatter(ScalarFormatter())
-    ax.yaxis.set_minor_formatter(NullFormatter())
+    _plain_log_axis(ax.xaxis)
+    _plain_log_axis(ax.yaxis)
 
 
 def plot_error_vs_time(
@@ -235,9 +243,7 @@ def plot_error_vs_time(
             # seed-to-seed spread is common to all and would hide the differences.
             _draw_error_points(detail, cluster, 6.0, error_bars=False)
             detail.set_xscale("log")
-            detail.xaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
-            detail.xaxis.set_major_formatter(ScalarFormatter())
-            detail.xaxis.set_minor_formatter(NullFormatter())
+            _plain_log_axis(detail.xaxis)
             detail.set_xlim(left, right)
             means_low = min(p.error for p in cluster)
             means_high = max(p.error for p in cluster)
