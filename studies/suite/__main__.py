@@ -1,0 +1,7 @@
+"""``python -m studies.suite``."""
+
+import sys
+
+from studies.suite.cli import main
+
+sys.exit(main())
