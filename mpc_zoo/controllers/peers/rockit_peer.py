@@ -19,7 +19,7 @@ its own way, starts IPOPT from the primal guess only (rockit's Function takes no
 multipliers, and IPOPT runs with its default barrier strategy and no warm-start
 options), and builds the NLP from MX expressions (``expand`` turns them into SX for the
 solver). FATROP runs through CasADi's ``fatrop`` plugin (``ocp.solver('fatrop')``):
-rockit's own ``external_method('fatrop')`` needs a FATROP build this machine lacks.
+rockit's own ``external_method('fatrop')`` imports ``fatropy``, which PyPI does not have.
 """
 
 from __future__ import annotations
