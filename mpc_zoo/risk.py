@@ -34,11 +34,26 @@ robot can move away from the obstacle. It cannot always: ``v >= 0``, so a robot 
 the obstacle must first turn, at most ``omega_max dt`` per step. ``growth_cap`` stops the
 accumulation after that many steps (the steps the robot may need before it can react);
 ``None`` accumulates over the whole horizon.
+
+Heading room
+------------
+Where the robot will face the obstacle, it cannot answer a push at all until it has
+turned side-on: up to ``(pi / 2) / (omega_max dt)`` steps (3.1 on the course problem)
+during which the noise keeps adding up. :class:`MarginModel` adds those steps to the
+accumulation of a predicted state that faces an obstacle, scaled smoothly by how
+squarely it faces it: ``turn_steps * max(0, cos phi)^2``, with ``phi`` the angle between
+the heading and the direction to the obstacle's centre (0 side-on or facing away, the
+full turn facing the centre). Closed-loop episodes show why it matters: the collisions
+of the CEC controllers happen where the reference turns faster than the robot can
+(about 2.4 rad in four steps past C2) and the robot, stopped and turning in place
+through the heading that faces C2, is walked into it by the noise.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.special import ndtri
@@ -170,3 +185,75 @@ def step_collision_probability(
     noncentrality = np.sum(diff**2, axis=-1) / sigma_xy**2
     threshold = (np.asarray(radii, dtype=float) / sigma_xy) ** 2
     return np.sum(ncx2.cdf(threshold, 2, noncentrality), axis=-1)
+
+
+def turn_away_steps(turn_rate_max: float, dt: float) -> float:
+    """Steps a robot facing an obstacle needs to turn side-on: ``(pi/2) / (omega_max dt)``."""
+    if not turn_rate_max > 0.0 or not dt > 0.0:
+        raise ValueError(f"turn_rate_max and dt must be > 0, got {turn_rate_max!r}, {dt!r}")
+    return 0.5 * math.pi / (turn_rate_max * dt)
+
+
+def facing_room_steps(facing_cosine: Any, turn_steps: float) -> Any:
+    """The extra open-loop steps of a state whose heading makes ``cos phi`` with the
+    direction to an obstacle: ``turn_steps * max(0, cos phi)^2``. Written with ``abs``
+    and arithmetic only, so that it takes numpy arrays and CasADi expressions alike (and
+    is continuously differentiable, which the NLP solvers need)."""
+    toward = 0.5 * (facing_cosine + abs(facing_cosine))
+    return turn_steps * toward * toward
+
+
+@dataclass(frozen=True)
+class MarginModel:
+    """The obstacle margin of every predicted stage, as ``z`` times a spread.
+
+    ``stage_variance[k-1]`` is the variance of the open-loop position error at stage k;
+    with ``turn_steps > 0`` a stage whose predicted heading faces an obstacle gets
+    ``sigma_xy^2 * facing_room_steps(...)`` more (module docstring, "Heading room").
+    """
+
+    z: float
+    """Standard deviations of margin: ``Phi^{-1}(1 - eps)`` or a sigma multiple."""
+    stage_variance: FloatArray
+    """(T,) variance of the prediction at stages 1 .. T, without heading room."""
+    sigma_xy: float
+    turn_steps: float = 0.0
+    """Steps to turn side-on from facing an obstacle; 0 turns the heading room off."""
+
+    @property
+    def heading_aware(self) -> bool:
+        return self.turn_steps > 0.0
+
+    def stage_margins(self) -> FloatArray:
+        """(T,) the margins without heading room (a state that faces no obstacle)."""
+        return self.z * np.sqrt(self.stage_variance)
+
+    def state_margins(self, states: FloatArray, centers: FloatArray) -> FloatArray:
+        """(T, m) the margin of each predicted state x_1 .. x_T (``states`` (T, 3))
+        against each obstacle centre (``centers`` (m, 2))."""
+        states = np.asarray(states, dtype=float)
+        base = np.broadcast_to(self.stage_variance[:, None], (states.shape[0], len(centers)))
+        if not self.heading_aware:
+            return self.z * np.sqrt(base)
+        to_centre = np.asarray(centers, dtype=float)[None, :, :] - states[:, None, :2]
+        distance = np.maximum(np.hypot(to_centre[..., 0], to_centre[..., 1]), 1e-9)
+        heading = states[:, 2, None]
+        facing = (np.cos(heading) * to_centre[..., 0] + np.sin(heading) * to_centre[..., 1]) / (
+            distance
+        )
+        room = facing_room_steps(facing, self.turn_steps)
+        return self.z * np.sqrt(base + self.sigma_xy**2 * room)
+
+    def symbolic_margin(self, stage: int, x: Any, center: FloatArray, distance: Any) -> Any:
+        """The margin of predicted state ``x`` (CasADi, stage 1 .. T) against one
+        obstacle, ``distance`` being the expression of ``||p - center||``."""
+        import casadi as ca
+
+        variance = float(self.stage_variance[stage - 1])
+        if not self.heading_aware:
+            return self.z * math.sqrt(variance)
+        facing = (
+            ca.cos(x[2]) * (float(center[0]) - x[0]) + ca.sin(x[2]) * (float(center[1]) - x[1])
+        ) / distance
+        room = facing_room_steps(facing, self.turn_steps)
+        return self.z * ca.sqrt(variance + self.sigma_xy**2 * room)

@@ -10,12 +10,14 @@ import pytest
 
 from mpc_zoo.model import Problem, signed_distance, step
 from mpc_zoo.risk import (
+    MarginModel,
     clopper_pearson_lower,
     clopper_pearson_upper,
     predicted_position_std,
     risk_quantile,
     stage_margins,
     step_collision_probability,
+    turn_away_steps,
 )
 
 
@@ -148,3 +150,55 @@ def test_step_collision_probability_is_negligible_far_away() -> None:
     )
     assert probability.shape == (2,)
     assert np.all(probability < 1e-30)
+
+
+# -- heading room -----------------------------------------------------------------------------
+def _model(turn_steps: float) -> MarginModel:
+    sigma = 0.04
+    return MarginModel(
+        z=4.0,
+        stage_variance=sigma**2 * np.minimum(np.arange(1, 6), 2.0),
+        sigma_xy=sigma,
+        turn_steps=turn_steps,
+    )
+
+
+def test_turn_away_steps_of_the_course_robot() -> None:
+    problem = Problem()
+    assert turn_away_steps(problem.u_upper[1], problem.dt) == pytest.approx(math.pi)
+
+
+def test_heading_room_is_zero_side_on_or_away_and_full_facing_the_centre() -> None:
+    model = _model(turn_away_steps(1.0, 0.5))
+    centre = np.array([[1.0, 0.0]])
+    stage = model.stage_margins()
+    headings = {"facing": 0.0, "side-on": math.pi / 2, "away": math.pi, "half": math.pi / 4}
+    margins = {
+        name: model.state_margins(np.tile([0.0, 0.0, h], (5, 1)), centre)[:, 0]
+        for name, h in headings.items()
+    }
+    assert margins["away"] == pytest.approx(stage)
+    assert margins["side-on"] == pytest.approx(stage, abs=1e-12)
+    full = 4.0 * np.sqrt(model.stage_variance + 0.04**2 * math.pi)
+    assert margins["facing"] == pytest.approx(full)
+    assert np.all(stage < margins["half"]) and np.all(margins["half"] < margins["facing"])
+    # cos(pi/4)^2 = 1/2: half the turn's steps
+    half = 4.0 * np.sqrt(model.stage_variance + 0.04**2 * math.pi / 2)
+    assert margins["half"] == pytest.approx(half)
+    assert _model(0.0).state_margins(np.tile([0.0, 0.0, 0.0], (5, 1)), centre)[:, 0] == (
+        pytest.approx(stage)
+    )
+
+
+def test_symbolic_margin_equals_the_numeric_one() -> None:
+    casadi = pytest.importorskip("casadi")
+    model = _model(math.pi)
+    centre = np.array([1.0, 2.0])
+    x = casadi.SX.sym("x", 3)
+    distance = casadi.sqrt((x[0] - centre[0]) ** 2 + (x[1] - centre[1]) ** 2)
+    rng = np.random.default_rng(0)
+    for stage in (1, 2, 5):
+        f = casadi.Function("m", [x], [model.symbolic_margin(stage, x, centre, distance)])
+        for state in rng.uniform([-1, -1, -4], [3, 3, 4], (20, 3)):
+            numeric = model.state_margins(np.tile(state, (5, 1)), centre[None, :])[stage - 1, 0]
+            assert float(f(state)) == pytest.approx(numeric, rel=1e-12)
