@@ -19,6 +19,7 @@ import mpc_zoo.controllers as controllers
 from mpc_zoo import cec
 from mpc_zoo.controllers.base import ControllerError
 from mpc_zoo.controllers.peers import acados_env
+from mpc_zoo.controllers.peers.acados_peer import AcadosController
 from mpc_zoo.controllers.peers.agreement import (
     ReferencePlans,
     agreement,
@@ -136,8 +137,6 @@ def test_acados_reports_its_compile_time_and_its_own_solve_time(name: str) -> No
 
 @needs("peer-acados-rti")
 def test_an_acados_setup_the_worker_rejects_is_a_controller_error() -> None:
-    from mpc_zoo.controllers.peers.acados_peer import AcadosController
-
     class BrokenSetup(AcadosController):
         def setup_message(self) -> dict[str, object]:
             return {**super().setup_message(), "nlp_solver_type": "NO_SUCH_SOLVER"}
@@ -171,6 +170,7 @@ def test_rti_iterated_at_one_state_converges_to_the_project_optimum(
     it; repeated at the same state and step (each from its own last plan) it converges to
     the same optimum as the NLP: the problem is the same, only the iterations differ."""
     ctrl = controllers.make("peer-acados-rti")
+    assert isinstance(ctrl, AcadosController)
     problem, settings = ctrl.problem, ctrl.settings
     agree = compared = 0
     for t in range(0, 240, 8):

@@ -28,12 +28,13 @@ waits for), ``solver_reported_time`` acados' own ``time_tot`` inside it.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import subprocess
 import tempfile
 import weakref
 from pathlib import Path
-from typing import IO, Any, ClassVar
+from typing import IO, Any, ClassVar, cast
 
 import numpy as np
 
@@ -82,7 +83,8 @@ class _Worker:
         )
         assert self.process.stdin is not None and self.process.stdout is not None
         self._in = self.process.stdin
-        self._out = self.process.stdout
+        # Popen's pipes are buffered readers (bufsize -1), which readinto needs.
+        self._out = cast(io.BufferedReader, self.process.stdout)
         # One build per setup on this machine: the first worker builds, the others wait
         # here and then load its library.
         with exclusive(lock):
@@ -173,7 +175,7 @@ class AcadosController(PeerController):
         self.mode = mode
         self.globalization = globalization
         self.max_iter = int(max_iter)
-        self.name = f"peer-acados-{mode}"
+        self.name = f"peer-acados-{mode}"  # type: ignore[misc]
         self._worker: _Worker | None = None
         self._new_episode = True
         super().__init__(problem, preset, **cec_overrides)

@@ -299,6 +299,7 @@ def main() -> None:
     os.dup2(2, 1)
     protocol_in = sys.stdin.buffer
     setup = json.loads(protocol_in.readline())
+    reply: dict[str, Any]
     try:
         start = time.perf_counter()
         solver = Solver(setup)

@@ -72,7 +72,7 @@ class RockitController(PeerController):
             raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
         self.solver_name = solver
         self.max_iter = int(max_iter)
-        self.name = f"peer-rockit-{solver}"
+        self.name = f"peer-rockit-{solver}"  # type: ignore[misc]
         self._function: Any = None
         self._slack_guess: FloatArray | None = None
         super().__init__(problem, preset, **cec_overrides)
