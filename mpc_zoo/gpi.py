@@ -6,7 +6,8 @@ States are ``(t, e_x, e_y, e_theta)`` on a grid of ``n_t x n_x x n_y x n_theta``
 (``t`` modulo the reference period, ``e_theta`` wrapped), controls a uniform grid of
 ``n_v x n_omega`` points over U. The stage cost is the shared
 :func:`mpc_zoo.model.stage_cost`; states whose world position (error plus reference) lies
-in an obstacle inflated by ``collision_margin`` or outside the map are *unsafe*.
+in an obstacle inflated by the collision margin (:func:`collision_margin`) or outside
+the map are *unsafe*.
 
 Transitions
 -----------
@@ -40,6 +41,11 @@ Collision rule (``collision_rule``)
     joint transitions into unsafe grid points are removed and the rest renormalised; if
     no safe point of the stencil carries probability the transition is kept as it is
     (the unsafe state is then charged ``collision_cost`` as under ``"cost"``).
+
+The margin (``margin_rule``) is expressed as for CEC (:mod:`mpc_zoo.risk`):
+``"fixed"`` (default) inflates by ``collision_margin`` metres; ``"risk"`` by the chance
+constraint's ``Phi^{-1}(1 - collision_risk)`` standard deviations of the position noise
+accumulated over ``margin_growth_steps`` steps (:func:`mpc_zoo.risk.stage_margins`).
 
 Solving
 -------
@@ -96,12 +102,14 @@ from mpc_zoo.model import (
     wrap_angle,
 )
 from mpc_zoo.presets import COST_WEIGHTS, DEFAULT_PRESET, resolve_preset
+from mpc_zoo.risk import risk_quantile, stage_margins
 
 CACHE_VERSION = "gpi-2"
 """Bumped whenever the table or solution format or meaning changes."""
 
 KERNELS = ("smoothed", "gaussian")
 COLLISION_RULES = ("cost", "forbid")
+MARGIN_RULES = ("fixed", "risk")
 ALGORITHMS = ("policy_iteration", "value_iteration")
 SPACINGS = ("tanh", "uniform")
 
@@ -149,7 +157,14 @@ class GPISettings:
     collision_rule: str = "cost"
     """``"cost"`` or ``"forbid"`` (module docstring)."""
     collision_margin: float = 0.1
-    """Obstacles are inflated by this much (m) for the unsafe-state test."""
+    """Obstacles are inflated by this much (m) for the unsafe-state test (rule "fixed")."""
+    margin_rule: str = "fixed"
+    """``"fixed"``: ``collision_margin``; ``"risk"``: from ``collision_risk`` (module
+    docstring, "Collision rule")."""
+    collision_risk: float = 3.2e-5
+    """Per-step collision risk of the ``"risk"`` margin (3.2e-5: 4 standard deviations)."""
+    margin_growth_steps: int = 1
+    """Steps of position noise the ``"risk"`` margin covers."""
     collision_cost: float = 100.0
     """Extra stage cost of an unsafe state (both rules)."""
     gamma: float | None = None
@@ -207,6 +222,9 @@ class GPISettings:
         if not math.isfinite(margin) or margin < 0.0:
             raise ValueError(f"collision_margin must be >= 0, got {self.collision_margin!r}")
         object.__setattr__(self, "collision_margin", margin)
+        _check_choice(self, "margin_rule", MARGIN_RULES)
+        risk_quantile(self.collision_risk)  # a ValueError naming collision_risk if bad
+        _check_int(self, "margin_growth_steps", 1)
         cost = float(self.collision_cost)
         if not math.isfinite(cost) or cost < 0.0:
             raise ValueError(f"collision_cost must be >= 0, got {self.collision_cost!r}")
@@ -285,6 +303,15 @@ PRESETS: dict[str, GPISettings] = {
         **COST_WEIGHTS["seed"].stage_fields(),
     ),
 }
+
+
+def collision_margin(problem: Problem, settings: GPISettings) -> float:
+    """The inflation (m) of the obstacles in the unsafe-state test, by ``margin_rule``."""
+    if settings.margin_rule == "fixed":
+        return settings.collision_margin
+    sigma_xy = 0.5 * (problem.sigma[0] + problem.sigma[1])
+    steps = settings.margin_growth_steps
+    return float(stage_margins(sigma_xy, steps, settings.collision_risk)[-1])
 
 
 def resolve_settings(preset: str | GPISettings = DEFAULT_PRESET, **overrides: Any) -> GPISettings:
@@ -585,7 +612,9 @@ def build_tables(
     px = g.x[None, :, None] + ref[:, 0, None, None]
     py = g.y[None, None, :] + ref[:, 1, None, None]
     world = np.stack(np.broadcast_arrays(px, py), axis=-1)
-    unsafe = in_collision(problem, world, s.collision_margin) | outside_map(problem, world)
+    unsafe = in_collision(problem, world, collision_margin(problem, s)) | outside_map(
+        problem, world
+    )
     bar.update()
     bar.close()
     return MDPTables(
@@ -971,6 +1000,11 @@ TABLE_FIELDS = (
 def cache_key(problem: Problem, settings: GPISettings, what: str) -> str:
     """Hash of ``problem.key()`` and the settings behind ``what`` ("tables"/"solution")."""
     data = asdict(settings)
+    # The tables see the margin rule only through the margin it gives: key by that value
+    # (so the default's keys, and caches, are those of before the rule existed).
+    data["collision_margin"] = collision_margin(problem, settings)
+    for name in ("margin_rule", "collision_risk", "margin_growth_steps"):
+        del data[name]
     if what == "tables":
         data = {name: data[name] for name in TABLE_FIELDS}
     elif what != "solution":

@@ -202,3 +202,27 @@ def test_symbolic_margin_equals_the_numeric_one() -> None:
         for state in rng.uniform([-1, -1, -4], [3, 3, 4], (20, 3)):
             numeric = model.state_margins(np.tile(state, (5, 1)), centre[None, :])[stage - 1, 0]
             assert float(f(state)) == pytest.approx(numeric, rel=1e-12)
+
+
+# -- GPI's margin, expressed the same way -----------------------------------------------------
+def test_gpi_margin_rules_and_their_cache_keys() -> None:
+    from mpc_zoo import gpi
+
+    problem = Problem()
+    fixed = gpi.resolve_settings("tiny")
+    risk = gpi.resolve_settings("tiny", margin_rule="risk", collision_risk=3.2e-5)
+    assert gpi.collision_margin(problem, fixed) == fixed.collision_margin == 0.1
+    expected = stage_margins(problem.sigma[0], 1, 3.2e-5)[0]
+    assert gpi.collision_margin(problem, risk) == pytest.approx(expected)
+    assert expected == pytest.approx(4.0 * problem.sigma[0], rel=1e-3)
+    grown = gpi.resolve_settings("tiny", margin_rule="risk", margin_growth_steps=2)
+    assert gpi.collision_margin(problem, grown) == pytest.approx(np.sqrt(2) * expected)
+    # the tables depend on the rule only through the margin it gives
+    unused = gpi.resolve_settings("tiny", collision_risk=1e-3)
+    assert gpi.cache_key(problem, unused, "tables") == gpi.cache_key(problem, fixed, "tables")
+    assert gpi.cache_key(problem, risk, "tables") != gpi.cache_key(problem, fixed, "tables")
+    wider = gpi.build_tables(*gpi.bind(problem, risk), progress=False).unsafe
+    narrower = gpi.build_tables(*gpi.bind(problem, fixed), progress=False).unsafe
+    assert np.all(wider >= narrower) and wider.sum() > narrower.sum()
+    with pytest.raises(ValueError, match=r"^margin_rule must"):
+        gpi.resolve_settings("tiny", margin_rule="sigma")
