@@ -41,11 +41,9 @@ from mpc_zoo.model import (
     _as_matrix,
     error_state,
     obstacle_distances,
-    reference,
     reference_window,
     rollout_nominal,
     step,
-    wrap_angle,
 )
 from mpc_zoo.presets import COST_WEIGHTS, resolve_preset
 from mpc_zoo.presets import DEFAULT_PRESET as SHARED_DEFAULT_PRESET
@@ -150,7 +148,7 @@ class CECWeights:
     @property
     def discounts(self) -> FloatArray:
         """gamma^i for i = 0 .. T-1 (weights of stage i: u_i and x_{i+1})."""
-        return self.gamma ** np.arange(self.horizon)
+        return np.asarray(self.gamma ** np.arange(self.horizon), dtype=float)
 
     @property
     def terminal_discount(self) -> float:
@@ -203,17 +201,18 @@ def horizon_references(problem: Problem, t: int, horizon: int) -> FloatArray:
 def feasible_guess(
     problem: Problem, settings: CECSettings, t: int, x: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
-    """A dynamically feasible first guess: the course's proportional law rolled out on
-    the noise-free model. Returns ``(states (T+1, 3), controls (T, 2))``."""
+    """A dynamically feasible first guess: the course's proportional law (the baseline
+    controller's, with its gains) rolled out on the noise-free model. Returns
+    ``(states (T+1, 3), controls (T, 2))``."""
+    # Imported here, so that importing this module does not load the controller registry.
+    from mpc_zoo.controllers.baseline import proportional_law
+
     T = settings.horizon
     states = np.empty((T + 1, 3))
     controls = np.empty((T, 2))
     states[0] = x
     for i in range(T):
-        ref = reference(problem, t + i)
-        v = 0.55 * np.hypot(ref[0] - states[i, 0], ref[1] - states[i, 1])
-        omega = float(wrap_angle(ref[2] - states[i, 2]))
-        controls[i] = np.clip([v, omega], problem.u_lower, problem.u_upper)
+        controls[i] = proportional_law(problem, t + i, states[i])
         states[i + 1] = step(problem, states[i], controls[i])
     return states, controls
 

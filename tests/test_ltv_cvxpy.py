@@ -17,6 +17,7 @@ from mpc_zoo.cec import (
     objective,
     obstacle_halfspace,
 )
+from mpc_zoo.cec_problem import Nominal
 from mpc_zoo.controllers.base import Status
 from mpc_zoo.controllers.ltv_cvxpy import LTVController, check_solver, fitting_solvers
 from mpc_zoo.model import Problem, rollout_nominal
@@ -44,11 +45,18 @@ def test_compiled_once_and_re_solved_from_parameters() -> None:
     assert first.status == Status.OK
     assert ctrl.setup_info["setup_time"] > 0
     assert first.build_time >= ctrl.setup_info["setup_time"]
+    compiled = ctrl.cvx_problem._cache.param_prog
+    assert compiled is not None
     second = ctrl.step(1, first.plan_states[1])
-    # The cached parameter map is re-applied instead of re-running the reduction chain.
-    assert second.info["cvxpy_compile"] < ctrl.setup_info["setup_time"]
+    # The cached parameter map is re-applied instead of re-running the reduction chain:
+    # the same compiled program, only new parameter values.
+    assert ctrl.cvx_problem._cache.param_prog is compiled
     assert second.info["nominal_from_plan"] == 1.0
     assert second.info["cvxpy_overhead"] >= 0 and second.solve_time > 0
+    # One clock, nested spans: the solver's own time is reported apart and is part of
+    # the solve call.
+    assert second.build_time + second.solve_time <= second.step_time
+    assert 0 < second.solver_reported_time <= second.solve_time
 
 
 @settings(max_examples=60, deadline=None)
@@ -83,7 +91,7 @@ def test_controller_fills_the_halfspaces_of_the_nominal() -> None:
     buffers = ctrl._pack.buffers
     for j, obstacle in enumerate(ctrl.problem.obstacles):
         for i in range(ctrl.settings.horizon):
-            inflated = obstacle.radius + ctrl._margins[i]
+            inflated = obstacle.radius + ctrl.cec.margins[i]
             normal, offset = obstacle_halfspace(np.array(obstacle.center), inflated, states[i + 1])
             np.testing.assert_allclose(buffers[f"normal{j}"][i], normal)
             assert buffers["bounds"][i, j] == pytest.approx(offset)
@@ -97,8 +105,7 @@ def test_qp_model_equals_the_exact_objective_at_the_nominal() -> None:
     x = _x_near_obstacle()
     t = 7
     states, controls = feasible_guess(ctrl.problem, ctrl.settings, t, x)
-    ctrl._fill_parameters(t, x, states, controls)
-    ctrl._pack.commit()
+    ctrl._qp.fill(ctrl.cec.linearise(t, x, Nominal(states, controls, "given")))
     v = ctrl._vars
     v["x"].value = states
     v["u"].value = controls
@@ -267,16 +274,21 @@ def test_solver_errors_and_non_finite_solutions_fall_back(monkeypatch: pytest.Mo
 def test_first_nominal_is_the_feasible_guess_then_the_shifted_plan() -> None:
     ctrl = LTVController()
     x = np.array(ctrl.problem.x0)
-    states, controls, source = ctrl.nominal(0, x)
-    assert source == "feasible-guess"
-    np.testing.assert_allclose(controls, feasible_guess(ctrl.problem, ctrl.settings, 0, x)[1])
+    nominal = ctrl.nominal(0, x)
+    assert nominal.source == "feasible-guess"
+    np.testing.assert_allclose(
+        nominal.controls, feasible_guess(ctrl.problem, ctrl.settings, 0, x)[1]
+    )
     result = ctrl.step(0, x)
-    states, controls, source = ctrl.nominal(1, result.plan_states[1])
-    assert source == "shifted-plan"
-    np.testing.assert_allclose(controls[:-1], result.plan_controls[1:])
-    np.testing.assert_allclose(states[0], result.plan_states[1])
+    nominal = ctrl.nominal(1, result.plan_states[1])
+    assert nominal.source == "shifted-plan"
+    np.testing.assert_allclose(nominal.controls[:-1], result.plan_controls[1:])
+    np.testing.assert_allclose(nominal.states[0], result.plan_states[1])
+    np.testing.assert_allclose(
+        nominal.states, rollout_nominal(ctrl.problem, nominal.states[0], nominal.controls)
+    )
     ctrl.reset()
-    assert ctrl.nominal(1, x)[2] == "feasible-guess"
+    assert ctrl.nominal(1, x).source == "feasible-guess"
 
 
 def test_short_closed_loop_tracks_without_collision() -> None:

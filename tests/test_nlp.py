@@ -155,7 +155,8 @@ def test_solver_is_built_once_and_warm_started():
     for t in range(4):
         result = ctrl.step(t, x)
         assert result.status == Status.OK
-        assert result.build_time == 0.0
+        # build_time is only the numeric fill: the solver is not rebuilt (same Function)
+        assert result.build_time + result.solve_time <= result.step_time
         iterations.append(result.iterations)
         x = step(problem, x, result.control)
     assert ctrl.solver_function is function
@@ -334,7 +335,7 @@ def test_reference_parameters_are_the_shared_horizon_window():
     ctrl = NLPController(Problem(), solver="fatrop", horizon=7)
     for t in (0, 93, 99, 100, 239, 1001):
         expected = cec.horizon_references(ctrl.problem, t, 7)[1:].ravel()
-        np.testing.assert_array_equal(ctrl._reference_params(t), expected)
+        np.testing.assert_array_equal(ctrl.cec.reference_parameters(t), expected)
 
 
 @pytest.mark.parametrize("solver", ["ipopt", "fatrop"])

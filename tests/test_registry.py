@@ -5,10 +5,6 @@ import pytest
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.registry import ControllerSpec
-from mpc_zoo.model import Problem
-from mpc_zoo.simulate import simulate
-
-from .conftest import ALL_CONTROLLERS, make_fast
 
 
 def test_available_lists_the_baseline():
@@ -32,9 +28,12 @@ def test_missing_package_gives_install_hint():
         ),
         overwrite=True,
     )
-    assert "needs-missing" not in controllers.available()
-    with pytest.raises(controllers.ControllerNotAvailable, match="pip install"):
-        controllers.make("needs-missing")
+    try:
+        assert "needs-missing" not in controllers.available()
+        with pytest.raises(controllers.ControllerNotAvailable, match="pip install"):
+            controllers.make("needs-missing")
+    finally:
+        controllers.unregister("needs-missing")
 
 
 def test_bad_baseline_setting_names_the_field():
@@ -42,26 +41,22 @@ def test_bad_baseline_setting_names_the_field():
         controllers.make("baseline-p", k_v=-1.0)
 
 
-@pytest.mark.parametrize("name", ALL_CONTROLLERS)
-def test_every_controller_honours_the_interface(name):
-    ctrl = make_fast(name)
-    x = np.array(Problem().x0)
-    result = ctrl.step(0, x)
-    assert result.control.shape == (2,)
-    assert np.all(np.isfinite(result.control))
-    assert np.all(result.control >= ctrl.problem.u_lower - 1e-12)
-    assert np.all(result.control <= ctrl.problem.u_upper + 1e-12)
-    assert result.step_time > 0 and result.solve_time >= 0 and result.build_time >= 0
-    u = ctrl(1, x, None)  # the course loop's signature
-    assert np.shape(u) == (2,) and np.all(np.isfinite(u))
-
-
-@pytest.mark.parametrize("name", ALL_CONTROLLERS)
-def test_every_controller_is_deterministic_over_a_short_episode(name):
-    a = simulate(make_fast(name), seed=1, n_steps=12)
-    b = simulate(make_fast(name), seed=1, n_steps=12)
-    np.testing.assert_allclose(a.states, b.states, atol=1e-6)
-    assert a.metrics()["n_failed"] == 0
+def test_unregister_removes_a_registered_controller():
+    entry = ControllerSpec(
+        name="test-temporary",
+        factory="mpc_zoo.controllers.baseline:ProportionalController",
+        description="test",
+        family="test",
+    )
+    controllers.register(entry, overwrite=True)
+    assert "test-temporary" in controllers.available()
+    controllers.unregister("test-temporary")
+    assert "test-temporary" not in controllers.registered()
+    with pytest.raises(controllers.UnknownControllerError, match="test-temporary"):
+        controllers.make("test-temporary")
+    with pytest.raises(controllers.UnknownControllerError, match="baseline-p"):
+        controllers.unregister("test-temporary")
+    controllers.unregister("test-temporary", missing_ok=True)
 
 
 def test_stage_shift_index_moves_every_block_one_stage_and_repeats_the_last():

@@ -10,7 +10,7 @@ import pytest
 
 from mpc_zoo import cec
 from mpc_zoo.controllers.base import Status
-from mpc_zoo.controllers.qp_backends import installed_backends
+from mpc_zoo.controllers.qp_backends import QPResult, installed_backends
 from mpc_zoo.controllers.sqp import SQPController
 from mpc_zoo.model import Problem, jacobians, step
 from mpc_zoo.simulate import simulate
@@ -205,8 +205,29 @@ def test_a_state_outside_the_map_still_solves(problem, backend, mode):
         )
 
 
-def test_injected_failure_falls_back_to_the_shifted_plan(problem):
-    ctrl = SQPController(problem, fail_at_steps=(3,))
+def _fail_qp_solves_at(monkeypatch, ctrl: SQPController, steps: set[int]) -> None:
+    """Make the backend report a failed QP at the given control steps (counted by the
+    controller's step calls, t = 0, 1, ...)."""
+    solve = ctrl._backend.solve
+    step = ctrl.step
+    current = {"t": -1}
+
+    def counting_step(t, x):
+        current["t"] = int(t)
+        return step(t, x)
+
+    def failing_solve(data):
+        if current["t"] in steps:
+            return QPResult(x=None, ok=False, status="injected failure")
+        return solve(data)
+
+    monkeypatch.setattr(ctrl, "step", counting_step)
+    monkeypatch.setattr(ctrl._backend, "solve", failing_solve)
+
+
+def test_injected_failure_falls_back_to_the_shifted_plan(problem, monkeypatch):
+    ctrl = SQPController(problem)
+    _fail_qp_solves_at(monkeypatch, ctrl, {3})
     rollout = simulate(ctrl, seed=0, n_steps=6)
     statuses = [r.status for r in rollout.results]
     assert statuses == [Status.OK] * 3 + [Status.FALLBACK] + [Status.OK] * 2
@@ -217,8 +238,9 @@ def test_injected_failure_falls_back_to_the_shifted_plan(problem):
     assert failed.plan_controls is not None and np.all(np.isfinite(failed.plan_controls))
 
 
-def test_failure_without_a_plan_gives_the_safe_control(problem):
-    ctrl = SQPController(problem, fail_at_steps=(0,))
+def test_failure_without_a_plan_gives_the_safe_control(problem, monkeypatch):
+    ctrl = SQPController(problem)
+    _fail_qp_solves_at(monkeypatch, ctrl, {0})
     result = ctrl.step(0, np.array(problem.x0))
     assert result.status == Status.FAILED
     np.testing.assert_array_equal(result.control, problem.safe_control)
@@ -269,3 +291,16 @@ def test_an_episode_does_not_depend_on_the_one_before(problem):
     again = simulate(ctrl, seed=3, n_steps=10)
     # equal to round-off: OSQP's factorisation is redone after a reset
     np.testing.assert_allclose(first.controls, again.controls, rtol=0, atol=1e-9)
+
+
+def test_clarabel_time_is_the_solver_call_and_its_own_clock_is_reported_apart(problem):
+    """solve_time is the perf_counter span of the solver call, inside the step; Clarabel's
+    own reported time is kept in its own field."""
+    ctrl = SQPController(problem, mode="sqp", backend="clarabel")
+    x = np.array(problem.x0)
+    for t in range(3):
+        result = ctrl.step(t, x)
+        assert result.status == Status.OK
+        assert result.build_time + result.solve_time <= result.step_time
+        assert np.isfinite(result.solver_reported_time) and result.solver_reported_time > 0
+        x = result.plan_states[1]

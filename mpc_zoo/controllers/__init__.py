@@ -24,6 +24,7 @@ from mpc_zoo.controllers.registry import (
     register,
     registered,
     spec,
+    unregister,
 )
 
 register_builtin()
@@ -42,4 +43,5 @@ __all__ = [
     "registered",
     "shifted_plan",
     "spec",
+    "unregister",
 ]

@@ -2,12 +2,14 @@
 
 A controller is built for one :class:`~mpc_zoo.model.Problem`; ``step(t, x)`` returns a
 :class:`StepResult`. The base class owns what must hold for every method: the input
-is checked, the wall time of the step is measured, and the returned control is never
-NaN nor outside U (it is replaced or clipped, and the result says so).
+is checked, the wall time of the step is measured, a state that cannot occur (inside an
+obstacle, outside the map) is flagged, and the returned control is never NaN nor outside
+U (it is replaced or clipped, and the result says so).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -16,7 +18,14 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mpc_zoo.model import CONTROL_DIM, STATE_DIM, FloatArray, Problem, rollout_nominal
+from mpc_zoo.model import (
+    CONTROL_DIM,
+    STATE_DIM,
+    FloatArray,
+    Problem,
+    in_collision,
+    outside_map,
+)
 
 CLIP_TOLERANCE = 1e-6
 """Controls this far outside U (solver round-off) are clipped without being flagged."""
@@ -37,10 +46,17 @@ class Status(StrEnum):
 class StepResult:
     """What a controller returns for one step.
 
-    ``solve_time`` is the time inside the numerical solver, ``build_time`` the time spent
-    building or filling the problem in this step (for example the QP matrices, or the whole
-    NLP for a rebuild-each-step controller), and ``step_time`` the wall time of the whole
-    ``step`` call as the interface measured it. All in seconds.
+    The three times are nested spans of one clock (``time.perf_counter``), in seconds:
+    ``step_time`` is the whole ``step`` call as the interface measured it; inside it,
+    ``build_time`` spans building or filling the problem in this step (the QP matrices,
+    the parameters, or the whole NLP for a rebuild-each-step controller) and
+    ``solve_time`` the call of the numerical solver. So ``build_time + solve_time <=
+    step_time`` always. A solver's own account of its time, on whatever clock it keeps,
+    is ``solver_reported_time`` (NaN where the solver reports none), never mixed in.
+
+    ``state_flag`` says that the measured state cannot occur in the problem: "in_obstacle"
+    (inside an obstacle) or "outside_map"; "" for a possible state. The controller still
+    returns a control for it.
     """
 
     control: FloatArray
@@ -55,6 +71,21 @@ class StepResult:
     message: str = ""
     clipped: bool = False
     info: dict[str, float] = field(default_factory=dict)
+    solver_reported_time: float = math.nan
+    state_flag: str = ""
+
+
+STATE_FLAGS: tuple[str, ...] = ("", "in_obstacle", "outside_map")
+"""The values of :attr:`StepResult.state_flag`."""
+
+
+def state_flag(problem: Problem, x: FloatArray) -> str:
+    """ "in_obstacle" or "outside_map" for a state the problem excludes, "" otherwise."""
+    if bool(in_collision(problem, x)):
+        return "in_obstacle"
+    if bool(outside_map(problem, x)):
+        return "outside_map"
+    return ""
 
 
 class ControllerError(RuntimeError):
@@ -122,6 +153,8 @@ class Controller(ABC):
                 message=f"{type(exc).__name__}: {exc}",
             )
         result.step_time = time.perf_counter() - start
+        # Outside the timed span: the check is the interface's work, not the controller's.
+        result.state_flag = state_flag(self.problem, state)
         return self._sanitise(result)
 
     def __call__(self, t: int, cur_state: Any, cur_ref: Any = None) -> FloatArray:
@@ -154,49 +187,6 @@ class Controller(ABC):
             )
         result.control = clipped
         return result
-
-
-def fallback_result(
-    problem: Problem,
-    x: FloatArray,
-    previous_controls: FloatArray | None,
-    reason: str,
-    *,
-    plan_states: FloatArray | None = None,
-    solve_time: float = 0.0,
-    build_time: float = 0.0,
-    iterations: int = -1,
-    solver_status: str = "",
-    info: dict[str, float] | None = None,
-) -> StepResult:
-    """The failure policy every planning controller shares: when its solver fails, apply
-    ``previous_controls`` (the previous plan, already shifted to this step) with status
-    FALLBACK; without one, the problem's safe control with status FAILED. ``plan_states``
-    defaults to the noise-free rollout of the controls from ``x``."""
-    common: dict[str, Any] = {
-        "solve_time": solve_time,
-        "build_time": build_time,
-        "iterations": iterations,
-        "solver_status": solver_status,
-        "info": dict(info or {}),
-    }
-    if previous_controls is None:
-        return StepResult(
-            control=problem.safe_control,
-            status=Status.FAILED,
-            message=f"{reason}; no previous plan, safe control applied",
-            **common,
-        )
-    if plan_states is None:
-        plan_states = rollout_nominal(problem, x, previous_controls)
-    return StepResult(
-        control=previous_controls[0].copy(),
-        status=Status.FALLBACK,
-        plan_states=plan_states,
-        plan_controls=previous_controls,
-        message=f"{reason}; shifted previous plan applied",
-        **common,
-    )
 
 
 def stage_shift_index(size: int, blocks: list[np.ndarray]) -> np.ndarray:

@@ -7,6 +7,25 @@ import numpy as np
 from mpc_zoo.controllers.base import Controller, Status, StepResult
 from mpc_zoo.model import FloatArray, Problem, reference, wrap_angle
 
+SPEED_GAIN = 0.55
+"""The course's gain k_v of the speed law ``v = k_v ||r - p||``."""
+TURN_GAIN = 1.0
+"""The course's gain k_omega of the turn law ``omega = k_omega wrap(alpha - theta)``."""
+
+
+def proportional_law(
+    problem: Problem,
+    t: int,
+    x: FloatArray,
+    k_v: float = SPEED_GAIN,
+    k_omega: float = TURN_GAIN,
+) -> FloatArray:
+    """The course's proportional control at step ``t`` from state ``x``, clipped to U."""
+    ref = reference(problem, t)
+    v = k_v * float(np.hypot(ref[0] - x[0], ref[1] - x[1]))
+    omega = k_omega * float(wrap_angle(ref[2] - x[2]))
+    return np.clip([v, omega], problem.u_lower, problem.u_upper)
+
 
 class ProportionalController(Controller):
     """``v = k_v ||r - p||``, ``omega = k_omega wrap(alpha - theta)``, both clipped to U."""
@@ -14,7 +33,7 @@ class ProportionalController(Controller):
     name = "baseline-p"
 
     def __init__(
-        self, problem: Problem | None = None, k_v: float = 0.55, k_omega: float = 1.0
+        self, problem: Problem | None = None, k_v: float = SPEED_GAIN, k_omega: float = TURN_GAIN
     ) -> None:
         super().__init__(problem)
         for field_name, gain in (("k_v", k_v), ("k_omega", k_omega)):
@@ -24,9 +43,6 @@ class ProportionalController(Controller):
         self.k_omega = float(k_omega)
 
     def compute(self, t: int, x: FloatArray) -> StepResult:
-        ref = reference(self.problem, t)
-        v = self.k_v * float(np.hypot(ref[0] - x[0], ref[1] - x[1]))
-        omega = self.k_omega * float(wrap_angle(ref[2] - x[2]))
-        # The baseline saturates by design; clip here so the interface doesn't flag it.
-        u = np.clip([v, omega], self.problem.u_lower, self.problem.u_upper)
+        # The baseline saturates by design; it clips itself so the interface doesn't flag it.
+        u = proportional_law(self.problem, t, x, self.k_v, self.k_omega)
         return StepResult(control=u, status=Status.OK, iterations=0)

@@ -4,7 +4,9 @@ The finite-horizon problem is the shared one of :mod:`mpc_zoo.cec`, convexified 
 nominal trajectory ``(xbar, ubar)``:
 
 * dynamics: ``x_{i+1} = f(xbar_i, ubar_i) + A_i (x_i - xbar_i) + B_i (u_i - ubar_i)`` with
-  the model's analytic Jacobians (:func:`mpc_zoo.model.jacobians`);
+  the model's analytic Jacobians (:func:`mpc_zoo.model.jacobians`); the entries that do
+  not vary with the nominal (:func:`mpc_zoo.cec_problem.jacobian_structure`) are
+  constants of the QP;
 * heading term: the Gauss-Newton model of the residual ``sqrt(q) (1 - cos(th - alpha))``,
   linearised about ``thbar`` and squared, so the QP stays convex;
 * each obstacle: the half-space tangent to the margin-inflated circle at the projection of
@@ -14,10 +16,11 @@ nominal trajectory ``(xbar, ubar)``:
   :func:`mpc_zoo.cec.map_bounds` at the current state (the map shrunk by ``map_margin``,
   widened to contain the current position, so the QP stays feasible off the map).
 
-The nominal is the previous plan shifted by one step (its controls rolled out on the
-noise-free model from the measured state, so it starts where the robot is). With no plan
-(first step, or after a failure with nothing to shift) it is :func:`mpc_zoo.cec.feasible_guess`,
-the course's proportional law rolled out along the reference.
+The linearisation is the shared one (:meth:`mpc_zoo.cec_problem.CECProblem.linearise`,
+about the nominal of :class:`~mpc_zoo.controllers.planning.PlanningController`: the
+previous plan shifted by one step and rolled out from the measured state, or the
+proportional-law guess); this module only maps its
+:class:`~mpc_zoo.cec_problem.LinearisedQP` onto the cvxpy parameters.
 
 The cvxpy problem is built once with Parameters and is DPP, so cvxpy compiles it at the
 first solve and each later step only writes parameter values. Expressions are stacked over
@@ -29,16 +32,19 @@ Parameter.
 The heading is recentred by a multiple of 2*pi before the QP is filled (dynamics and cost
 are periodic in it), so the QP data stay small however far the robot has turned.
 
-Timings: ``solve_time`` is the solver's own reported time, ``info["cvxpy_overhead"]`` the
-rest of ``problem.solve`` (parameter map, data hand-over, unpacking), ``info["cvxpy_compile"]``
-cvxpy's compilation time of that call; the first call's compile is also
-``setup_info["setup_time"]`` and is included in that step's ``build_time``.
+Timings: ``solve_time`` is the ``perf_counter`` span of ``problem.solve``, the solver's
+own reported time is ``solver_reported_time``, ``info["cvxpy_overhead"]`` the difference
+(parameter map, data hand-over, unpacking), ``info["cvxpy_compile"]`` cvxpy's compilation
+time of that call. The first call compiles the problem: that compile is
+``setup_info["setup_time"]`` and counts as that step's ``build_time``, not its solve.
 """
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import cvxpy as cp
@@ -46,18 +52,11 @@ import numpy as np
 from cvxpy.error import SolverError
 from cvxpy.reductions.solvers import defines as cvxpy_solvers
 
-from mpc_zoo.cec import (
-    CECSettings,
-    feasible_guess,
-    horizon_references,
-    map_bounds,
-    margins,
-    obstacle_halfspaces,
-    resolve_settings,
-    weights,
-)
-from mpc_zoo.controllers.base import Controller, Status, StepResult, fallback_result, shifted_plan
-from mpc_zoo.model import FloatArray, Problem, jacobians, rollout_nominal, step
+from mpc_zoo.cec import DEFAULT_PRESET, CECSettings
+from mpc_zoo.cec_problem import CECProblem, LinearisedQP, Nominal
+from mpc_zoo.controllers.base import Status, StepResult
+from mpc_zoo.controllers.planning import PlanningController, StepTimes
+from mpc_zoo.model import FloatArray, Problem
 
 # Solvers cvxpy can hand this QP to but that are not meant for it: ECOS_BB is the
 # branch-and-bound wrapper of ECOS for integer programs.
@@ -134,24 +133,194 @@ class _ParameterPack:
         self.parameter.value = self._data
 
 
-def _jacobian_structure(problem: Problem) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Which entries of A and B vary with the linearisation point.
+def _parameter_layout(
+    problem: CECProblem, a_entries: list[tuple[int, int]], b_entries: list[tuple[int, int]]
+) -> dict[str, tuple[int, ...]]:
+    """The named blocks of the one packed parameter."""
+    T, n_obs = problem.horizon, problem.n_obstacles
+    layout: dict[str, tuple[int, ...]] = {
+        "x0": (3,),
+        "offsets": (T, 3),
+        "ref_weighted": (T, 2),
+        "heading_gain": (T,),
+        "heading_offset": (T,),
+        **{f"A{r}{c}": (T,) for r, c in a_entries},
+        **{f"B{r}{c}": (T,) for r, c in b_entries},
+        **{f"normal{j}": (T, 2) for j in range(n_obs)},
+        "map_lower": (2,),
+        "map_upper": (2,),
+    }
+    if n_obs:
+        layout["bounds"] = (T, n_obs)
+    return layout
 
-    Evaluates the model Jacobians at scattered points: an entry that is the same everywhere
-    is a constant of the QP (zero entries drop out), the others become parameters. Returns
-    ``(A_const, A_varies, B_const, B_varies)``.
-    """
-    rng = np.random.default_rng(0)
-    lo, hi = problem.u_lower, problem.u_upper
-    xs = rng.uniform([-3.0, -3.0, -4.0 * np.pi], [3.0, 3.0, 4.0 * np.pi], size=(16, 3))
-    us = rng.uniform(lo - 1.0, hi + 1.0, size=(16, 2))
-    A, B = jacobians(problem, xs, us)
-    A_varies = np.ptp(A, axis=0) > 0.0
-    B_varies = np.ptp(B, axis=0) > 0.0
-    return A[0] * ~A_varies, A_varies, B[0] * ~B_varies, B_varies
+
+def _entries(mask: Any) -> list[tuple[int, int]]:
+    return [(int(r), int(c)) for r, c in np.argwhere(mask)]
 
 
-class LTVController(Controller):
+@dataclass
+class _CvxpyQP:
+    """The DPP cvxpy problem of the linearised CEC problem and the map from a
+    :class:`LinearisedQP` onto its parameters."""
+
+    problem: cp.Problem
+    variables: dict[str, cp.Variable]
+    pack: _ParameterPack
+    a_entries: list[tuple[int, int]]
+    b_entries: list[tuple[int, int]]
+    heading_scale: FloatArray  # sqrt(w_i q): the heading residual's weight
+
+    @classmethod
+    def build(cls, problem: CECProblem) -> _CvxpyQP:
+        structure = problem.jacobians
+        a_entries, b_entries = _entries(structure.A_varies), _entries(structure.B_varies)
+        pack = _ParameterPack(_parameter_layout(problem, a_entries, b_entries))
+        par = pack.expressions
+        T, n_obs = problem.horizon, problem.n_obstacles
+        # x_0 is a variable pinned to the state parameter: a Jacobian parameter times the
+        # state parameter would be a parameter-parameter product, which DPP forbids.
+        x_all = cp.Variable((T + 1, 3), name="x")  # x_0 .. x_T
+        u = cp.Variable((T, 2), name="u")  # u_0 .. u_{T-1}
+        variables = {"x": x_all, "u": u}
+        constraints = [
+            x_all[0, :] == par["x0"],
+            *_dynamics(problem, par, x_all, u, a_entries, b_entries),
+            *_bounds(problem, par, x_all, u),
+        ]
+        penalty: cp.Expression | float = 0.0
+        if n_obs:
+            slack = cp.Variable((T, n_obs), nonneg=True, name="obstacle_slack")
+            variables["obstacle_slack"] = slack
+            constraints += _obstacles(problem, par, x_all, slack)
+            penalty = penalty + problem.slack_weights @ cp.sum(slack, axis=1)
+        cost = _tracking_cost(problem, par, x_all, u) + penalty
+        return cls(
+            problem=cp.Problem(cp.Minimize(cost), constraints),
+            variables=variables,
+            pack=pack,
+            a_entries=a_entries,
+            b_entries=b_entries,
+            heading_scale=np.sqrt(problem.state_weights) * problem.sqrt_q,
+        )
+
+    def fill(self, lin: LinearisedQP) -> None:
+        """Write the linearised problem into the parameter and hand it to cvxpy."""
+        buf = self.pack.buffers
+        buf["x0"][:] = lin.x0
+        buf["map_lower"][:], buf["map_upper"][:] = lin.map_lower, lin.map_upper
+        # lin.offsets in einsum's summation order rather than its matmul's: the same numbers
+        # to rounding, but ltv-osqp's closed loop moves by up to 1e-2 relative under a one-ulp
+        # change of its data (measured on the golden seeds), and the golden record
+        # (tests/golden) pins this order.
+        xb, ub = lin.nominal.states[:-1], lin.nominal.controls
+        buf["offsets"][:] = (
+            lin.nominal_next
+            - np.einsum("tij,tj->ti", lin.A, xb)
+            - np.einsum("tij,tj->ti", lin.B, ub)
+        )
+        for r, c in self.a_entries:
+            buf[f"A{r}{c}"][:] = lin.A[:, r, c]
+        for r, c in self.b_entries:
+            buf[f"B{r}{c}"][:] = lin.B[:, r, c]
+        buf["ref_weighted"][:] = lin.reference.weighted_references
+        # The heading residual sqrt(w q) (versine + sine (theta - theta_bar)) as gain * theta
+        # + offset.
+        theta_bar = lin.nominal.states[1:, 2]
+        buf["heading_gain"][:] = self.heading_scale * lin.heading_sine
+        buf["heading_offset"][:] = self.heading_scale * (
+            lin.heading_versine - lin.heading_sine * theta_bar
+        )
+        if "bounds" in buf:
+            buf["bounds"][:] = lin.bounds
+            for j in range(lin.normals.shape[1]):
+                buf[f"normal{j}"][:] = lin.normals[:, j]
+        self.pack.commit()
+
+
+def _dynamics(
+    problem: CECProblem,
+    par: dict[str, cp.Expression],
+    x_all: cp.Variable,
+    u: cp.Variable,
+    a_entries: list[tuple[int, int]],
+    b_entries: list[tuple[int, int]],
+) -> list[cp.Constraint]:
+    """``x_{i+1} = offsets_i + A_i x_i + B_i u_i`` row by row over the horizon: the varying
+    Jacobian entries are (T,) parameter columns, the constant ones numbers."""
+    A_constant, B_constant = problem.jacobians.A_constant, problem.jacobians.B_constant
+    x_pred, x_prev = x_all[1:, :], x_all[:-1, :]
+    rows = []
+    for r in range(3):
+        rhs: cp.Expression = par["offsets"][:, r]
+        for c in range(3):
+            if (r, c) in a_entries:
+                rhs = rhs + cp.multiply(par[f"A{r}{c}"], x_prev[:, c])
+            elif A_constant[r, c] != 0.0:
+                rhs = rhs + A_constant[r, c] * x_prev[:, c]
+        for c in range(2):
+            if (r, c) in b_entries:
+                rhs = rhs + cp.multiply(par[f"B{r}{c}"], u[:, c])
+            elif B_constant[r, c] != 0.0:
+                rhs = rhs + B_constant[r, c] * u[:, c]
+        rows.append(x_pred[:, r] == rhs)
+    return rows
+
+
+def _bounds(
+    problem: CECProblem, par: dict[str, cp.Expression], x_all: cp.Variable, u: cp.Variable
+) -> list[cp.Constraint]:
+    """The control bounds, and the hard map bounds on p_1 .. p_T: two (2,) parameters
+    broadcast over the horizon."""
+    T = problem.horizon
+    x_pred = x_all[1:, :]
+    return [
+        u >= np.tile(problem.u_lower, (T, 1)),
+        u <= np.tile(problem.u_upper, (T, 1)),
+        x_pred[:, :2] >= par["map_lower"],
+        x_pred[:, :2] <= par["map_upper"],
+    ]
+
+
+def _obstacles(
+    problem: CECProblem, par: dict[str, cp.Expression], x_all: cp.Variable, slack: cp.Variable
+) -> list[cp.Constraint]:
+    """``n_ij' p_{i+1} + s_ij >= b_ij``, one stacked constraint per obstacle."""
+    x_pred = x_all[1:, :]
+    return [
+        cp.sum(cp.multiply(par[f"normal{j}"], x_pred[:, :2]), axis=1) + slack[:, j]
+        >= par["bounds"][:, j]
+        for j in range(problem.n_obstacles)
+    ]
+
+
+def _tracking_cost(
+    problem: CECProblem, par: dict[str, cp.Expression], x_all: cp.Variable, u: cp.Variable
+) -> cp.Expression:
+    """The Gauss-Newton cost as sums of squares: position residuals ``sqrt(w_i) p' L``
+    against their weighted references (``Q = L L'``), the heading residual model and the
+    control residuals ``sqrt(gamma^i) u' L_R``."""
+    x_pred = x_all[1:, :]
+    sqrt_state = np.diag(np.sqrt(problem.state_weights))
+    sqrt_control = np.diag(np.sqrt(problem.discounts))
+    return (
+        cp.sum_squares(sqrt_state @ x_pred[:, :2] @ problem.Q_factor - par["ref_weighted"])
+        + cp.sum_squares(cp.multiply(par["heading_gain"], x_pred[:, 2]) + par["heading_offset"])
+        + cp.sum_squares(sqrt_control @ u @ problem.R_factor)
+    )
+
+
+@dataclass
+class _SolveOutcome:
+    """What one ``problem.solve`` gave."""
+
+    status: str
+    message: str
+    iterations: int
+    info: dict[str, float]
+
+
+class LTVController(PlanningController):
     """Receding-horizon CEC as a DPP-compiled cvxpy QP, linearised about the shifted plan.
 
     Parameters
@@ -175,14 +344,13 @@ class LTVController(Controller):
     def __init__(
         self,
         problem: Problem | None = None,
-        preset: str | CECSettings = "tuned",
+        preset: str | CECSettings = DEFAULT_PRESET,
         solver: str = "OSQP",
         solver_options: dict[str, Any] | None = None,
         canon_backend: str | None = "COO",
         **cec_overrides: Any,
     ) -> None:
-        super().__init__(problem)
-        self.settings = resolve_settings(preset, **cec_overrides)
+        super().__init__(problem, preset, cec_overrides)
         self.solver = check_solver(solver)
         if solver_options is not None and not isinstance(solver_options, dict):
             raise ValueError(f"solver_options must be a dict or None, got {solver_options!r}")
@@ -197,177 +365,29 @@ class LTVController(Controller):
             )
         self.canon_backend = canon_backend
         self._build()
-        self.on_reset()
 
     # -- construction --------------------------------------------------------------------
     def _build(self) -> None:
         start = time.perf_counter()
-        problem, settings = self.problem, self.settings
-        w = weights(problem, settings)
-        T = settings.horizon
-        n_obs = len(problem.obstacles)
-        self._T, self._n_obs = T, n_obs
-        self._margins = margins(problem, settings)
-        disc = w.discounts  # gamma^i weighs u_i and x_{i+1}
-        state_weight = disc.copy()
-        state_weight[-1] += w.terminal_discount
-        self._sqrt_state_weight = np.sqrt(state_weight)
-        self._sqrt_q = float(np.sqrt(w.q))
-        # Row-vector residuals: ||e' L||^2 = e' Q e for Q = L L'.
-        self._chol_Q = np.linalg.cholesky(w.Q)
-        chol_R = np.linalg.cholesky(w.R)
-        self._A_const, self._A_varies, self._B_const, self._B_varies = _jacobian_structure(problem)
-
-        a_entries = [(int(r), int(c)) for r, c in np.argwhere(self._A_varies)]
-        b_entries = [(int(r), int(c)) for r, c in np.argwhere(self._B_varies)]
-        layout: dict[str, tuple[int, ...]] = {
-            "x0": (3,),
-            "offsets": (T, 3),
-            "ref_weighted": (T, 2),
-            "heading_gain": (T,),
-            "heading_offset": (T,),
-            **{f"A{r}{c}": (T,) for r, c in a_entries},
-            **{f"B{r}{c}": (T,) for r, c in b_entries},
-            **{f"normal{j}": (T, 2) for j in range(n_obs)},
-            "map_lower": (2,),
-            "map_upper": (2,),
-        }
-        if n_obs:
-            layout["bounds"] = (T, n_obs)
-        pack = _ParameterPack(layout)
-        par = pack.expressions
-
-        # x_0 is a variable pinned to the state parameter: a Jacobian parameter times the
-        # state parameter would be a parameter-parameter product, which DPP forbids.
-        x_all = cp.Variable((T + 1, 3), name="x")  # x_0 .. x_T
-        x_pred, x_prev = x_all[1:, :], x_all[:-1, :]
-        u = cp.Variable((T, 2), name="u")  # u_0 .. u_{T-1}
-
-        constraints: list[cp.Constraint] = [x_all[0, :] == par["x0"]]
-        for r in range(3):
-            rhs: cp.Expression = par["offsets"][:, r]
-            for c in range(3):
-                if (r, c) in a_entries:
-                    rhs = rhs + cp.multiply(par[f"A{r}{c}"], x_prev[:, c])
-                elif self._A_const[r, c] != 0.0:
-                    rhs = rhs + self._A_const[r, c] * x_prev[:, c]
-            for c in range(2):
-                if (r, c) in b_entries:
-                    rhs = rhs + cp.multiply(par[f"B{r}{c}"], u[:, c])
-                elif self._B_const[r, c] != 0.0:
-                    rhs = rhs + self._B_const[r, c] * u[:, c]
-            constraints.append(x_pred[:, r] == rhs)
-        # Hard map bounds on p_1 .. p_T: two (2,) parameters broadcast over the horizon.
-        constraints += [
-            u >= np.tile(problem.u_lower, (T, 1)),
-            u <= np.tile(problem.u_upper, (T, 1)),
-            x_pred[:, :2] >= par["map_lower"],
-            x_pred[:, :2] <= par["map_upper"],
-        ]
-        slack_weight = w.slack_penalty * disc
-        penalty: cp.Expression | float = 0.0
-        if n_obs:
-            obs_slack = cp.Variable((T, n_obs), nonneg=True, name="obstacle_slack")
-            for j in range(n_obs):
-                constraints.append(
-                    cp.sum(cp.multiply(par[f"normal{j}"], x_pred[:, :2]), axis=1) + obs_slack[:, j]
-                    >= par["bounds"][:, j]
-                )
-            penalty = penalty + slack_weight @ cp.sum(obs_slack, axis=1)
-
-        sqrt_state = np.diag(self._sqrt_state_weight)
-        sqrt_control = np.diag(np.sqrt(disc))
-        cost = (
-            cp.sum_squares(sqrt_state @ x_pred[:, :2] @ self._chol_Q - par["ref_weighted"])
-            + cp.sum_squares(cp.multiply(par["heading_gain"], x_pred[:, 2]) + par["heading_offset"])
-            + cp.sum_squares(sqrt_control @ u @ chol_R)
-            + penalty
-        )
-        self.cvx_problem = cp.Problem(cp.Minimize(cost), constraints)
-        self._vars = {"x": x_all, "u": u}
-        if n_obs:
-            self._vars["obstacle_slack"] = obs_slack
-        self._pack = pack
-        self._a_entries, self._b_entries = a_entries, b_entries
+        self._qp = _CvxpyQP.build(self.cec)
+        self.cvx_problem = self._qp.problem
+        self._vars = self._qp.variables
+        self._pack = self._qp.pack
         self._compiled = False
         self.setup_info = {"construct_time": time.perf_counter() - start}
 
-    def rebind(self, problem: Problem) -> None:
-        # Input bounds, weights, margins, dt and the obstacle count are constants of the QP
-        # (the map bounds are parameters, filled from ``self.problem`` each step).
-        self.problem = problem
+    def on_rebind(self) -> None:
+        # Input bounds, weights, margins, dt and the obstacle count are constants of the QP.
         self._build()
 
-    def on_reset(self) -> None:
-        self._plan_controls: FloatArray | None = None
-        self._plan_t: int | None = None
-
     # -- one step ------------------------------------------------------------------------
-    def nominal(self, t: int, x: FloatArray) -> tuple[FloatArray, FloatArray, str]:
-        """The linearisation trajectory at step ``t``: ``(states (T+1,3), controls (T,2),
-        source)`` with source "shifted-plan" or "feasible-guess"."""
-        if self._plan_controls is not None and self._plan_t is not None:
-            shift = t - self._plan_t
-            if 0 <= shift < self._T:
-                controls = (
-                    self._plan_controls.copy()
-                    if shift == 0
-                    else shifted_plan(self._plan_controls, shift)
-                )
-                if controls is not None:
-                    return rollout_nominal(self.problem, x, controls), controls, "shifted-plan"
-        states, controls = feasible_guess(self.problem, self.settings, t, x)
-        return states, controls, "feasible-guess"
-
     def compute(self, t: int, x: FloatArray) -> StepResult:
-        nominal_start = time.perf_counter()
-        states, controls, source = self.nominal(t, x)
-        nominal_time = time.perf_counter() - nominal_start
-        result = self.solve_linearised(t, x, states, controls)
-        result.build_time += nominal_time
-        result.info["nominal_from_plan"] = float(source == "shifted-plan")
-        if result.plan_controls is not None and result.status != Status.FAILED:
-            self._plan_controls = result.plan_controls
-            self._plan_t = t
-        else:
-            self.on_reset()
+        times = StepTimes()
+        with times.building():
+            nominal = self.nominal(t, x)
+        result = self._solve_linearisation(t, x, nominal, times)
+        result.info["nominal_from_plan"] = float(nominal.source == "shifted-plan")
         return result
-
-    def _fill_parameters(
-        self, t: int, x: FloatArray, states: FloatArray, controls: FloatArray
-    ) -> None:
-        problem, T = self.problem, self._T
-        xs, us = states[:-1], controls
-        A, B = jacobians(problem, xs, us)
-        predicted = step(problem, xs, us)
-        buf = self._pack.buffers
-        buf["x0"][:] = x
-        buf["map_lower"][:], buf["map_upper"][:] = map_bounds(problem, self.settings, x)
-        buf["offsets"][:] = (
-            predicted - np.einsum("tij,tj->ti", A, xs) - np.einsum("tij,tj->ti", B, us)
-        )
-        for r, c in self._a_entries:
-            buf[f"A{r}{c}"][:] = A[:, r, c]
-        for r, c in self._b_entries:
-            buf[f"B{r}{c}"][:] = B[:, r, c]
-        refs = horizon_references(problem, t, T)[1:]
-        buf["ref_weighted"][:] = self._sqrt_state_weight[:, None] * (refs[:, :2] @ self._chol_Q)
-        theta_bar = states[1:, 2]
-        heading_error = theta_bar - refs[:, 2]
-        sin_e = np.sin(heading_error)
-        scale = self._sqrt_state_weight * self._sqrt_q
-        buf["heading_gain"][:] = scale * sin_e
-        buf["heading_offset"][:] = scale * (1.0 - np.cos(heading_error) - sin_e * theta_bar)
-        if self._n_obs:
-            normals, offsets = obstacle_halfspaces(
-                problem.obstacle_centers,
-                problem.obstacle_radii[None, :] + self._margins[:, None],
-                states[1:, :2],
-            )
-            buf["bounds"][:] = offsets
-            for j in range(self._n_obs):
-                buf[f"normal{j}"][:] = normals[:, j]
-        self._pack.commit()
 
     def solve_linearised(
         self,
@@ -378,32 +398,60 @@ class LTVController(Controller):
     ) -> StepResult:
         """Solve the QP linearised about ``(nominal_states (T+1,3), nominal_controls (T,2))``.
 
-        On a non-optimal status (or a solver error) the previous plan shifted by one step is
-        applied (FALLBACK); with no previous plan, the problem's safe control (FAILED).
+        On a non-optimal status (or a solver error) the previous plan shifted to step ``t``
+        is applied (FALLBACK); with no previous plan, the problem's safe control (FAILED).
         """
-        T = self._T
-        x = np.asarray(x, dtype=float).reshape(3)
-        nominal_states = np.asarray(nominal_states, dtype=float)
-        nominal_controls = np.asarray(nominal_controls, dtype=float)
-        if nominal_states.shape != (T + 1, 3):
-            raise ValueError(
-                f"nominal_states must have shape ({T + 1}, 3), got {nominal_states.shape}"
-            )
-        if nominal_controls.shape != (T, 2):
-            raise ValueError(
-                f"nominal_controls must have shape ({T}, 2), got {nominal_controls.shape}"
-            )
-        if not (np.all(np.isfinite(nominal_states)) and np.all(np.isfinite(nominal_controls))):
-            raise ValueError("nominal_states and nominal_controls must be finite")
+        x, nominal = self.given_nominal(x, nominal_states, nominal_controls)
+        return self._solve_linearisation(int(t), x, nominal, StepTimes())
 
-        fill_start = time.perf_counter()
-        # Dynamics and cost are 2*pi-periodic in the heading, which grows without bound over
-        # an episode: solving with the heading recentred near zero keeps the QP data small.
-        turns = 2.0 * np.pi * np.round(x[2] / (2.0 * np.pi))
-        shift = np.array([0.0, 0.0, turns])
-        self._fill_parameters(t, x - shift, nominal_states - shift, nominal_controls)
-        build_time = time.perf_counter() - fill_start
+    def _solve_linearisation(
+        self, t: int, x: FloatArray, nominal: Nominal, times: StepTimes
+    ) -> StepResult:
+        with times.building():
+            # Dynamics and cost are 2*pi-periodic in the heading, which grows without bound
+            # over an episode: solving with the heading recentred near zero keeps the QP
+            # data small.
+            turns = 2.0 * np.pi * np.round(x[2] / (2.0 * np.pi))
+            shift = np.array([0.0, 0.0, turns])
+            centred = Nominal(nominal.states - shift, nominal.controls, nominal.source)
+            self._qp.fill(self.cec.linearise(t, x - shift, centred))
+        outcome = self._solve(times)
+        X_all, U = self._vars["x"].value, self._vars["u"].value
+        if (
+            outcome.status == cp.OPTIMAL
+            and X_all is not None
+            and U is not None
+            and np.all(np.isfinite(X_all))
+            and np.all(np.isfinite(U))
+        ):
+            plan_states = np.vstack([x, X_all[1:] + shift])
+            plan_controls = np.clip(U, self.problem.u_lower, self.problem.u_upper)
+            self.keep_plan(t, plan_states, plan_controls)
+            return times.apply(
+                StepResult(
+                    control=plan_controls[0].copy(),
+                    status=Status.OK,
+                    iterations=outcome.iterations,
+                    plan_states=plan_states,
+                    plan_controls=plan_controls,
+                    solver_status=outcome.status,
+                    message=outcome.message,
+                    info=outcome.info,
+                )
+            )
+        return self.fall_back(
+            t,
+            x,
+            outcome.message or f"solver status {outcome.status!r}",
+            times,
+            iterations=outcome.iterations,
+            solver_status=outcome.status,
+            info=outcome.info,
+        )
 
+    def _solve(self, times: StepTimes) -> _SolveOutcome:
+        """``problem.solve`` on the filled parameters, timed: the first call's compile
+        counts as building, the rest of the call as solving."""
         first_solve = not self._compiled
         solve_kwargs: dict[str, Any] = {
             "solver": self.solver,
@@ -413,7 +461,7 @@ class LTVController(Controller):
         if self.canon_backend is not None:
             solve_kwargs["canon_backend"] = self.canon_backend
         message = ""
-        solve_start = time.perf_counter()
+        start = time.perf_counter()
         try:
             with warnings.catch_warnings():
                 # cvxpy warns on inaccurate solutions; the status is handled below instead.
@@ -423,79 +471,23 @@ class LTVController(Controller):
         except SolverError as exc:
             status = "solver_error"
             message = f"SolverError: {exc}"
-        wall = time.perf_counter() - solve_start
+        wall = time.perf_counter() - start
         self._compiled = True
-
-        stats = self.cvx_problem.solver_stats
-        solver_time = (
-            float(stats.solve_time)
-            if stats is not None and stats.solve_time is not None
-            else float("nan")
-        )
-        if not np.isfinite(solver_time):
-            solver_time = wall  # a solver that reports no time: charge it all to the solver
-        iterations = int(stats.num_iters) if stats is not None and stats.num_iters else -1
-        compile_time = float(self.cvx_problem.compilation_time or 0.0)
+        # cvxpy's own clock may differ from perf_counter: never more than the call.
+        compile_time = min(float(self.cvx_problem.compilation_time or 0.0), wall)
         if first_solve:
             self.setup_info["setup_time"] = compile_time
-            build_time += compile_time
-        info = {
-            "cvxpy_overhead": max(0.0, wall - solver_time),
-            "cvxpy_compile": compile_time,
-            "solve_wall": wall,
-        }
-
-        X_all, U = self._vars["x"].value, self._vars["u"].value
-        if (
-            status == cp.OPTIMAL
-            and X_all is not None
-            and U is not None
-            and np.all(np.isfinite(X_all))
-            and np.all(np.isfinite(U))
-        ):
-            plan_states = np.vstack([x, X_all[1:] + shift])
-            plan_controls = np.clip(U, self.problem.u_lower, self.problem.u_upper)
-            return StepResult(
-                control=plan_controls[0].copy(),
-                status=Status.OK,
-                solve_time=solver_time,
-                build_time=build_time,
-                iterations=iterations,
-                plan_states=plan_states,
-                plan_controls=plan_controls,
-                solver_status=status,
-                message=message,
-                info=info,
-            )
-        return self._fallback(t, x, status, message, solver_time, build_time, iterations, info)
-
-    def _fallback(
-        self,
-        t: int,
-        x: FloatArray,
-        status: str,
-        message: str,
-        solver_time: float,
-        build_time: float,
-        iterations: int,
-        info: dict[str, float],
-    ) -> StepResult:
-        reason = message or f"solver status {status!r}"
-        previous = None
-        if self._plan_controls is not None and self._plan_t is not None:
-            shift = t - self._plan_t
-            if 0 < shift < self._T:
-                previous = shifted_plan(self._plan_controls, shift)
-            elif shift == 0:
-                previous = self._plan_controls.copy()
-        return fallback_result(
-            self.problem,
-            x,
-            previous,
-            reason,
-            solve_time=solver_time,
-            build_time=build_time,
-            iterations=iterations,
-            solver_status=status,
-            info=info,
-        )
+            times.build += compile_time
+            times.solve += wall - compile_time
+        else:
+            times.solve += wall
+        stats = self.cvx_problem.solver_stats
+        reported = stats.solve_time if stats is not None else None
+        # cvxpy's overhead (parameter map, hand-over, unpacking): known only when the solver
+        # reports its own time.
+        info = {"cvxpy_compile": compile_time, "solve_wall": wall, "cvxpy_overhead": math.nan}
+        if reported is not None and math.isfinite(reported):
+            times.add_reported(float(reported))
+            info["cvxpy_overhead"] = max(0.0, wall - float(reported))
+        iterations = int(stats.num_iters) if stats is not None and stats.num_iters else -1
+        return _SolveOutcome(status, message, iterations, info)

@@ -20,10 +20,11 @@ current state (:func:`mpc_zoo.cec.map_bounds` widens the map to contain the curr
 position), and being solver inputs rather than parameters they are filled in each step
 without rebuilding anything.
 
-The heading term ``q (1 - cos(theta - alpha))^2`` is smooth and 2 pi periodic, so the
-predicted heading needs no wrapping. Each step is warm-started from the previous
-solution shifted by one stage (primal for both solvers, multipliers for IPOPT too); the
-first step starts from :func:`mpc_zoo.cec.feasible_guess`.
+The costs and constraints are the symbolic ones of
+:class:`mpc_zoo.cec_problem.CECProblem`; this module only lays them out as one NLP. Each
+step is warm-started from the previous solution shifted by one stage (primal for both
+solvers, multipliers for IPOPT too); the first step starts from
+:func:`mpc_zoo.cec.feasible_guess`.
 
 Per step, the solver is evaluated through a ``FunctionBuffer`` bound once to numpy
 arrays (:class:`_BufferedSolver`), and by default on the NLP's functions compiled to C
@@ -32,7 +33,6 @@ once per machine (:mod:`mpc_zoo.controllers.nlp_codegen`).
 
 from __future__ import annotations
 
-import math
 import time
 import warnings
 from dataclasses import dataclass
@@ -41,23 +41,11 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_zoo import cec
+from mpc_zoo.cec_problem import CECProblem
 from mpc_zoo.controllers import nlp_codegen
-from mpc_zoo.controllers.base import (
-    Controller,
-    Status,
-    StepResult,
-    fallback_result,
-    shifted_plan,
-    stage_shift_index,
-)
-from mpc_zoo.model import (
-    CONTROL_DIM,
-    STATE_DIM,
-    FloatArray,
-    Problem,
-    reference_phase,
-    step_casadi,
-)
+from mpc_zoo.controllers.base import Status, StepResult, stage_shift_index
+from mpc_zoo.controllers.planning import PlanningController, StepTimes
+from mpc_zoo.model import CONTROL_DIM, STATE_DIM, FloatArray, Problem
 
 SOLVERS: tuple[str, ...] = ("ipopt", "fatrop")
 
@@ -164,11 +152,11 @@ class _BufferedSolver:
                 raise RuntimeError(f"nlpsol input {_NLPSOL_IN[i]} has {function.nnz_in(i)} entries")
         self._buffer, self._evaluate = function.buffer()
         for i, array in enumerate(inputs):
-            self._buffer.set_arg(i, memoryview(array))
+            self._buffer.set_arg(i, memoryview(array))  # type: ignore[arg-type]  # numpy stubs lack __buffer__
         for i, array in enumerate(outputs):
             # Outputs CasADi leaves empty (lam_p without calc_lam_p) are not bound.
             if function.nnz_out(i) == array.size:
-                self._buffer.set_res(i, memoryview(array))
+                self._buffer.set_res(i, memoryview(array))  # type: ignore[arg-type]
         # CasADi holds raw pointers: keep the bound arrays alive even if an attribute is
         # rebound by mistake.
         self._keep = (inputs, outputs)
@@ -238,97 +226,87 @@ def _layout(horizon: int, n_obs: int) -> _Layout:
     )
 
 
-def build_nlp(
-    problem: Problem,
-    settings: cec.CECSettings,
-    solver: str,
-    plugin_options: dict[str, Any],
-    compiler: str | None = None,
-) -> _BuiltNLP:
-    """Build the parametric CEC NLP and its ``nlpsol`` (the one-off, expensive part).
+@dataclass
+class _SymbolicNLP:
+    """The NLP in CasADi's terms: variables ``w``, parameters ``p`` (the state and the
+    reference window r_{t+1} .. r_{t+T}), objective and constraints."""
 
-    With a C ``compiler``, the solver evaluates the NLP's functions as compiled C from
-    :mod:`mpc_zoo.controllers.nlp_codegen` (compiled once, then loaded from the cache);
-    without, in CasADi's SX virtual machine."""
+    w: Any
+    p: Any
+    cost: Any
+    g: Any
+
+
+def _symbolic_nlp(problem: CECProblem, lay: _Layout) -> _SymbolicNLP:
+    """Lay the shared problem's symbolic costs and constraints out over the stages of
+    ``lay``: for k = 0..T the dynamics gap x_{k+1} - f(x_k, u_k) (k < T), then stage k's
+    path rows (x_0 - x for k = 0, the obstacles for k >= 1)."""
     import casadi as ca
 
-    start = time.perf_counter()
-    w_cec = cec.weights(problem, settings)
-    T = settings.horizon
-    n_obs = len(problem.obstacles)
-    lay = _layout(T, n_obs)
-    margins = cec.margins(problem, settings)
-    centers = problem.obstacle_centers
-    radii = problem.obstacle_radii
-
+    T = lay.horizon
     w = ca.SX.sym("w", lay.n_w)
-    # p = [x (3), r_{t+1} .. r_{t+T} (3T)]: the state and the reference window
     p = ca.SX.sym("p", STATE_DIM + STATE_DIM * T)
     x_now = p[:STATE_DIM]
     refs = ca.reshape(p[STATE_DIM:], STATE_DIM, T)  # column i is r_{t+i+1}
 
-    def xs(k: int) -> Any:
+    def x(k: int) -> Any:
         return w[int(lay.x_index[k, 0]) : int(lay.x_index[k, 0]) + STATE_DIM]
 
-    def us(k: int) -> Any:
+    def u(k: int) -> Any:
         return w[int(lay.u_index[k, 0]) : int(lay.u_index[k, 0]) + CONTROL_DIM]
 
-    def ss(k: int) -> Any:  # slacks of x_k, k = 1..T
+    def s(k: int) -> Any:  # slacks of x_k, k = 1..T
         return w[int(lay.s_index[k - 1, 0]) : int(lay.s_index[k - 1, 0]) + lay.n_slack]
 
-    Q = ca.DM(w_cec.Q)
-    R = ca.DM(w_cec.R)
-
-    def state_cost(x: Any, r: Any) -> Any:
-        dp = x[:2] - r[:2]
-        return ca.bilin(Q, dp, dp) + w_cec.q * (1.0 - ca.cos(x[2] - r[2])) ** 2
-
-    cost = 0
+    cost: Any = 0
     g_parts: list[Any] = []
     for k in range(T + 1):
         if k < T:
-            u_k = us(k)
-            cost += w_cec.gamma**k * ca.bilin(R, u_k, u_k)
-            g_parts.append(xs(k + 1) - step_casadi(problem, xs(k), u_k))
+            cost += problem.control_cost_symbolic(k, u(k))
+            g_parts.append(problem.dynamics_gap_symbolic(x(k), u(k), x(k + 1)))
         if k == 0:
-            g_parts.append(xs(0) - x_now)
+            g_parts.append(x(0) - x_now)
             continue
-        x_k, s_k = xs(k), ss(k)
-        disc = w_cec.gamma ** (k - 1)
         r_k = refs[:, k - 1]
-        cost += disc * (state_cost(x_k, r_k) + w_cec.slack_penalty * ca.sum1(s_k))
-        if k == T and w_cec.terminal_discount > 0.0:
-            cost += w_cec.terminal_discount * state_cost(x_k, r_k)
-        path = []
-        for j in range(n_obs):
-            dist = ca.sqrt((x_k[0] - centers[j, 0]) ** 2 + (x_k[1] - centers[j, 1]) ** 2)
-            # dist + s >= r + margin, written as ">= 0"
-            path.append(dist + s_k[j] - (radii[j] + margins[k - 1]))
+        cost += problem.stage_state_cost_symbolic(k - 1, x(k), s(k), r_k)
+        terminal = problem.terminal_cost_symbolic(x(k), r_k) if k == T else None
+        if terminal is not None:
+            cost += terminal
+        path = problem.obstacle_constraints_symbolic(k - 1, x(k), s(k))
         if path:  # the map bounds of x_k are variable bounds, set per step
             g_parts.append(ca.vertcat(*path))
-    g_all = ca.vertcat(*g_parts)
-    assert g_all.shape[0] == lay.n_g
+    g = ca.vertcat(*g_parts)
+    if g.shape[0] != lay.n_g:
+        raise RuntimeError(f"the NLP has {g.shape[0]} constraint rows, its layout {lay.n_g}")
+    return _SymbolicNLP(w=w, p=p, cost=cost, g=g)
 
-    lbw = np.full(lay.n_w, -np.inf)
-    ubw = np.full(lay.n_w, np.inf)
-    lbw[lay.u_index] = problem.u_lower
-    ubw[lay.u_index] = problem.u_upper
-    lbw[lay.s_index] = 0.0
-    lbg = np.zeros(lay.n_g)
-    ubg = np.zeros(lay.n_g)
-    ubg[lay.path_g_index] = np.inf
-    equality = [True] * lay.n_g
-    for row in lay.path_g_index.ravel():
-        equality[int(row)] = False
 
+def _solver_options(solver: str, lay: _Layout, plugin_options: dict[str, Any]) -> dict[str, Any]:
+    """nlpsol's options: FATROP is told which rows are equalities (its structure
+    detection needs them)."""
     opts: dict[str, Any] = {**_CASADI_OPTIONS}
     if solver == "ipopt":
         opts["ipopt"] = plugin_options
-    else:
-        opts.update({"structure_detection": "auto", "debug": False, "equality": equality})
-        opts["fatrop"] = plugin_options
-    nlp = {"x": w, "p": p, "f": cost, "g": g_all}
-    function = ca.nlpsol(f"cec_{solver}", solver, nlp, opts)
+        return opts
+    equality = [True] * lay.n_g
+    for row in lay.path_g_index.ravel():
+        equality[int(row)] = False
+    opts.update({"structure_detection": "auto", "debug": False, "equality": equality})
+    opts["fatrop"] = plugin_options
+    return opts
+
+
+def _nlpsol(
+    nlp: _SymbolicNLP, solver: str, opts: dict[str, Any], compiler: str | None
+) -> tuple[Any, float]:
+    """The ``nlpsol``, on the NLP's functions compiled with ``compiler`` (loaded from the
+    cache when compiled before) or in CasADi's SX virtual machine; and the seconds spent
+    in the compiler in this call."""
+    import casadi as ca
+
+    function = ca.nlpsol(
+        f"cec_{solver}", solver, {"x": nlp.w, "p": nlp.p, "f": nlp.cost, "g": nlp.g}, opts
+    )
     compile_time = 0.0
     if compiler is not None:
         compile_start = time.perf_counter()
@@ -343,11 +321,40 @@ def build_nlp(
             raise nlp_codegen.CompileError(f"cannot load {library}: {exc}") from exc
     if function.name_in() != _NLPSOL_IN or function.name_out() != _NLPSOL_OUT:
         raise RuntimeError(f"unexpected nlpsol signature {function.name_in()}")
-    call = _BufferedSolver(function, lay.n_w, int(p.shape[0]), lay.n_g)
-    call.lbx[:] = lbw
-    call.ubx[:] = ubw
-    call.lbg[:] = lbg
-    call.ubg[:] = ubg
+    return function, compile_time
+
+
+def _set_fixed_bounds(problem: CECProblem, lay: _Layout, call: _BufferedSolver) -> None:
+    """The bounds that never change: U on the controls, s >= 0, dynamics rows = 0 and
+    obstacle rows >= 0 (the map bounds on the positions are written every step)."""
+    call.lbx[:] = -np.inf
+    call.ubx[:] = np.inf
+    call.lbx[lay.u_index] = problem.u_lower
+    call.ubx[lay.u_index] = problem.u_upper
+    call.lbx[lay.s_index] = 0.0
+    call.lbg[:] = 0.0
+    call.ubg[:] = 0.0
+    call.ubg[lay.path_g_index] = np.inf
+
+
+def build_nlp(
+    problem: CECProblem,
+    solver: str,
+    plugin_options: dict[str, Any],
+    compiler: str | None = None,
+) -> _BuiltNLP:
+    """Build the parametric CEC NLP and its ``nlpsol`` (the one-off, expensive part).
+
+    With a C ``compiler``, the solver evaluates the NLP's functions as compiled C from
+    :mod:`mpc_zoo.controllers.nlp_codegen` (compiled once, then loaded from the cache);
+    without, in CasADi's SX virtual machine."""
+    start = time.perf_counter()
+    lay = _layout(problem.horizon, problem.n_obstacles)
+    nlp = _symbolic_nlp(problem, lay)
+    opts = _solver_options(solver, lay, plugin_options)
+    function, compile_time = _nlpsol(nlp, solver, opts, compiler)
+    call = _BufferedSolver(function, lay.n_w, int(nlp.p.shape[0]), lay.n_g)
+    _set_fixed_bounds(problem, lay, call)
     return _BuiltNLP(
         layout=lay,
         call=call,
@@ -357,7 +364,7 @@ def build_nlp(
     )
 
 
-class NLPController(Controller):
+class NLPController(PlanningController):
     """Receding-horizon CEC as the full NLP (multiple shooting) with IPOPT or FATROP.
 
     Parameters
@@ -400,30 +407,26 @@ class NLPController(Controller):
         jit: bool | str = "auto",
         **cec_overrides: Any,
     ) -> None:
-        super().__init__(problem)
+        super().__init__(problem, preset, cec_overrides)
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
         if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1:
             raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
         if solver_options is not None and not isinstance(solver_options, dict):
             raise ValueError(f"solver_options must be a dict, got {type(solver_options).__name__}")
-        self.settings = cec.resolve_settings(preset, **cec_overrides)
+        if not (isinstance(jit, bool) or jit == "auto"):
+            raise ValueError(f"jit must be True, False or 'auto', got {jit!r}")
         self.solver_name = solver
         self.rebuild_each_step = bool(rebuild_each_step)
         self.max_iter = int(max_iter)
-        if not (isinstance(jit, bool) or jit == "auto"):
-            raise ValueError(f"jit must be True, False or 'auto', got {jit!r}")
         self.jit = jit
         self._compiler = self._choose_compiler()
         self.solver_options = dict(solver_options or {})
-        self.name = f"nlp-{solver}" + ("-rebuild" if self.rebuild_each_step else "")
+        # The name says which solver this instance runs (one class serves three entries).
+        self.name = f"nlp-{solver}" + ("-rebuild" if self.rebuild_each_step else "")  # type: ignore[misc]
         self.registry_name = self.name
         self._built: _BuiltNLP | None = None
-        self._prev_w: FloatArray | None = None
-        self._prev_lam_w: FloatArray | None = None
-        self._prev_lam_g: FloatArray | None = None
-        self._prev_plan_states: FloatArray | None = None
-        self._prev_plan_controls: FloatArray | None = None
+        self._forget_warm_start()
         self._build()
         if self.solver_options:
             self._probe_options()
@@ -448,13 +451,10 @@ class NLPController(Controller):
         return compiler
 
     def _build(self) -> None:
-        warm = not self.rebuild_each_step
-        options = self._plugin_options(warm)
+        options = self._plugin_options(warm=not self.rebuild_each_step)
         try:
             try:
-                built = build_nlp(
-                    self.problem, self.settings, self.solver_name, options, self._compiler
-                )
+                built = build_nlp(self.cec, self.solver_name, options, self._compiler)
             except nlp_codegen.CompileError as exc:
                 if self.jit is True:
                     raise ValueError(f"jit=True: compiling the NLP failed: {exc}") from exc
@@ -465,19 +465,13 @@ class NLPController(Controller):
                     stacklevel=3,
                 )
                 self._compiler = None
-                built = build_nlp(self.problem, self.settings, self.solver_name, options, None)
+                built = build_nlp(self.cec, self.solver_name, options, None)
         except RuntimeError as exc:  # CasADi rejects an unknown plugin option here
             raise ValueError(
                 f"could not build the {self.solver_name} NLP with solver_options="
                 f"{self.solver_options} and jit={self.jit}: {exc}"
             ) from exc
         self._built = built
-        # A periodic reference: one period (plus a horizon) of it, flattened, gives every
-        # step's parameter window by slicing; an aperiodic one is tabulated over the episode.
-        T = self.settings.horizon
-        cycle = self.problem.reference_period or self.problem.n_steps
-        table = cec.horizon_references(self.problem, 0, cycle + T)
-        self._reference_table = np.ascontiguousarray(table.ravel())
         self.setup_info["setup_time"] = built.build_time
         self.setup_info["n_variables"] = float(built.layout.n_w)
         self.setup_info["n_constraints"] = float(built.layout.n_g)
@@ -511,20 +505,12 @@ class NLPController(Controller):
         call = built.call
         call.x0[:] = guess
         call.p[:STATE_DIM] = x
-        call.p[STATE_DIM:] = self._reference_params(t)
-        lower, upper = cec.map_bounds(self.problem, self.settings, x)
+        call.p[STATE_DIM:] = self.cec.reference_parameters(t)
+        lower, upper = self.cec.map_bounds(x)
         call.lbx[built.layout.pos_index] = lower
         call.ubx[built.layout.pos_index] = upper
         call.lam_x0[:] = 0.0
         call.lam_g0[:] = 0.0
-
-    def _reference_params(self, t: int) -> FloatArray:
-        """r_{t+1} .. r_{t+T}, flattened: the same values as cec.horizon_references."""
-        start = STATE_DIM * (reference_phase(self.problem, t) + 1)
-        window = self._reference_table[start : start + STATE_DIM * self.settings.horizon]
-        if window.size < STATE_DIM * self.settings.horizon:  # aperiodic, past the episode
-            return cec.horizon_references(self.problem, t, self.settings.horizon)[1:].ravel()
-        return window
 
     @property
     def solver_function(self) -> Any:
@@ -532,36 +518,28 @@ class NLPController(Controller):
         assert self._built is not None
         return self._built.call.function
 
-    def rebind(self, problem: Problem) -> None:
-        self.problem = problem
+    def on_rebind(self) -> None:
         self._build()
 
     def on_reset(self) -> None:
-        self._prev_w = None
-        self._prev_lam_w = None
-        self._prev_lam_g = None
-        self._prev_plan_states = None
-        self._prev_plan_controls = None
+        super().on_reset()
+        self._forget_warm_start()
 
     # -- warm start --------------------------------------------------------------------
-    def _shift_vector(self, values: FloatArray, lay: _Layout, kind: str) -> FloatArray:
-        """Shift a primal (or bound-multiplier) vector one stage, repeating the last."""
-        out = values[lay.w_shift]
-        if kind == "primal":
-            # The last control is repeated; roll the last state forward under it so the
-            # guess stays dynamically consistent at the end of the horizon.
-            T = lay.horizon
-            x_last = values[lay.x_index[T]]
-            u_last = values[lay.u_index[T - 1]]
-            th = x_last[2]
-            dt = self.problem.dt
-            out[lay.x_index[T]] = x_last + dt * np.array(
-                [u_last[0] * math.cos(th), u_last[0] * math.sin(th), u_last[1]]
-            )
-        return out
+    def _forget_warm_start(self) -> None:
+        self._prev_w: FloatArray | None = None
+        self._prev_lam_w: FloatArray | None = None
+        self._prev_lam_g: FloatArray | None = None
 
-    def _shift_lam_g(self, lam_g: FloatArray, lay: _Layout) -> FloatArray:
-        return lam_g[lay.g_shift]
+    def _shifted_primal(self, values: FloatArray, lay: _Layout) -> FloatArray:
+        """The primal vector one stage on, the last control repeated and the last state
+        rolled forward under it, so the guess stays dynamically consistent to its end."""
+        out = values[lay.w_shift]
+        T = lay.horizon
+        x_last = values[lay.x_index[T]]
+        u_last = values[lay.u_index[T - 1]]
+        out[lay.x_index[T]] = self.cec.rollout(x_last, u_last[None, :])[1]
+        return out
 
     def _initial_guess(self, t: int, x: FloatArray) -> FloatArray:
         assert self._built is not None
@@ -569,72 +547,11 @@ class NLPController(Controller):
         if self.rebuild_each_step:
             return np.zeros(lay.n_w)
         if self._prev_w is not None:
-            guess = self._shift_vector(self._prev_w, lay, "primal")
+            guess = self._shifted_primal(self._prev_w, lay)
             guess[lay.x_index[0]] = x
             return guess
-        states, controls = cec.feasible_guess(self.problem, self.settings, t, x)
-        return self._guess_from_plan(states, controls)
-
-    # -- one step ----------------------------------------------------------------------
-    def compute(self, t: int, x: FloatArray) -> StepResult:
-        build_time = 0.0
-        if self.rebuild_each_step:
-            self._build()
-            assert self._built is not None
-            build_time = self._built.build_time
-        built = self._built
-        assert built is not None
-        lay = built.layout
-        call = built.call
-        self._fill_inputs(t, x, self._initial_guess(t, x))
-        if (
-            self.solver_name == "ipopt"
-            and not self.rebuild_each_step
-            and self._prev_lam_g is not None
-            and self._prev_lam_w is not None
-        ):
-            # lam_x holds the multipliers of the control, slack and map (position) bounds;
-            # each sits at its variable's index, so the stage shift moves them all.
-            call.lam_x0[:] = self._shift_vector(self._prev_lam_w, lay, "dual")
-            call.lam_g0[:] = self._shift_lam_g(self._prev_lam_g, lay)
-        start = time.perf_counter()
-        try:
-            stats = call.solve()
-        except RuntimeError as exc:  # an evaluation error inside the solver is a failure too
-            solve_time = time.perf_counter() - start
-            return self._fallback(x, solve_time, build_time, -1, f"exception: {exc}")
-        solve_time = time.perf_counter() - start
-        iterations = int(stats.get("iter_count", -1))
-        solver_status = str(stats.get("return_status", ""))
-        if self.solver_name == "fatrop":  # FATROP's own status is a bare integer flag
-            solver_status = f"fatrop flag {solver_status} ({stats.get('unified_return_status')})"
-        success = bool(stats.get("success", False))
-        w_opt = call.x.copy()  # the next solve overwrites call.x
-        if success and np.all(np.isfinite(w_opt)):
-            self._prev_w = w_opt
-            if self.solver_name == "ipopt":  # FATROP takes no multiplier warm start
-                self._prev_lam_w = call.lam_x.copy()
-                self._prev_lam_g = call.lam_g.copy()
-            plan_states = w_opt[lay.x_index]
-            plan_controls = w_opt[lay.u_index]
-            self._prev_plan_states = plan_states
-            self._prev_plan_controls = plan_controls
-            slack = w_opt[lay.s_index]
-            return StepResult(
-                control=plan_controls[0].copy(),
-                status=Status.OK,
-                solve_time=solve_time,
-                build_time=build_time,
-                iterations=iterations,
-                plan_states=plan_states,
-                plan_controls=plan_controls,
-                solver_status=solver_status,
-                info={
-                    "cost": float(call.f[0]),
-                    "max_slack": float(np.max(slack, initial=0.0)),
-                },
-            )
-        return self._fallback(x, solve_time, build_time, iterations, solver_status)
+        start = self.cec.feasible_guess(t, x)
+        return self._guess_from_plan(start.states, start.controls)
 
     def _guess_from_plan(self, states: FloatArray, controls: FloatArray) -> FloatArray:
         assert self._built is not None
@@ -642,37 +559,76 @@ class NLPController(Controller):
         guess = np.zeros(lay.n_w)
         guess[lay.x_index] = states
         guess[lay.u_index] = controls
-        guess[lay.s_index] = cec.constraint_violation(self.problem, self.settings, states)
+        guess[lay.s_index] = self.cec.constraint_violation(states)
         return guess
 
-    def _fallback(
-        self,
-        x: FloatArray,
-        solve_time: float,
-        build_time: float,
-        iterations: int,
-        solver_status: str,
-    ) -> StepResult:
-        controls = shifted_plan(self._prev_plan_controls)
-        # Forget the warm start: a failed solve's iterate is no better than the shifted plan.
-        self._prev_lam_w = None
-        self._prev_lam_g = None
-        if controls is None or self._prev_plan_states is None:
-            self._prev_w = None
-            controls = None
-        result = fallback_result(
-            self.problem,
-            x,
-            controls,
-            f"{self.solver_name} failed ({solver_status})",
-            solve_time=solve_time,
-            build_time=build_time,
-            iterations=iterations,
-            solver_status=solver_status,
+    def _prepare(self, t: int, x: FloatArray) -> _BuiltNLP:
+        """Rebuild if asked to, then write the step's inputs and warm start."""
+        if self.rebuild_each_step:
+            self._build()
+        built = self._built
+        assert built is not None
+        self._fill_inputs(t, x, self._initial_guess(t, x))
+        warm_duals = self._prev_lam_w is not None and self._prev_lam_g is not None
+        if self.solver_name == "ipopt" and not self.rebuild_each_step and warm_duals:
+            # lam_x holds the multipliers of the control, slack and map (position) bounds;
+            # each sits at its variable's index, so the stage shift moves them all.
+            assert self._prev_lam_w is not None and self._prev_lam_g is not None
+            built.call.lam_x0[:] = self._prev_lam_w[built.layout.w_shift]
+            built.call.lam_g0[:] = self._prev_lam_g[built.layout.g_shift]
+        return built
+
+    # -- one step ----------------------------------------------------------------------
+    def compute(self, t: int, x: FloatArray) -> StepResult:
+        times = StepTimes()
+        with times.building():
+            built = self._prepare(t, x)
+        call, lay = built.call, built.layout
+        try:
+            with times.solving():
+                stats = call.solve()
+        except RuntimeError as exc:  # an evaluation error inside the solver is a failure too
+            status = f"exception: {exc}"
+            reason = f"{self.solver_name} failed ({status})"
+            return self.fall_back(t, x, reason, times, solver_status=status)
+        iterations = int(stats.get("iter_count", -1))
+        solver_status = str(stats.get("return_status", ""))
+        if self.solver_name == "fatrop":  # FATROP's own status is a bare integer flag
+            solver_status = f"fatrop flag {solver_status} ({stats.get('unified_return_status')})"
+        w_opt = call.x.copy()  # the next solve overwrites call.x
+        if not (bool(stats.get("success", False)) and np.all(np.isfinite(w_opt))):
+            return self.fall_back(
+                t,
+                x,
+                f"{self.solver_name} failed ({solver_status})",
+                times,
+                iterations=iterations,
+                solver_status=solver_status,
+            )
+        self._prev_w = w_opt
+        if self.solver_name == "ipopt":  # FATROP takes no multiplier warm start
+            self._prev_lam_w = call.lam_x.copy()
+            self._prev_lam_g = call.lam_g.copy()
+        plan_states, plan_controls = w_opt[lay.x_index], w_opt[lay.u_index]
+        self.keep_plan(t, plan_states, plan_controls)
+        return times.apply(
+            StepResult(
+                control=plan_controls[0].copy(),
+                status=Status.OK,
+                iterations=iterations,
+                plan_states=plan_states,
+                plan_controls=plan_controls,
+                solver_status=solver_status,
+                info={
+                    "cost": float(call.f[0]),
+                    "max_slack": float(np.max(w_opt[lay.s_index], initial=0.0)),
+                },
+            )
         )
-        if controls is not None:
-            self._prev_plan_controls = controls
-            self._prev_plan_states = result.plan_states
-            # The next warm start shifts this plan once more, as it would a solution.
-            self._prev_w = self._guess_from_plan(result.plan_states, controls)
-        return result
+
+    def on_fallback(self, result: StepResult) -> None:
+        # Forget the warm start: a failed solve's iterate is no better than the shifted
+        # plan, which the next step starts from (shifted once more, as a solution would be).
+        self._forget_warm_start()
+        if result.plan_states is not None and result.plan_controls is not None:
+            self._prev_w = self._guess_from_plan(result.plan_states, result.plan_controls)

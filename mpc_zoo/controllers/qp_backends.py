@@ -27,7 +27,7 @@ import importlib.util
 import math
 import time
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -128,11 +128,13 @@ class QPResult:
     status: str
     iterations: int = -1
     solve_time: float = 0.0
-    """The solver's own time where it reports one, otherwise wall time around the call."""
+    """The ``time.perf_counter`` span of the solver call."""
     prep_time: float = 0.0
-    """Time the adapter spent converting data into the solver's format."""
+    """The ``time.perf_counter`` span of the adapter converting the data into the solver's
+    format (before the solver call, disjoint from it)."""
     y: FloatArray | None = None
-    extra: dict[str, float] = field(default_factory=dict)
+    reported_time: float = math.nan
+    """The solver's own account of its time, on its own clock; NaN where it gives none."""
 
 
 def csc_gather(
@@ -308,7 +310,9 @@ class OSQPBackend(QPBackend):
             # OSQP's own last iterate unless given a new one.
             self.warm_x = self.warm_y = None
         prep = time.perf_counter() - start
+        start = time.perf_counter()
         result = self._solver.solve(raise_error=False)
+        elapsed = time.perf_counter() - start
         info = result.info
         status = str(info.status)
         # "solved inaccurate" met the looser inaccurate-tolerances: still a usable step.
@@ -325,10 +329,10 @@ class OSQPBackend(QPBackend):
             ok=ok,
             status=status,
             iterations=int(info.iter),
-            solve_time=float(info.solve_time + info.polish_time),
+            solve_time=elapsed,
             prep_time=prep,
             y=y,
-            extra={"rho_updates": float(info.rho_updates)},
+            reported_time=float(info.solve_time + info.polish_time),
         )
 
 
@@ -404,7 +408,9 @@ class ClarabelBackend(QPBackend):
         self._solver = self._clarabel.DefaultSolver(self._P, q, self._A, b, self._cones, settings)
 
     def _run(self, prep: float) -> QPResult:
+        start = time.perf_counter()
         solution = self._solver.solve()
+        elapsed = time.perf_counter() - start
         status = str(solution.status)
         ok = status in ("Solved", "AlmostSolved")
         x = np.array(solution.x, dtype=float)
@@ -415,8 +421,9 @@ class ClarabelBackend(QPBackend):
             ok=ok,
             status=status,
             iterations=int(solution.iterations),
-            solve_time=float(solution.solve_time),
+            solve_time=elapsed,
             prep_time=prep,
+            reported_time=float(solution.solve_time),
         )
 
 

@@ -65,6 +65,17 @@ def register(spec: ControllerSpec, *, overwrite: bool = False) -> ControllerSpec
     return spec
 
 
+def unregister(name: str, *, missing_ok: bool = False) -> None:
+    """Remove a registered controller (a user's, or one a test registered); an unknown
+    name raises :class:`UnknownControllerError` unless ``missing_ok``."""
+    if name not in _REGISTRY:
+        if missing_ok:
+            return
+        spec(name)  # raises, listing the registered names
+    del _REGISTRY[name]
+    _is_available.cache_clear()
+
+
 def registered(include_benchmark: bool = True) -> list[str]:
     """Every registered name, installed or not, in registration order."""
     return [n for n, s in _REGISTRY.items() if include_benchmark or not s.benchmark_only]

@@ -33,7 +33,10 @@ backtracking line search on the exact L1 merit function :func:`mpc_zoo.cec.objec
 below ``tol`` or the model's predicted decrease is negligible, or ``max_sqp_iter`` QPs
 have been solved.
 
-The QP's sparsity pattern is fixed at construction (:class:`QPStructure`); a step only
+The linearisation itself is the shared one, :meth:`mpc_zoo.cec_problem.CECProblem.linearise`;
+this module only translates its :class:`~mpc_zoo.cec_problem.LinearisedQP` into the
+triplets of the QP. The sparsity pattern is fixed at construction (:class:`QPStructure`,
+the Jacobians' pattern from :func:`mpc_zoo.cec_problem.jacobian_structure`); a step only
 writes numbers into preallocated triplet arrays and hands them to the backend
 (:mod:`mpc_zoo.controllers.qp_backends`), which gathers them into its own CSC data arrays.
 """
@@ -42,22 +45,16 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
-from mpc_zoo import cec
-from mpc_zoo.controllers.base import (
-    Controller,
-    ControllerError,
-    Status,
-    StepResult,
-    fallback_result,
-    shifted_plan,
-    stage_shift_index,
-)
+from mpc_zoo.cec import DEFAULT_PRESET, CECSettings
+from mpc_zoo.cec_problem import CECProblem, LinearisedQP, Nominal
+from mpc_zoo.controllers.base import Status, StepResult, stage_shift_index
+from mpc_zoo.controllers.planning import PlanningController, StepTimes
 from mpc_zoo.controllers.qp_backends import (
     QPBackend,
     QPData,
@@ -66,14 +63,9 @@ from mpc_zoo.controllers.qp_backends import (
     installed_backends,
     make_backend,
 )
-from mpc_zoo.model import FloatArray, Problem, jacobians, step
+from mpc_zoo.model import FloatArray, Problem
 
 MODES: tuple[str, ...] = ("rti", "sqp")
-
-# Structurally nonzero entries of the unicycle's Jacobians (row, col); everything else is
-# identically zero, which the constructor checks against model.jacobians.
-A_PATTERN: tuple[tuple[int, int], ...] = ((0, 0), (0, 2), (1, 1), (1, 2), (2, 2))
-B_PATTERN: tuple[tuple[int, int], ...] = ((0, 0), (1, 0), (2, 1))
 
 # Default QP tolerances: loose enough for real time in RTI, tight in SQP so that the step
 # norm can converge below ``tol``.
@@ -89,26 +81,225 @@ DEFAULT_QP_TOL_OTHER: dict[str, float] = {"rti": 1e-7, "sqp": 1e-9}
 ARMIJO = 1e-4
 MIN_STEP = 2.0**-12
 
+IndexArray = NDArray[np.intp]
+
 
 @dataclass(frozen=True)
 class _Layout:
     """Index maps of the QP: variable blocks, row blocks and triplet slices."""
 
-    U: np.ndarray  # (T, 2) variable index of u_i
-    X: np.ndarray  # (T, 3) variable index of x_{i+1}
-    S: np.ndarray  # (T, n_obs) obstacle slacks
-    D: np.ndarray  # (T, 3) dynamics rows
-    O: np.ndarray  # (T, n_obs) obstacle rows
-    MB: np.ndarray  # (T, 2) map-bound rows, l <= p_{i+1} <= u
-    var_shift: np.ndarray  # z index of the same entity one stage later (last repeated)
-    row_shift: np.ndarray
-    A_dyn: slice  # triplets -A_i[r, c] for i >= 1, shape (T-1, 5)
-    B_dyn: slice  # triplets -B_i[r, c], shape (T, 3)
-    A_obs: slice  # triplets of the obstacle normals, shape (T, n_obs, 2)
-    P_theta: slice  # P triplets of the heading curvature, shape (T,)
+    U: IndexArray  # (T, 2) variable index of u_i
+    X: IndexArray  # (T, 3) variable index of x_{i+1}
+    S: IndexArray  # (T, n_obs) obstacle slacks
+    D: IndexArray  # (T, 3) dynamics rows
+    UB: IndexArray  # (T, 2) control-bound rows
+    O: IndexArray  # (T, n_obs) obstacle rows
+    MB: IndexArray  # (T, 2) map-bound rows, l <= p_{i+1} <= u
+    SP: IndexArray  # (T, n_obs) slack-sign rows, s >= 0
+    n: int
+    m: int
+    var_shift: IndexArray  # z index of the same entity one stage later (last repeated)
 
 
-class SQPController(Controller):
+def _layout(horizon: int, n_obs: int) -> _Layout:
+    """Variables ``z = (u, x_1..x_T, s)`` and rows (dynamics, control bounds, obstacles,
+    map bounds, slack signs), each block numbered stage by stage."""
+
+    def blocks(*widths: int) -> tuple[list[IndexArray], int]:
+        out, start = [], 0
+        for width in widths:
+            out.append(np.arange(start, start + horizon * width).reshape(horizon, width))
+            start += horizon * width
+        return out, start
+
+    (U, X, S), n = blocks(2, 3, n_obs)
+    (D, UB, O, MB, SP), m = blocks(3, 2, n_obs, 2, n_obs)
+    return _Layout(U, X, S, D, UB, O, MB, SP, n, m, stage_shift_index(n, [U, X, S]))
+
+
+@dataclass
+class _Triplets:
+    """Triplets of one matrix, appended block by block; each block's slice by name."""
+
+    rows: list[IndexArray] = field(default_factory=list)
+    cols: list[IndexArray] = field(default_factory=list)
+    values: list[FloatArray] = field(default_factory=list)
+    slices: dict[str, slice] = field(default_factory=dict)
+    size: int = 0
+
+    def add(self, name: str, rows: Any, cols: Any, value: Any) -> None:
+        rows, cols = np.broadcast_arrays(rows, cols)
+        self.rows.append(rows.ravel())
+        self.cols.append(cols.ravel())
+        self.values.append(np.broadcast_to(np.asarray(value, dtype=float), rows.shape).ravel())
+        self.slices[name] = slice(self.size, self.size + rows.size)
+        self.size += rows.size
+
+    def arrays(self) -> tuple[IndexArray, IndexArray, FloatArray]:
+        return np.concatenate(self.rows), np.concatenate(self.cols), np.concatenate(self.values)
+
+
+def _constraint_triplets(problem: CECProblem, lay: _Layout) -> _Triplets:
+    """A's pattern: ``x_{i+1} - A_i x_i - B_i u_i`` (A_0 x_0 goes to the right-hand side),
+    the control bounds, ``n' p_{i+1} + s``, the map bounds and ``s >= 0``."""
+    a_rows, a_cols = np.nonzero(problem.jacobians.A_nonzero)
+    b_rows, b_cols = np.nonzero(problem.jacobians.B_nonzero)
+    A = _Triplets()
+    A.add("dyn_self", lay.D, lay.X, 1.0)
+    A.add("dyn_A", lay.D[1:, a_rows], lay.X[:-1, a_cols], 0.0)
+    A.add("dyn_B", lay.D[:, b_rows], lay.U[:, b_cols], 0.0)
+    A.add("u_bounds", lay.UB, lay.U, 1.0)
+    A.add("obs_p", lay.O[:, :, None], lay.X[:, None, :2], 0.0)
+    A.add("obs_s", lay.O, lay.S, 1.0)
+    A.add("map_bounds", lay.MB, lay.X[:, :2], 1.0)
+    A.add("slack_pos", lay.SP, lay.S, 1.0)
+    return A
+
+
+def _cost_triplets(problem: CECProblem, lay: _Layout) -> _Triplets:
+    """P's upper triangle: 2 x the Gauss-Newton weights (OSQP's 1/2 z'Pz convention) of
+    the controls, the positions and (filled each step) the heading."""
+    R2 = 2.0 * problem.weights.R
+    Q2 = 2.0 * problem.weights.Q
+    P = _Triplets()
+    upper = np.array([[0, 0, 1], [0, 1, 1]])  # (row, col) of a 2x2 block's upper triangle
+    P.add(
+        "controls",
+        lay.U[:, upper[0]],
+        lay.U[:, upper[1]],
+        problem.discounts[:, None] * R2[upper[0], upper[1]],
+    )
+    P.add(
+        "positions",
+        lay.X[:, upper[0]],
+        lay.X[:, upper[1]],
+        problem.state_weights[:, None] * Q2[upper[0], upper[1]],
+    )
+    P.add("heading", lay.X[:, 2], lay.X[:, 2], 0.0)
+    return P
+
+
+def _row_bounds(problem: CECProblem, lay: _Layout) -> tuple[FloatArray, FloatArray]:
+    """l and u of every row; the dynamics, obstacle and map rows are rewritten each step."""
+    lower = np.full(lay.m, -np.inf)
+    upper = np.full(lay.m, np.inf)
+    lower[lay.UB] = problem.u_lower
+    upper[lay.UB] = problem.u_upper
+    # Map rows: both sides finite; the numbers, cec.map_bounds at the measured state,
+    # are written at every step (until then they hold the plain map).
+    lower[lay.MB] = np.asarray(problem.problem.map_min, dtype=float)
+    upper[lay.MB] = np.asarray(problem.problem.map_max, dtype=float)
+    lower[lay.SP] = 0.0
+    lower[lay.O] = 0.0  # obstacle rows: l is written at every step, u stays +inf
+    return lower, upper
+
+
+class _QPFill:
+    """The QP's value arrays and their translation from a :class:`LinearisedQP`."""
+
+    def __init__(self, problem: CECProblem) -> None:
+        T, n_obs = problem.horizon, problem.n_obstacles
+        lay = _layout(T, n_obs)
+        A = _constraint_triplets(problem, lay)
+        P = _cost_triplets(problem, lay)
+        A_rows, A_cols, self.A_vals = A.arrays()
+        P_rows, P_cols, self.P_vals = P.arrays()
+        self.l, self.u = _row_bounds(problem, lay)
+        equality = np.zeros(lay.m, dtype=bool)
+        equality[lay.D.ravel()] = True
+        self.q = np.zeros(lay.n)
+        self.q[lay.S] = problem.slack_weights[:, None]
+        self.structure = QPStructure(
+            n=lay.n,
+            m=lay.m,
+            P_rows=P_rows,
+            P_cols=P_cols,
+            A_rows=A_rows,
+            A_cols=A_cols,
+            equality=equality,
+            lower_finite=np.isfinite(self.l),
+            upper_finite=np.isfinite(self.u),
+        )
+        self.layout = lay
+        self.horizon, self.n_obs = T, n_obs
+        self.sqrt_q = problem.sqrt_q
+        self.two_state_weights = 2.0 * problem.state_weights
+        a_rows, a_cols = np.nonzero(problem.jacobians.A_nonzero)
+        b_rows, b_cols = np.nonzero(problem.jacobians.B_nonzero)
+        self._a_take = (slice(1, None), a_rows, a_cols)
+        self._b_take = (slice(None), b_rows, b_cols)
+        self._A_dyn, self._B_dyn = A.slices["dyn_A"], A.slices["dyn_B"]
+        self._A_obs, self._P_theta = A.slices["obs_p"], P.slices["heading"]
+        self._dyn_flat = lay.D.ravel()
+        self._dyn_first = lay.D[0]
+        self._obs_flat = lay.O.ravel()
+        self._pos_flat = lay.X[:, :2].ravel()
+        self._theta_flat = lay.X[:, 2].copy()
+
+    def fill(self, lin: LinearisedQP) -> QPData:
+        """Write the linearised problem into the value arrays (views, not copies)."""
+        # Dynamics rows x_{i+1} - A_i x_i - B_i u_i = offsets_i, with A_0 x_0 moved to the
+        # right-hand side (x_0 is the measured state, not a variable).
+        self.l[self._dyn_flat] = lin.offsets.ravel()
+        self.l[self._dyn_first] += lin.A[0] @ lin.x0
+        self.u[self._dyn_flat] = self.l[self._dyn_flat]
+        self.A_vals[self._A_dyn] = lin.A[self._a_take].ravel()
+        self.A_vals[self._A_dyn] *= -1.0
+        self.A_vals[self._B_dyn] = lin.B[self._b_take].ravel()
+        self.A_vals[self._B_dyn] *= -1.0
+        self.l[self.layout.MB], self.u[self.layout.MB] = lin.map_lower, lin.map_upper
+        self.A_vals[self._A_obs] = lin.normals.ravel()
+        self.l[self._obs_flat] = lin.bounds.ravel()
+        self.q[self._pos_flat] = lin.reference.position_linear.ravel()
+        # The heading residual rho + jac (theta - theta_bar), squared and weighted.
+        theta = lin.nominal.states[1:, 2]
+        rho = self.sqrt_q * lin.heading_versine
+        jac = self.sqrt_q * lin.heading_sine
+        cw2 = self.two_state_weights
+        self.P_vals[self._P_theta] = cw2 * jac * jac
+        self.q[self._theta_flat] = cw2 * jac * (rho - jac * theta)
+        return self.data()
+
+    def data(self) -> QPData:
+        return QPData(P_vals=self.P_vals, q=self.q, A_vals=self.A_vals, l=self.l, u=self.u)
+
+    def objective(self, z: FloatArray) -> float:
+        """``1/2 z'Pz + q'z`` with the current values."""
+        s = self.structure
+        quad = self.P_vals * z[s.P_rows] * z[s.P_cols]
+        quad = np.where(s.P_rows == s.P_cols, quad, 2.0 * quad)
+        return float(0.5 * quad.sum() + self.q @ z)
+
+    def point(self, nominal: Nominal) -> FloatArray:
+        """The nominal trajectory as a point of the QP, slacks at their least values."""
+        lay = self.layout
+        z = np.zeros(self.structure.n)
+        z[lay.U] = nominal.controls
+        z[lay.X] = nominal.states[1:]
+        normals = self.A_vals[self._A_obs].reshape(self.horizon, self.n_obs, 2)
+        offsets = self.l[lay.O]
+        z[lay.S] = np.maximum(
+            0.0, offsets - np.einsum("toi,ti->to", normals, nominal.states[1:, :2])
+        )
+        return z
+
+
+@dataclass
+class _Iterate:
+    """Where the step's QP iterations stand."""
+
+    nominal: Nominal
+    merit: float = math.nan
+    qp_solves: int = 0
+    qp_iterations: int = 0
+    accepted: int = 0
+    outcome: str = ""
+    statuses: list[str] = field(default_factory=list)
+    last: QPResult | None = None
+    failed: bool = False
+
+
+class SQPController(PlanningController):
     """Successive-linearisation CEC on sparse QPs (RTI or full SQP)."""
 
     name = "sqp"
@@ -116,18 +307,17 @@ class SQPController(Controller):
     def __init__(
         self,
         problem: Problem | None = None,
-        preset: str | cec.CECSettings = cec.DEFAULT_PRESET,
+        preset: str | CECSettings = DEFAULT_PRESET,
+        *,
         mode: str = "rti",
         backend: str = "osqp",
         tol: float = 1e-6,
         max_sqp_iter: int = 30,
         qp_tol: float | None = None,
         qp_max_iter: int | None = None,
-        fail_at_steps: Iterable[int] = (),
         **cec_overrides: Any,
     ) -> None:
-        super().__init__(problem)
-        self.settings = cec.resolve_settings(preset, **cec_overrides)
+        super().__init__(problem, preset, cec_overrides)
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         installed = installed_backends()
@@ -141,10 +331,6 @@ class SQPController(Controller):
             raise ValueError(f"max_sqp_iter must be a positive integer, got {max_sqp_iter!r}")
         if qp_tol is not None and (not math.isfinite(qp_tol) or qp_tol <= 0):
             raise ValueError(f"qp_tol must be > 0 or None, got {qp_tol!r}")
-        try:
-            self.fail_at_steps = frozenset(int(s) for s in fail_at_steps)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"fail_at_steps must be step indices, got {fail_at_steps!r}") from exc
         self.mode = mode
         self.backend_name = backend
         self.tol = float(tol)
@@ -158,273 +344,48 @@ class SQPController(Controller):
     # -- construction ------------------------------------------------------------------
     def _build(self) -> None:
         start = time.perf_counter()
-        problem, settings = self.problem, self.settings
-        self._check_jacobian_pattern()
-        T = settings.horizon
-        n_obs = len(problem.obstacles)
-        self._T, self._n_obs = T, n_obs
-        w = cec.weights(problem, settings)
-        self._weights = w
-        self._discounts = w.discounts
-        self._state_weight = w.discounts.copy()
-        self._state_weight[-1] += w.terminal_discount
-        self._margins = cec.margins(problem, settings)
-        self._centers = problem.obstacle_centers
-        self._radii = problem.obstacle_radii
-        self._sqrt_q = math.sqrt(w.q)
-
-        counter = iter(range(10**9))
-
-        def block(width: int) -> np.ndarray:
-            return np.array([next(counter) for _ in range(T * width)], dtype=np.int64).reshape(
-                T, width
-            )
-
-        U, X, S = block(2), block(3), block(n_obs)
-        n = next(counter)
-        counter = iter(range(10**9))
-        D, UB, O, MB, SP = block(3), block(2), block(n_obs), block(2), block(n_obs)
-        m = next(counter)
-
-        a_rows: list[np.ndarray] = []
-        a_cols: list[np.ndarray] = []
-        a_vals: list[np.ndarray] = []
-        slices: dict[str, slice] = {}
-        cursor = 0
-
-        def add(name: str, rows: np.ndarray, cols: np.ndarray, value: np.ndarray | float) -> None:
-            nonlocal cursor
-            rows, cols = np.broadcast_arrays(rows, cols)
-            a_rows.append(rows.ravel())
-            a_cols.append(cols.ravel())
-            a_vals.append(np.broadcast_to(np.asarray(value, dtype=float), rows.shape).ravel())
-            slices[name] = slice(cursor, cursor + rows.size)
-            cursor += rows.size
-
-        add("dyn_self", D, X, 1.0)
-        ar = np.array([r for r, _ in A_PATTERN])
-        ac = np.array([c for _, c in A_PATTERN])
-        add("dyn_A", D[1:, ar], X[:-1, ac], 0.0)
-        br = np.array([r for r, _ in B_PATTERN])
-        bc = np.array([c for _, c in B_PATTERN])
-        add("dyn_B", D[:, br], U[:, bc], 0.0)
-        add("u_bounds", UB, U, 1.0)
-        add("obs_p", O[:, :, None], X[:, None, :2], 0.0)
-        add("obs_s", O, S, 1.0)
-        add("map_bounds", MB, X[:, :2], 1.0)
-        add("slack_pos", SP, S, 1.0)
-        A_rows = np.concatenate(a_rows)
-        A_cols = np.concatenate(a_cols)
-        self._A_vals = np.concatenate(a_vals)
-
-        # P: 2 x the Gauss-Newton weights (OSQP's 1/2 z'Pz convention), upper triangle.
-        R2 = 2.0 * w.R
-        Q2 = 2.0 * w.Q
-        gam = self._discounts
-        cw = self._state_weight
-        p_rows = [
-            U[:, [0, 0, 1]],
-            X[:, [0, 0, 1]],
-            X[:, 2],
-        ]
-        p_cols = [
-            U[:, [0, 1, 1]],
-            X[:, [0, 1, 1]],
-            X[:, 2],
-        ]
-        p_vals = [
-            gam[:, None] * np.array([R2[0, 0], R2[0, 1], R2[1, 1]]),
-            cw[:, None] * np.array([Q2[0, 0], Q2[0, 1], Q2[1, 1]]),
-            np.zeros(T),
-        ]
-        n_u_entries = 3 * T + 3 * T
-        P_rows = np.concatenate([r.ravel() for r in p_rows])
-        P_cols = np.concatenate([c.ravel() for c in p_cols])
-        self._P_vals = np.concatenate([v.ravel() for v in p_vals])
-        P_theta = slice(n_u_entries, n_u_entries + T)
-
-        lower = np.full(m, -np.inf)
-        upper = np.full(m, np.inf)
-        equality = np.zeros(m, dtype=bool)
-        equality[D.ravel()] = True
-        lower[UB] = problem.u_lower
-        upper[UB] = problem.u_upper
-        # Map rows: both sides finite; the numbers, cec.map_bounds at the measured state,
-        # are written at every step (until then they hold the plain map).
-        lower[MB] = np.asarray(problem.map_min, dtype=float)
-        upper[MB] = np.asarray(problem.map_max, dtype=float)
-        lower[SP] = 0.0
-        # obstacle rows: l is written at every step, u stays +inf
-        lower[O] = 0.0
-        self._l = lower
-        self._u = upper
-        self._q = np.zeros(n)
-        self._q[S] = (w.slack_penalty * gam)[:, None]
-        self._dyn_flat = D.ravel()
-        self._obs_flat = O.ravel()
-        self._pos_flat = X[:, :2].ravel()
-        self._theta_flat = X[:, 2].copy()
-        self._inflated = self._radii[None, :] + self._margins[:, None]
-        self._two_state_weight = 2.0 * self._state_weight
-        ar = np.array([r for r, _ in A_PATTERN])
-        ac = np.array([c for _, c in A_PATTERN])
-        self._a_take = (slice(1, None), ar, ac)
-        br = np.array([r for r, _ in B_PATTERN])
-        bc = np.array([c for _, c in B_PATTERN])
-        self._b_take = (slice(None), br, bc)
-        self._ref_cache: dict[int, tuple[FloatArray, FloatArray]] = {}
-
-        lower_finite = np.isfinite(lower)
-        upper_finite = np.isfinite(upper)
-        self.structure = QPStructure(
-            n=n,
-            m=m,
-            P_rows=P_rows,
-            P_cols=P_cols,
-            A_rows=A_rows,
-            A_cols=A_cols,
-            equality=equality,
-            lower_finite=lower_finite,
-            upper_finite=upper_finite,
-        )
-
-        self._layout = _Layout(
-            U=U,
-            X=X,
-            S=S,
-            D=D,
-            O=O,
-            MB=MB,
-            var_shift=stage_shift_index(n, [U, X, S]),
-            row_shift=stage_shift_index(m, [D, UB, O, MB, SP]),
-            A_dyn=slices["dyn_A"],
-            B_dyn=slices["dyn_B"],
-            A_obs=slices["obs_p"],
-            P_theta=P_theta,
-        )
+        self._qp = _QPFill(self.cec)
+        self.structure = self._qp.structure
+        self._layout = self._qp.layout
         self._backend: QPBackend = make_backend(
             self.backend_name, self.structure, tol=self.qp_tol, max_iter=self.qp_max_iter
         )
         # Solver set-up (OSQP's setup and factorisation, Clarabel's solver object) on a
         # representative instance, so that it is a one-off cost and not the first step's.
-        x0 = problem.x0_array
-        guess_states, guess_controls = cec.feasible_guess(problem, settings, 0, x0)
-        self._backend.prepare(self._fill(0, x0, guess_states, guess_controls))
-        self._plan_controls: FloatArray | None = None
+        x0 = self.problem.x0_array
+        self._backend.prepare(
+            self._qp.fill(self.cec.linearise(0, x0, self.cec.feasible_guess(0, x0)))
+        )
         self._last_z: FloatArray | None = None
         self.setup_info = {
             "setup_time": time.perf_counter() - start,
-            "n_variables": float(n),
-            "n_constraints": float(m),
+            "n_variables": float(self.structure.n),
+            "n_constraints": float(self.structure.m),
             "nnz_P": float(self.structure.nnz_P),
             "nnz_A": float(self.structure.nnz_A),
         }
 
-    def _check_jacobian_pattern(self) -> None:
-        rng = np.random.default_rng(0)
-        A, B = jacobians(self.problem, rng.normal(size=(4, 3)), rng.uniform(0.1, 1.0, (4, 2)))
-        mask_a = np.ones((3, 3), dtype=bool)
-        mask_b = np.ones((3, 2), dtype=bool)
-        for r, c in A_PATTERN:
-            mask_a[r, c] = False
-        for r, c in B_PATTERN:
-            mask_b[r, c] = False
-        if np.any(A[:, mask_a] != 0) or np.any(B[:, mask_b] != 0):
-            raise ControllerError("model.jacobians has entries outside the fixed QP pattern")
-
-    def rebind(self, problem: Problem) -> None:
-        self.problem = problem
+    def on_rebind(self) -> None:
         self._build()
 
     def on_reset(self) -> None:
-        self._plan_controls = None
+        super().on_reset()
         self._last_z = None
         # Cold start, so that an episode does not depend on the one before.
         self._backend.reset()
 
-    # -- the QP ------------------------------------------------------------------------
-    def _fill(
-        self, t: int, x: FloatArray, nominal_states: FloatArray, nominal_controls: FloatArray
-    ) -> QPData:
-        """Write the QP linearised about the nominal trajectory into the value arrays."""
-        T = self._T
-        lay = self._layout
-        xb = nominal_states[:T]
-        A, B = jacobians(self.problem, xb, nominal_controls)
-        f = step(self.problem, xb, nominal_controls)
-        affine = (
-            f
-            - np.matmul(A, xb[:, :, None])[:, :, 0]
-            - np.matmul(B, nominal_controls[:, :, None])[:, :, 0]
-        )
-        affine[0] += A[0] @ x
-        rhs = affine.ravel()
-        self._l[self._dyn_flat] = rhs
-        self._u[self._dyn_flat] = rhs
-        self._A_vals[lay.A_dyn] = A[self._a_take].ravel()
-        self._A_vals[lay.A_dyn] *= -1.0
-        self._A_vals[lay.B_dyn] = B[self._b_take].ravel()
-        self._A_vals[lay.B_dyn] *= -1.0
-
-        # Hard map bounds on p_1 .. p_T, from the measured state (~2 us).
-        self._l[lay.MB], self._u[lay.MB] = cec.map_bounds(self.problem, self.settings, x)
-
-        # Tangent half-spaces at the projections of the nominal points onto the inflated
-        # circles (radius + margin_i).
-        normals, offsets = cec.obstacle_halfspaces(
-            self._centers, self._inflated, nominal_states[1:, :2]
-        )
-        self._A_vals[lay.A_obs] = normals.ravel()
-        self._l[self._obs_flat] = offsets.ravel()
-
-        q_pos, alpha = self._reference_terms(t)
-        self._q[self._pos_flat] = q_pos
-        theta = nominal_states[1:, 2]
-        err = theta - alpha
-        rho = self._sqrt_q * (1.0 - np.cos(err))
-        jac = self._sqrt_q * np.sin(err)
-        cw2 = self._two_state_weight
-        self._P_vals[lay.P_theta] = cw2 * jac * jac
-        self._q[self._theta_flat] = cw2 * jac * (rho - jac * theta)
-        return self._qp_data()
-
-    def _qp_data(self) -> QPData:
-        """The QP as it stands in the value arrays (views, not copies)."""
-        return QPData(P_vals=self._P_vals, q=self._q, A_vals=self._A_vals, l=self._l, u=self._u)
-
-    def _reference_terms(self, t: int) -> tuple[FloatArray, FloatArray]:
-        """Linear cost of the positions and the reference headings over the horizon; the
-        reference is periodic, so they are cached per phase ``t mod period``."""
-        key = t % self.problem.reference.period
-        cached = self._ref_cache.get(key)
-        if cached is None:
-            refs = cec.horizon_references(self.problem, t, self._T)[1:]
-            q_pos = -2.0 * self._state_weight[:, None] * (refs[:, :2] @ self._weights.Q.T)
-            cached = (q_pos.ravel(), refs[:, 2].copy())
-            self._ref_cache[key] = cached
-        return cached
-
-    def _nominal_z(self, nominal_states: FloatArray, nominal_controls: FloatArray) -> FloatArray:
-        """The nominal trajectory as a point of the QP, slacks at their least values."""
-        lay = self._layout
-        z = np.zeros(self.structure.n)
-        z[lay.U] = nominal_controls
-        z[lay.X] = nominal_states[1:]
-        p = nominal_states[1:, :2]
-        normals = self._A_vals[lay.A_obs].reshape(self._T, self._n_obs, 2)
-        z[lay.S] = np.maximum(0.0, self._l[lay.O] - np.einsum("toi,ti->to", normals, p))
-        return z
-
-    def _qp_objective(self, z: FloatArray) -> float:
-        s = self.structure
-        quad = self._P_vals * z[s.P_rows] * z[s.P_cols]
-        quad = np.where(s.P_rows == s.P_cols, quad, 2.0 * quad)
-        return float(0.5 * quad.sum() + self._q @ z)
-
-    def _solve_qp(self, t: int) -> QPResult:
-        if t in self.fail_at_steps:
-            return QPResult(x=None, ok=False, status="injected failure")
-        return self._backend.solve(self._qp_data())
+    # -- one QP ------------------------------------------------------------------------
+    def _solve_about(self, t: int, x: FloatArray, nominal: Nominal, times: StepTimes) -> QPResult:
+        """Fill the QP linearised about ``nominal`` and solve it."""
+        with times.building():
+            data = self._qp.fill(self.cec.linearise(t, x, nominal))
+        result = self._backend.solve(data)
+        # The backend's own spans (perf_counter): converting the data, calling the solver.
+        times.build += result.prep_time
+        times.solve += result.solve_time
+        if not math.isnan(result.reported_time):
+            times.add_reported(result.reported_time)
+        return result
 
     def _controls_of(self, z: FloatArray) -> FloatArray:
         # The QP meets the bounds to its tolerance only; the plan must lie inside U.
@@ -433,9 +394,8 @@ class SQPController(Controller):
     def merit(self, t: int, x: FloatArray, controls: FloatArray) -> float:
         """The exact L1 merit, :func:`mpc_zoo.cec.objective`. The map bounds add nothing:
         they are hard bounds of every QP, so no QP step leaves them."""
-        return cec.objective(self.problem, self.settings, t, x, controls)
+        return self.cec.objective(t, x, controls)
 
-    # -- public ------------------------------------------------------------------------
     def solve_linearised(
         self, t: int, x: Any, nominal_states: Any, nominal_controls: Any
     ) -> StepResult:
@@ -450,28 +410,15 @@ class SQPController(Controller):
         returns the nominal controls (FALLBACK).
         The controller's plan and warm start across steps are left untouched.
         """
-        T = self._T
-        x = np.asarray(x, dtype=float).reshape(-1)
-        states = np.asarray(nominal_states, dtype=float)
-        controls = np.asarray(nominal_controls, dtype=float)
-        if x.shape != (3,) or not np.all(np.isfinite(x)):
-            raise ValueError(f"x must be 3 finite numbers, got {x}")
-        if states.shape != (T + 1, 3) or not np.all(np.isfinite(states)):
-            raise ValueError(f"nominal_states must be finite with shape ({T + 1}, 3)")
-        if controls.shape != (T, 2) or not np.all(np.isfinite(controls)):
-            raise ValueError(f"nominal_controls must be finite with shape ({T}, 2)")
-        start = time.perf_counter()
-        self._fill(int(t), x, states, controls)
-        build = time.perf_counter() - start
-        res = self._solve_qp(int(t))
+        x, nominal = self.given_nominal(x, nominal_states, nominal_controls)
+        times = StepTimes()
+        res = self._solve_about(int(t), x, nominal, times)
         result = StepResult(
-            control=controls[0].copy(),
+            control=nominal.controls[0].copy(),
             status=Status.FALLBACK,
-            solve_time=res.solve_time,
-            build_time=build + res.prep_time,
             iterations=res.iterations,
-            plan_controls=controls.copy(),
-            plan_states=states.copy(),
+            plan_controls=nominal.controls.copy(),
+            plan_states=nominal.states.copy(),
             solver_status=res.status,
         )
         if res.ok and res.x is not None:
@@ -482,153 +429,125 @@ class SQPController(Controller):
             result.plan_controls = plan
             result.plan_states = np.vstack([x, z[self._layout.X]])
             result.info = {
-                "qp_objective": self._qp_objective(z),
+                "qp_objective": self._qp.objective(z),
                 "max_slack": float(np.max(z[self._layout.S], initial=0.0)),
             }
         else:
             result.message = f"QP failed ({res.status}); nominal controls returned"
-        return result
+        return times.apply(result)
 
+    # -- one control step --------------------------------------------------------------
     def compute(self, t: int, x: FloatArray) -> StepResult:
-        build_time = 0.0
-        solve_time = 0.0
-        qp_iterations = 0
-        start = time.perf_counter()
-        previous = shifted_plan(self._plan_controls)
-        controls = (
-            previous
-            if previous is not None
-            else cec.feasible_guess(self.problem, self.settings, t, x)[1]
-        )
-        states = _rollout(self.problem, x, controls)
-        if self._last_z is not None:
-            # Primal only: a shifted dual start measured slower (OSQP took ~3x the
-            # iterations of a primal-only warm start over an episode).
-            self._backend.set_warm_start(self._last_z[self._layout.var_shift], None)
-        build_time += time.perf_counter() - start
-
-        merit = math.nan
-        sqp_iter = 0
-        accepted = 0
-        outcome = "max_sqp_iter" if self.mode == "sqp" else "rti"
-        statuses: list[str] = []
-        last: QPResult | None = None
-        failed = False
-        while sqp_iter < self.max_sqp_iter:
-            sqp_iter += 1
-            fill_start = time.perf_counter()
-            self._fill(t, x, states, controls)
-            build_time += time.perf_counter() - fill_start
-            res = self._solve_qp(t)
-            build_time += res.prep_time
-            solve_time += res.solve_time
-            qp_iterations += max(res.iterations, 0)
-            statuses.append(res.status)
+        times = StepTimes()
+        with times.building():
+            start = self.nominal(t, x)
+            if self._last_z is not None:
+                # Primal only: a shifted dual start measured slower (OSQP took ~3x the
+                # iterations of a primal-only warm start over an episode).
+                self._backend.set_warm_start(self._last_z[self._layout.var_shift], None)
+        it = _Iterate(nominal=start, outcome="max_sqp_iter" if self.mode == "sqp" else "rti")
+        while it.qp_solves < self.max_sqp_iter:
+            it.qp_solves += 1
+            res = self._solve_about(t, x, it.nominal, times)
+            it.qp_iterations += max(res.iterations, 0)
+            it.statuses.append(res.status)
             if not res.ok or res.x is None:
-                failed = True
-                outcome = "qp_failed"
+                it.failed, it.outcome = True, "qp_failed"
                 break
-            last = res
-            new_controls = self._controls_of(res.x)
+            it.last = res
             if self.mode == "rti":
-                controls = new_controls
-                states = _rollout(self.problem, x, controls)
-                accepted = 1
+                self._accept(x, it, self._controls_of(res.x))
                 break
-            # -- full SQP: backtracking on the L1 merit ----------------------------------
-            if math.isnan(merit):
-                merit = self.merit(t, x, controls)
-            z_nominal = self._nominal_z(states, controls)
-            qp_value = self._qp_objective(res.x)
-            predicted = self._qp_objective(z_nominal) - qp_value
-            du = new_controls - controls
-            step_norm = float(np.max(np.abs(du)))
-            # Below the QP's own accuracy the predicted decrease is noise: the model cannot
-            # improve the nominal any further, which is convergence to that accuracy.
-            if step_norm <= self.tol or predicted <= self.qp_tol * (1.0 + abs(qp_value)):
-                outcome = "converged"
-                if step_norm > 0:
-                    controls = new_controls
-                    states = _rollout(self.problem, x, controls)
-                    merit = self.merit(t, x, controls)
-                    accepted += 1
+            if self._sqp_iteration(t, x, it, res):
                 break
-            alpha = 1.0
-            trial_merit = math.inf
-            while alpha >= MIN_STEP:
-                trial = controls + alpha * du
-                trial_merit = self.merit(t, x, trial)
-                if trial_merit <= merit - ARMIJO * alpha * max(predicted, 0.0):
-                    break
-                alpha *= 0.5
-            if alpha < MIN_STEP:
-                outcome = "line_search_stalled"
-                break
-            controls = controls + alpha * du
-            states = _rollout(self.problem, x, controls)
-            merit = trial_merit
-            accepted += 1
-            self._backend.set_warm_start(res.x, res.y)
-            if alpha * step_norm <= self.tol:
-                outcome = "converged"
-                break
+        if it.last is not None:
+            self._last_z = it.last.x
+        return self._step_result(t, x, start, it, times)
 
-        if last is not None:
-            self._last_z = last.x
-        status_text = f"{self.backend_name}: {statuses[-1] if statuses else 'not solved'}"
+    def _accept(self, x: FloatArray, it: _Iterate, controls: FloatArray) -> None:
+        it.nominal = Nominal(self.cec.rollout(x, controls), controls, "given")
+        it.accepted += 1
+
+    def _sqp_iteration(self, t: int, x: FloatArray, it: _Iterate, res: QPResult) -> bool:
+        """One full-SQP iteration after a solved QP: the convergence test, then a
+        backtracking line search on the L1 merit. True when the iteration is over."""
+        assert res.x is not None
+        controls = it.nominal.controls
+        new_controls = self._controls_of(res.x)
+        if math.isnan(it.merit):
+            it.merit = self.merit(t, x, controls)
+        qp_value = self._qp.objective(res.x)
+        predicted = self._qp.objective(self._qp.point(it.nominal)) - qp_value
+        du = new_controls - controls
+        step_norm = float(np.max(np.abs(du)))
+        # Below the QP's own accuracy the predicted decrease is noise: the model cannot
+        # improve the nominal any further, which is convergence to that accuracy.
+        if step_norm <= self.tol or predicted <= self.qp_tol * (1.0 + abs(qp_value)):
+            it.outcome = "converged"
+            if step_norm > 0:
+                self._accept(x, it, new_controls)
+                it.merit = self.merit(t, x, new_controls)
+            return True
+        alpha = 1.0
+        trial_merit = math.inf
+        while alpha >= MIN_STEP:
+            trial_merit = self.merit(t, x, controls + alpha * du)
+            if trial_merit <= it.merit - ARMIJO * alpha * max(predicted, 0.0):
+                break
+            alpha *= 0.5
+        if alpha < MIN_STEP:
+            it.outcome = "line_search_stalled"
+            return True
+        self._accept(x, it, controls + alpha * du)
+        it.merit = trial_merit
+        self._backend.set_warm_start(res.x, res.y)
+        if alpha * step_norm <= self.tol:
+            it.outcome = "converged"
+            return True
+        return False
+
+    def _step_result(
+        self, t: int, x: FloatArray, start: Nominal, it: _Iterate, times: StepTimes
+    ) -> StepResult:
+        status_text = f"{self.backend_name}: {it.statuses[-1] if it.statuses else 'not solved'}"
         if self.mode == "sqp":
-            status_text += f"; sqp: {outcome}"
+            status_text += f"; sqp: {it.outcome}"
         info: dict[str, float] = {
-            "sqp_iterations": float(sqp_iter),
-            "accepted_steps": float(accepted),
+            "sqp_iterations": float(it.qp_solves),
+            "accepted_steps": float(it.accepted),
         }
-        if last is not None and last.x is not None:
-            slacks = last.x[self._layout.S]
+        if it.last is not None and it.last.x is not None:
+            slacks = it.last.x[self._layout.S]
             info["max_slack"] = float(np.max(slacks, initial=0.0))
             info["first_stage_slack"] = float(np.max(slacks[0], initial=0.0))
-        if failed and accepted == 0:
-            # The nominal is the shifted previous plan (or nothing): apply it.
-            self._plan_controls = previous
-            return fallback_result(
-                self.problem,
+        if it.failed and it.accepted == 0:
+            return self.fall_back(
+                t,
                 x,
-                previous,
                 "QP failed",
-                plan_states=states if previous is not None else None,
-                solve_time=solve_time,
-                build_time=build_time,
-                iterations=qp_iterations,
+                times,
+                iterations=it.qp_iterations,
                 solver_status=status_text,
                 info=info,
             )
-        self._plan_controls = controls
+        plan = it.nominal
+        self.keep_plan(t, plan.states, plan.controls)
         if self.mode == "sqp":
-            info["merit"] = merit if not math.isnan(merit) else self.merit(t, x, controls)
-        return StepResult(
-            control=controls[0].copy(),
-            status=Status.FALLBACK if failed else Status.OK,
-            solve_time=solve_time,
-            build_time=build_time,
-            iterations=qp_iterations,
-            plan_states=states,
-            plan_controls=controls.copy(),
-            solver_status=status_text,
-            message="a later SQP iteration's QP failed: last accepted iterate applied"
-            if failed
-            else "",
-            info=info,
+            info["merit"] = (
+                it.merit if not math.isnan(it.merit) else self.merit(t, x, plan.controls)
+            )
+        message = ""
+        if it.failed:
+            message = "a later SQP iteration's QP failed: last accepted iterate applied"
+        return times.apply(
+            StepResult(
+                control=plan.controls[0].copy(),
+                status=Status.FALLBACK if it.failed else Status.OK,
+                iterations=it.qp_iterations,
+                plan_states=plan.states,
+                plan_controls=plan.controls.copy(),
+                solver_status=status_text,
+                message=message,
+                info=info,
+            )
         )
-
-
-def _rollout(problem: Problem, x: FloatArray, controls: FloatArray) -> FloatArray:
-    """Noise-free rollout (the arithmetic of :func:`mpc_zoo.model.step`) in plain floats:
-    a numpy call per step would cost more than the QP at this size."""
-    dt = problem.dt
-    T = controls.shape[0]
-    out = np.empty((T + 1, 3))
-    px, py, th = float(x[0]), float(x[1]), float(x[2])
-    out[0] = (px, py, th)
-    for i, (v, omega) in enumerate(controls.tolist()):
-        px, py, th = px + dt * (v * math.cos(th)), py + dt * (v * math.sin(th)), th + dt * omega
-        out[i + 1] = (px, py, th)
-    return out

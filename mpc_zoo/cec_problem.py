@@ -1,0 +1,329 @@
+"""The CEC problem of :mod:`mpc_zoo.cec` as one object every solver family translates.
+
+:class:`CECProblem` is built once from ``(Problem, CECSettings)`` and holds everything the
+finite-horizon problem is made of: the horizon reference window, the state, control,
+terminal and slack weights, the obstacle margins, the map bounds, the structure of the
+dynamics' Jacobians, the symbolic (CasADi) stage and terminal costs and constraints from
+which the NLP is built, and :meth:`CECProblem.linearise`, which gives the problem
+linearised about a nominal trajectory as a :class:`LinearisedQP`. A solver family only
+translates: the NLP controller puts the symbolic pieces into its ``nlpsol``, the sparse-QP
+controller writes a :class:`LinearisedQP` into its triplets, the cvxpy controller into its
+parameters.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mpc_zoo import cec
+from mpc_zoo.model import (
+    CONTROL_DIM,
+    STATE_DIM,
+    FloatArray,
+    Problem,
+    jacobians,
+    reference_phase,
+    step,
+    step_casadi,
+)
+
+NOMINAL_SOURCES: tuple[str, ...] = ("shifted-plan", "feasible-guess", "given")
+
+
+@dataclass(frozen=True)
+class Nominal:
+    """A trajectory to linearise about (or to warm-start from): ``states`` (T+1, 3) are
+    the noise-free rollout of ``controls`` (T, 2) from the measured state."""
+
+    states: FloatArray
+    controls: FloatArray
+    source: str
+    """One of :data:`NOMINAL_SOURCES`: the previous plan shifted to this step, the
+    proportional-law guess, or given by the caller."""
+
+
+@dataclass(frozen=True)
+class JacobianStructure:
+    """Which entries of ``A = df/dx`` (3x3) and ``B = df/du`` (3x2) vary with the
+    linearisation point, and the values of the others (0 where they vary)."""
+
+    A_varies: NDArray[np.bool_]
+    A_constant: FloatArray
+    B_varies: NDArray[np.bool_]
+    B_constant: FloatArray
+
+    @property
+    def A_nonzero(self) -> NDArray[np.bool_]:
+        """The structurally nonzero entries of A."""
+        return self.A_varies | (self.A_constant != 0.0)
+
+    @property
+    def B_nonzero(self) -> NDArray[np.bool_]:
+        return self.B_varies | (self.B_constant != 0.0)
+
+
+def jacobian_structure(problem: Problem) -> JacobianStructure:
+    """The structure of the dynamics' Jacobians, read from the symbolic derivative of
+    :func:`mpc_zoo.model.step_casadi`: an entry is a structural zero, a constant, or
+    varies with the point."""
+    import casadi as ca
+
+    x = ca.SX.sym("x", STATE_DIM)
+    u = ca.SX.sym("u", CONTROL_DIM)
+    f = step_casadi(problem, x, u)
+    parts = []
+    for jacobian in (ca.jacobian(f, x), ca.jacobian(f, u)):
+        rows, cols = jacobian.shape
+        varies = np.zeros((rows, cols), dtype=bool)
+        constant = np.zeros((rows, cols))
+        for r in range(rows):
+            for c in range(cols):
+                entry = jacobian[r, c]
+                if entry.is_constant():
+                    constant[r, c] = float(ca.evalf(entry))
+                else:
+                    varies[r, c] = True
+        parts += [varies, constant]
+    return JacobianStructure(*parts)
+
+
+@dataclass(frozen=True)
+class ReferenceTerms:
+    """The reference over the horizon and its weighted forms, for one phase of it."""
+
+    references: FloatArray
+    """r_{t+1} .. r_{t+T}, shape (T, 3)."""
+    position_linear: FloatArray
+    """``-2 w_i Q r_{t+i+1}`` (T, 2): the linear term of the expanded position cost
+    ``w_i (p - r)' Q (p - r)``, for solvers that take ``1/2 z'Pz + q'z``."""
+    weighted_references: FloatArray
+    """``sqrt(w_i) r_{t+i+1}' L`` (T, 2) with ``Q = L L'``: the target of the position
+    residual ``sqrt(w_i) p' L``, for solvers that take sums of squares."""
+
+
+@dataclass(frozen=True)
+class LinearisedQP:
+    """The CEC problem linearised about a nominal trajectory ``(xb, ub)``.
+
+    In the predicted states ``x_1 .. x_T``, the controls ``u_0 .. u_{T-1}`` and the
+    obstacle slacks ``s`` (the weights are the problem's, :class:`CECProblem`)::
+
+        min  sum_i  w_i (p_{i+1} - r_{i+1})' Q (p_{i+1} - r_{i+1})
+                  + w_i q (versine_i + sine_i (th_{i+1} - thb_{i+1}))^2
+                  + gamma^i u_i' R u_i + slack_weight_i sum_j s_ij
+        s.t. x_{i+1} = offsets_i + A_i x_i + B_i u_i,   x_0 = x0
+             normals_ij' p_{i+1} + s_ij >= bounds_ij,  s >= 0
+             u_lower <= u_i <= u_upper,  map_lower <= p_{i+1} <= map_upper
+
+    The heading term is the Gauss-Newton model of the residual
+    ``sqrt(q) (1 - cos(th - alpha))``: exact, with its exact gradient, at the nominal.
+    """
+
+    t: int
+    x0: FloatArray
+    """The measured state, (3,)."""
+    nominal: Nominal
+    A: FloatArray
+    """df/dx at (xb_i, ub_i), (T, 3, 3)."""
+    B: FloatArray
+    """df/du at (xb_i, ub_i), (T, 3, 2)."""
+    nominal_next: FloatArray
+    """``f(xb_i, ub_i)``, (T, 3)."""
+    offsets: FloatArray
+    """``f(xb_i, ub_i) - A_i xb_i - B_i ub_i``, (T, 3)."""
+    reference: ReferenceTerms
+    heading_versine: FloatArray
+    """``1 - cos(thb_{i+1} - alpha_{i+1})``, (T,)."""
+    heading_sine: FloatArray
+    """``sin(thb_{i+1} - alpha_{i+1})``: the versine's derivative, (T,)."""
+    normals: FloatArray
+    """Unit normals of the obstacle half-spaces, (T, n_obs, 2)."""
+    bounds: FloatArray
+    """Offsets of the obstacle half-spaces, (T, n_obs)."""
+    map_lower: FloatArray
+    """Lower bound on every predicted position, (2,) (:func:`mpc_zoo.cec.map_bounds`)."""
+    map_upper: FloatArray
+
+
+class CECProblem:
+    """The finite-horizon CEC problem of :mod:`mpc_zoo.cec` for one problem and settings."""
+
+    def __init__(self, problem: Problem, settings: cec.CECSettings) -> None:
+        self.problem = problem
+        self.settings = settings
+        self.horizon = settings.horizon
+        self.n_obstacles = len(problem.obstacles)
+        self.weights = cec.weights(problem, settings)
+        self.discounts = self.weights.discounts
+        """gamma^i, the weight of u_i and of x_{i+1}'s stage cost, (T,)."""
+        state_weights = self.discounts.copy()
+        state_weights[-1] += self.weights.terminal_discount
+        self.state_weights = state_weights
+        """The weight w_i of x_{i+1}'s state cost, the terminal term included, (T,)."""
+        self.slack_weights = self.weights.slack_penalty * self.discounts
+        """The exact-L1 weight of each slack of x_{i+1}, (T,)."""
+        self.sqrt_q = math.sqrt(self.weights.q)
+        self.Q_factor = np.linalg.cholesky(self.weights.Q)
+        """L with Q = L L': the position residual of a sum of squares is ``p' L``."""
+        self.R_factor = np.linalg.cholesky(self.weights.R)
+        self.margins = cec.margins(problem, settings)
+        self.obstacle_centers = problem.obstacle_centers
+        self.obstacle_radii = problem.obstacle_radii
+        self.inflated_radii = self.obstacle_radii[None, :] + self.margins[:, None]
+        """Obstacle radius plus the margin of x_{i+1}, (T, n_obs)."""
+        self.u_lower = problem.u_lower
+        self.u_upper = problem.u_upper
+        self.jacobians = jacobian_structure(problem)
+        # A periodic reference: one period plus a horizon of it, flattened, gives every
+        # step's window by slicing; an aperiodic one is tabulated over the episode.
+        cycle = problem.reference_period or problem.n_steps
+        table = cec.horizon_references(problem, 0, cycle + self.horizon)
+        self._reference_table = np.ascontiguousarray(table.ravel())
+        self._reference_terms: dict[int, ReferenceTerms] = {}
+
+    # -- data --------------------------------------------------------------------------
+    def reference_parameters(self, t: int) -> FloatArray:
+        """r_{t+1} .. r_{t+T} flattened (a view, (3T,)): cec.horizon_references' values."""
+        start = STATE_DIM * (reference_phase(self.problem, t) + 1)
+        window = self._reference_table[start : start + STATE_DIM * self.horizon]
+        if window.size < STATE_DIM * self.horizon:  # aperiodic, past the tabulated episode
+            return cec.horizon_references(self.problem, t, self.horizon)[1:].ravel()
+        return window
+
+    def reference_terms(self, t: int) -> ReferenceTerms:
+        """The reference window and its weighted forms; cached per phase of the period."""
+        key = reference_phase(self.problem, t)
+        terms = self._reference_terms.get(key)
+        if terms is None:
+            refs = cec.horizon_references(self.problem, t, self.horizon)[1:]
+            w = self.state_weights
+            terms = ReferenceTerms(
+                references=refs,
+                position_linear=-2.0 * w[:, None] * (refs[:, :2] @ self.weights.Q.T),
+                weighted_references=np.sqrt(w)[:, None] * (refs[:, :2] @ self.Q_factor),
+            )
+            self._reference_terms[key] = terms
+        return terms
+
+    def map_bounds(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        return cec.map_bounds(self.problem, self.settings, x)
+
+    def objective(self, t: int, x: FloatArray, controls: FloatArray) -> float:
+        """The exact objective with the L1 obstacle penalty (:func:`mpc_zoo.cec.objective`)."""
+        return cec.objective(self.problem, self.settings, t, x, controls)
+
+    def constraint_violation(self, states: FloatArray) -> FloatArray:
+        return cec.constraint_violation(self.problem, self.settings, states)
+
+    # -- trajectories ------------------------------------------------------------------
+    def rollout(self, x: FloatArray, controls: FloatArray) -> FloatArray:
+        """Noise-free states x_0 .. x_T under ``controls``: :func:`mpc_zoo.model.step`'s
+        arithmetic in plain floats (the same numbers, tested), because a numpy call per
+        step would cost more than a whole QP solve at this size."""
+        dt = self.problem.dt
+        out = np.empty((controls.shape[0] + 1, STATE_DIM))
+        px, py, th = float(x[0]), float(x[1]), float(x[2])
+        out[0] = (px, py, th)
+        for i, (v, omega) in enumerate(np.asarray(controls).tolist()):
+            px, py, th = (
+                px + dt * (v * math.cos(th)),
+                py + dt * (v * math.sin(th)),
+                th + dt * omega,
+            )
+            out[i + 1] = (px, py, th)
+        return out
+
+    def feasible_guess(self, t: int, x: FloatArray) -> Nominal:
+        """The proportional law rolled out (:func:`mpc_zoo.cec.feasible_guess`)."""
+        states, controls = cec.feasible_guess(self.problem, self.settings, t, x)
+        return Nominal(states, controls, "feasible-guess")
+
+    # -- the linearisation -------------------------------------------------------------
+    def linearise(self, t: int, x: FloatArray, nominal: Nominal) -> LinearisedQP:
+        """The problem at step ``t`` from state ``x`` linearised about ``nominal``."""
+        states, controls = nominal.states, nominal.controls
+        xb = states[: self.horizon]
+        A, B = jacobians(self.problem, xb, controls)
+        nominal_next = step(self.problem, xb, controls)
+        offsets = (
+            nominal_next
+            - np.matmul(A, xb[:, :, None])[:, :, 0]
+            - np.matmul(B, controls[:, :, None])[:, :, 0]
+        )
+        reference = self.reference_terms(t)
+        heading_error = states[1:, 2] - reference.references[:, 2]
+        # Tangent half-spaces at the projections of the nominal points onto the inflated
+        # circles (radius + margin of that step).
+        normals, bounds = cec.obstacle_halfspaces(
+            self.obstacle_centers, self.inflated_radii, states[1:, :2]
+        )
+        lower, upper = self.map_bounds(x)
+        return LinearisedQP(
+            t=t,
+            x0=x,
+            nominal=nominal,
+            A=A,
+            B=B,
+            nominal_next=nominal_next,
+            offsets=offsets,
+            reference=reference,
+            heading_versine=1.0 - np.cos(heading_error),
+            heading_sine=np.sin(heading_error),
+            normals=normals,
+            bounds=bounds,
+            map_lower=lower,
+            map_upper=upper,
+        )
+
+    # -- the symbolic problem (CasADi) -------------------------------------------------
+    def state_cost_symbolic(self, x: Any, r: Any) -> Any:
+        """``p~' Q p~ + q (1 - cos(theta - alpha))^2`` of a predicted state against its
+        reference; smooth and 2 pi periodic in the heading, which needs no wrapping."""
+        import casadi as ca
+
+        dp = x[:2] - r[:2]
+        return (
+            ca.bilin(ca.DM(self.weights.Q), dp, dp)
+            + self.weights.q * (1.0 - ca.cos(x[2] - r[2])) ** 2
+        )
+
+    def control_cost_symbolic(self, i: int, u: Any) -> Any:
+        """The discounted control cost ``gamma^i u_i' R u_i``."""
+        import casadi as ca
+
+        return self.weights.gamma**i * ca.bilin(ca.DM(self.weights.R), u, u)
+
+    def stage_state_cost_symbolic(self, i: int, x: Any, slacks: Any, r: Any) -> Any:
+        """The discounted cost of the predicted state x_{i+1} (against r_{t+i+1}) and the
+        exact-L1 penalty on its obstacle slacks."""
+        import casadi as ca
+
+        state = self.state_cost_symbolic(x, r)
+        return self.weights.gamma**i * (state + self.weights.slack_penalty * ca.sum1(slacks))
+
+    def terminal_cost_symbolic(self, x: Any, r: Any) -> Any | None:
+        """The terminal term on x_T, or None when its weight is zero."""
+        if self.weights.terminal_discount <= 0.0:
+            return None
+        return self.weights.terminal_discount * self.state_cost_symbolic(x, r)
+
+    def dynamics_gap_symbolic(self, x: Any, u: Any, x_next: Any) -> Any:
+        """``x_{i+1} - f(x_i, u_i)``, zero on a feasible trajectory."""
+        return x_next - step_casadi(self.problem, x, u)
+
+    def obstacle_constraints_symbolic(self, i: int, x: Any, slacks: Any) -> list[Any]:
+        """One expression per obstacle, ``>= 0`` where x_{i+1} (softened by its slack)
+        keeps the obstacle's margin: ``||p - c_j|| + s_j - (r_j + margin_i)``."""
+        import casadi as ca
+
+        centers, radii = self.obstacle_centers, self.obstacle_radii
+        rows = []
+        for j in range(self.n_obstacles):
+            dist = ca.sqrt((x[0] - centers[j, 0]) ** 2 + (x[1] - centers[j, 1]) ** 2)
+            rows.append(dist + slacks[j] - (radii[j] + self.margins[i]))
+        return rows
