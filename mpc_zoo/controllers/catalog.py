@@ -1,7 +1,10 @@
-"""The built-in controllers, in the order studies list them.
+"""The built-in controllers, one entry per registered name, in the order studies list them.
 
-One entry per registered name. Each method's module owns its own entries below, so
-adding a backend touches only its block.
+A controller on a new solver is its module (for a CEC controller, a
+:class:`~mpc_zoo.controllers.planning.PlanningController` that translates the shared
+:class:`~mpc_zoo.cec_problem.CECProblem`) and one entry here, or a
+:func:`~mpc_zoo.controllers.registry.register` call of the user's own. An entry's
+``settings`` name its preset when it needs another than its family's default ("tuned").
 """
 
 from __future__ import annotations
