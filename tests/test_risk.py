@@ -226,3 +226,50 @@ def test_gpi_margin_rules_and_their_cache_keys() -> None:
     assert np.all(wider >= narrower) and wider.sum() > narrower.sum()
     with pytest.raises(ValueError, match=r"^margin_rule must"):
         gpi.resolve_settings("tiny", margin_rule="sigma")
+
+
+# -- in closed loop: a state pushed inside the tightened set recovers -------------------------
+RECOVERY_CONTROLLERS = ("nlp-fatrop", "rti-osqp", "ltv-osqp")
+PLANTED_CLEARANCE_M = 0.06
+
+
+def _pushed_episode(name: str, push_at: int, settings: dict[str, object]) -> list[float]:
+    """Noise-free closed loop to ``push_at``, a push that leaves the robot 6 cm from the
+    nearest obstacle (heading kept), then ten more steps: the clearances after the push."""
+    import mpc_zoo.controllers as controllers
+    from mpc_zoo.model import obstacle_distances
+
+    problem = Problem()
+    controller = controllers.make(name, problem=problem, **settings)
+    controller.reset(seed=0, problem=problem)
+    x = problem.x0_array.copy()
+    for t in range(push_at):
+        x = step(problem, x, controller.step(t, x).control)
+    distances = obstacle_distances(problem, x[None, :2])[0]
+    j = int(np.argmin(distances))
+    centre = problem.obstacle_centers[j]
+    outward = (x[:2] - centre) / np.linalg.norm(x[:2] - centre)
+    x[:2] = centre + outward * (problem.obstacle_radii[j] + PLANTED_CLEARANCE_M)
+    clearances = [PLANTED_CLEARANCE_M]
+    for t in range(push_at, push_at + 10):
+        x = step(problem, x, controller.step(t, x).control)
+        clearances.append(float(obstacle_distances(problem, x[None, :2])[0, j]))
+    return clearances
+
+
+@pytest.mark.parametrize("name", RECOVERY_CONTROLLERS)
+@pytest.mark.parametrize("push_at", [8, 56])  # at C2's corner (facing it), past C1 (side-on)
+def test_a_state_pushed_inside_the_margin_recovers(name: str, push_at: int) -> None:
+    """Where the reference runs C2's corner the robot faces the obstacle and must turn
+    before it can leave, so it may hold its ground while turning, but never longer than a
+    half turn takes (pi / (omega_max dt) = 6.3 steps), never closer, and it then leaves."""
+    import mpc_zoo.controllers as controllers
+
+    if name not in controllers.available():
+        pytest.skip(f"{name} is not installed")
+    clearances = np.array(_pushed_episode(name, push_at, {}))
+    assert np.all(clearances >= PLANTED_CLEARANCE_M - 1e-3), clearances  # QP tolerances
+    stage_one = 4.0 * Problem().sigma[0]  # the default margin of x_1
+    left_at = int(np.argmax(clearances > stage_one - 1e-6))
+    assert clearances[left_at] > stage_one - 1e-6 and left_at <= 7, clearances
+    assert clearances[-1] > PLANTED_CLEARANCE_M + 0.2, clearances
