@@ -10,9 +10,11 @@ its family, never from its position in one figure's list.
 - :mod:`studies.plots.style`: the styles, rc settings, map scene and saving;
 - :mod:`studies.plots.paths`: trajectories (overview and grid) and the GIF;
 - :mod:`studies.plots.errors`: position error over time, per family;
-- :mod:`studies.plots.compute`: time distributions and error against step time.
+- :mod:`studies.plots.compute`: time distributions and error against step time;
+- :mod:`studies.plots.breakdown`: where a step's time goes (solver, fill, rest).
 """
 
+from studies.plots.breakdown import BREAKDOWN_PARTS, breakdown_rows, plot_time_breakdown
 from studies.plots.compute import CLUSTER_RATIO, plot_error_vs_time, plot_time_distributions
 from studies.plots.errors import plot_position_error
 from studies.plots.paths import (
@@ -39,6 +41,7 @@ from studies.plots.style import (
 )
 
 __all__ = [
+    "BREAKDOWN_PARTS",
     "CLUSTER_RATIO",
     "FAMILY_LINESTYLES",
     "FORMATS",
@@ -49,12 +52,14 @@ __all__ = [
     "TIME_FLOOR_S",
     "SeriesStyle",
     "animate_rollout",
+    "breakdown_rows",
     "controller_style",
     "draw_scene",
     "family_of",
     "family_representatives",
     "plot_error_vs_time",
     "plot_position_error",
+    "plot_time_breakdown",
     "plot_time_distributions",
     "plot_trajectories",
     "plot_trajectory_grid",

@@ -43,6 +43,11 @@ SUMMARY_COLUMNS: dict[str, str] = {
     "solve_time_max": "float64",
     "solver_reported_time_median": "float64",
     "build_time_median": "float64",
+    # where a warm step's time goes (pooled medians, see step_breakdown)
+    "breakdown_solve_median": "float64",
+    "breakdown_build_median": "float64",
+    "breakdown_rest_median": "float64",
+    "breakdown_negative_rest_steps": "float64",
     "iterations_mean": "float64",
     "iterations_std": "float64",
     "setup_time_mean": "float64",
@@ -75,6 +80,52 @@ def _pooled(steps: pd.DataFrame, column: str, warm_only: bool) -> dict[str, floa
         "median": float(np.median(values)),
         "p95": float(np.percentile(values, 95)),
         "max": float(values.max()),
+    }
+
+
+REST_TOLERANCE_S = 1e-9
+REST_TOLERANCE_REL = 1e-6
+"""A step's rest below ``-(REST_TOLERANCE_S + REST_TOLERANCE_REL * step)`` is counted as
+negative. Build and solve are nested spans on the step's clock, so only rounding may make
+their sum exceed the step: the step table stores float32 (6e-8 relative), far inside
+this; a span that is not nested (a solver's own clock) is off by far more."""
+
+BREAKDOWN_PARTS: tuple[str, ...] = ("solve", "build", "rest")
+"""A step's three parts: the solver call, the problem's fill/update, and the rest."""
+
+
+def rest_time(steps: pd.DataFrame) -> np.ndarray:
+    """Each step's rest, ``step - solve - build`` in seconds (Python overhead), unclipped:
+    negative only where the spans are not nested, a timing bug."""
+    return (
+        steps["step_time"].to_numpy(dtype=float)
+        - steps["solve_time"].to_numpy(dtype=float)
+        - steps["build_time"].to_numpy(dtype=float)
+    )
+
+
+def step_breakdown(steps: pd.DataFrame | None) -> dict[str, float]:
+    """Pooled medians over the warm steps (t >= 1) of solve, build and rest time [s], the
+    rest clipped at 0, and the number of steps whose rest was negative (counted, not
+    hidden: a nonzero count is a timing bug). NaN (not measured) without a step table
+    holding the three times, or without a warm step."""
+    needed = {"t", "step_time", "solve_time", "build_time"}
+    warm = steps[steps["t"] > 0] if steps is not None and needed <= set(steps.columns) else None
+    if warm is None or warm.empty:
+        return {
+            **{f"breakdown_{part}_median": math.nan for part in BREAKDOWN_PARTS},
+            "breakdown_negative_rest_steps": math.nan,
+        }
+    rest = rest_time(warm)
+    tolerance = REST_TOLERANCE_S + REST_TOLERANCE_REL * warm["step_time"].to_numpy(dtype=float)
+    parts = {
+        "solve": warm["solve_time"].to_numpy(dtype=float),
+        "build": warm["build_time"].to_numpy(dtype=float),
+        "rest": np.clip(rest, 0.0, None),
+    }
+    return {
+        **{f"breakdown_{part}_median": float(np.median(parts[part])) for part in BREAKDOWN_PARTS},
+        "breakdown_negative_rest_steps": float(np.count_nonzero(rest < -tolerance)),
     }
 
 
@@ -153,6 +204,7 @@ def summarise(
             else math.nan
         )
         row["build_time_median"] = stat("build_time_median", "median")
+        row.update(step_breakdown(mine))
         row["iterations_mean"] = stat("iterations_mean", "mean")
         row["iterations_std"] = stat("iterations_mean", "std")
         row["setup_time_mean"] = stat("setup_time", "mean")
