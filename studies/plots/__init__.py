@@ -14,7 +14,7 @@ its family, never from its position in one figure's list.
 - :mod:`studies.plots.breakdown`: where a step's time goes (solver, fill, rest).
 """
 
-from studies.plots.breakdown import BREAKDOWN_PARTS, breakdown_rows, plot_time_breakdown
+from studies.plots.breakdown import PART_LABELS, plot_time_breakdown
 from studies.plots.compute import CLUSTER_RATIO, plot_error_vs_time, plot_time_distributions
 from studies.plots.errors import plot_position_error
 from studies.plots.paths import (
@@ -41,18 +41,17 @@ from studies.plots.style import (
 )
 
 __all__ = [
-    "BREAKDOWN_PARTS",
     "CLUSTER_RATIO",
     "FAMILY_LINESTYLES",
     "FORMATS",
     "MARKER_SHAPES",
     "PALETTE",
+    "PART_LABELS",
     "SETTING_UNITS",
     "STYLE",
     "TIME_FLOOR_S",
     "SeriesStyle",
     "animate_rollout",
-    "breakdown_rows",
     "controller_style",
     "draw_scene",
     "family_of",

@@ -1,6 +1,6 @@
 """Where a step's time goes: one stacked bar per controller, solver, problem fill/update and
 the rest (Python overhead), from the summary's pooled medians
-(:func:`studies.runner.summary.step_breakdown`).
+(:func:`studies.runner.summary.time_breakdown`).
 
 Step times span three decades (the baseline and GPI about 0.02-0.05 ms, the cvxpy LTV QP
 a few ms), and a stacked bar cannot be drawn on a log axis without distorting its parts.
@@ -28,60 +28,17 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 from studies.plots.style import STYLE, controller_style, save
+from studies.runner.summary import BREAKDOWN_PARTS, time_breakdown
 
-BREAKDOWN_PARTS: tuple[tuple[str, str], ...] = (
-    ("solve", "solver"),
-    ("build", "problem fill/update"),
-    ("rest", "rest (Python overhead)"),
-)
-"""The parts of a step in the order they are stacked: the summary's column key
-(``breakdown_<key>_median``) and the legend's words."""
+PART_LABELS: dict[str, str] = {
+    "solve": "solver",
+    "build": "problem fill/update",
+    "rest": "rest (Python overhead)",
+}
+"""The legend's words for each part of :data:`BREAKDOWN_PARTS`, in stacking order."""
 
 SHARE_LABEL_MIN = 0.12
 """A share is written inside its segment when it is at least this large."""
-
-
-def breakdown_rows(summary: pd.DataFrame, order: Sequence[str] | None = None) -> pd.DataFrame:
-    """Per controller with a measured breakdown: the three parts and their sum in ms, each
-    part's share of the sum, the median step in ms and the negative-rest count.
-
-    The parts are medians over the pooled warm steps, so their sum is close to, but not
-    the same as, the median step (``step_ms``); the shares are of the sum, so that they
-    add up to 1."""
-    names = [n for n in (order if order is not None else summary.index) if n in summary.index]
-    rows = []
-    for name in names:
-        row = summary.loc[name]
-        parts = {
-            key: float(row.get(f"breakdown_{key}_median", math.nan)) * 1e3
-            for key, _ in BREAKDOWN_PARTS
-        }
-        if not all(math.isfinite(v) for v in parts.values()):
-            continue
-        total = sum(parts.values())
-        shares = {
-            f"{key}_share": parts[key] / total if total > 0 else math.nan
-            for key, _ in BREAKDOWN_PARTS
-        }
-        rows.append(
-            {
-                "controller": str(name),
-                **{f"{key}_ms": value for key, value in parts.items()},
-                "total_ms": total,
-                **shares,
-                "step_ms": float(row.get("step_time_median", math.nan)) * 1e3,
-                "negative_rest_steps": float(row.get("breakdown_negative_rest_steps", math.nan)),
-            }
-        )
-    columns = [
-        "controller",
-        *(f"{key}_ms" for key, _ in BREAKDOWN_PARTS),
-        "total_ms",
-        *(f"{key}_share" for key, _ in BREAKDOWN_PARTS),
-        "step_ms",
-        "negative_rest_steps",
-    ]
-    return pd.DataFrame(rows, columns=columns).set_index("controller")
 
 
 def _part_style(color: str, part: str) -> dict[str, Any]:
@@ -102,7 +59,7 @@ def _stack(ax: Axes, rows: pd.DataFrame, column_suffix: str, scale: float) -> No
     for position, (name, row) in enumerate(rows.iterrows()):
         color = controller_style(str(name)).color
         left = 0.0
-        for key, _ in BREAKDOWN_PARTS:
+        for key in BREAKDOWN_PARTS:
             width = float(row[f"{key}_{column_suffix}"]) * scale
             if not math.isfinite(width):
                 continue
@@ -124,7 +81,7 @@ def _stack(ax: Axes, rows: pd.DataFrame, column_suffix: str, scale: float) -> No
 def _legend_handles() -> list[Patch | Line2D]:
     grey = "0.35"
     handles: list[Patch | Line2D] = [
-        Patch(label=label, lw=0.8, **_part_style(grey, key)) for key, label in BREAKDOWN_PARTS
+        Patch(label=label, lw=0.8, **_part_style(grey, key)) for key, label in PART_LABELS.items()
     ]
     step = "median step (the parts' medians need not add up to it)"
     handles.append(Line2D([], [], color="k", marker="|", ms=9, mew=1.4, ls="none", label=step))
@@ -141,7 +98,7 @@ def plot_time_breakdown(
     step, in ms (left, with the median step marked and written beside the bar) and as
     shares of their sum (right). Controllers without a measured breakdown are named in a
     note, and so is every controller with steps whose rest was negative."""
-    rows = breakdown_rows(summary, order)
+    rows = time_breakdown(summary, order)
     names = list(rows.index)
     with plt.rc_context(STYLE):
         fig, axes = plt.subplots(

@@ -3,8 +3,9 @@
 The header states what made the numbers (mpc_zoo version, git commit, the command line)
 and where (date, machine, Python, every solver library's version); then the settings, the
 accuracy table with the noise floor of ``docs/problem.md`` as a reference line and the
-baseline's course-error reproduction check, compute (with each controller's one-off setup),
-reliability and the figures. Each section is one function; :func:`write_report` joins them.
+baseline's course-error reproduction check, compute (with where each step's time goes and
+each controller's one-off setup), reliability and the figures. Each section is one
+function; :func:`write_report` joins them.
 
 A value that was not measured (no peak memory recorded, no solver iterations, a single
 seed's spread) is a dash, never 0.
@@ -36,10 +37,13 @@ from studies.report.provenance import (
     qpsolvers_backends,
 )
 from studies.report.sections import (
+    BREAKDOWN_FIGURE,
     COURSE_REFERENCE,
     NOISE_MODE_SENTENCES,
     PROBLEM_DOC,
     accuracy_section,
+    breakdown_lines,
+    breakdown_table,
     compute_section,
     figures_section,
     header_section,
@@ -56,6 +60,7 @@ from studies.report.tables import (
 )
 
 __all__ = [
+    "BREAKDOWN_FIGURE",
     "COURSE_REFERENCE",
     "LIBRARIES",
     "NOISE_MODE_SENTENCES",
@@ -64,6 +69,8 @@ __all__ = [
     "Provenance",
     "accuracy_section",
     "accuracy_table",
+    "breakdown_lines",
+    "breakdown_table",
     "command_text",
     "compute_section",
     "compute_table",
@@ -106,7 +113,9 @@ def write_report(
 
     ``command_line`` is the ``sys.argv`` that started the study; ``noise_mode`` the mode
     the runs used (its meaning becomes the first settings line); ``made_by`` overrides the
-    provenance found from ``command_line`` and the checkout (tests pass a fixed one)."""
+    provenance found from ``command_line`` and the checkout (tests pass a fixed one). A
+    figure captioned :data:`BREAKDOWN_FIGURE` is shown in the compute section, beside the
+    time breakdown's table; the others under Figures."""
     env = dict(env or environment())
     made_by = made_by or provenance(command_line)
     floor = 0.0 if noise_off or noise_mode == "off" else noise_floor(problem) * noise_scale
@@ -114,9 +123,9 @@ def write_report(
         *header_section(title, env, made_by, elapsed_s),
         *settings_section(config_lines, controller_info, noise_mode),
         *accuracy_section(summary, problem, floor, reproduction),
-        *compute_section(summary, controller_info),
+        *compute_section(summary, controller_info, figures.get(BREAKDOWN_FIGURE), path.parent),
         *reliability_section(summary, runs),
-        *figures_section(figures, path.parent),
+        *figures_section({k: v for k, v in figures.items() if k != BREAKDOWN_FIGURE}, path.parent),
     ]
     with replaced_atomically(path) as tmp:
         tmp.write_text("\n".join(lines), encoding="utf-8")

@@ -17,11 +17,19 @@ from studies.report.tables import (
     NOT_MEASURED,
     accuracy_table,
     compute_table,
+    format_count,
+    format_ms,
     format_number,
+    format_percent,
     format_positive,
     markdown_table,
     reliability_table,
 )
+from studies.runner.summary import time_breakdown
+
+BREAKDOWN_FIGURE = "Where each step's time goes"
+"""The caption of the stacked-bar figure of the time breakdown: a figure under this caption
+is shown in the compute section, beside its table, rather than among the figures."""
 
 COURSE_REFERENCE = (144.41, 45.18)
 """docs/problem.md: baseline-p in the course loop with seed 10 (error_trans, error_rot)."""
@@ -264,10 +272,93 @@ def _setup_details(controller_info: Mapping[str, Mapping[str, Any]]) -> list[str
     ]
 
 
-def compute_section(
-    summary: pd.DataFrame, controller_info: Mapping[str, Mapping[str, Any]]
+BREAKDOWN_HEADER = (
+    "controller",
+    "step median [ms]",
+    "solver [ms]",
+    "fill/update [ms]",
+    "rest [ms]",
+    "solver share",
+    "fill/update share",
+    "rest share",
+    "steps with rest < 0",
+)
+
+
+def _part_cells(milliseconds: float, share: float, absent_as_dash: bool) -> tuple[str, str]:
+    if absent_as_dash and not milliseconds > 0:  # 0: the controller has no such part
+        return NOT_MEASURED, NOT_MEASURED
+    return f"{milliseconds:.3g}", format_percent(share, 0)
+
+
+def breakdown_table(summary: pd.DataFrame) -> str | None:
+    """Median solver, fill/update and rest time per warm step and their shares, one row
+    per controller with a measured breakdown; None when none has one (a summary without
+    the per-step table). A dash: the controller has no solver or no per-step fill."""
+    rows = []
+    for name, row in time_breakdown(summary).iterrows():
+        solve = _part_cells(row["solve_ms"], row["solve_share"], absent_as_dash=True)
+        build = _part_cells(row["build_ms"], row["build_share"], absent_as_dash=True)
+        rest = _part_cells(row["rest_ms"], row["rest_share"], absent_as_dash=False)
+        negative = row["negative_rest_steps"]
+        rows.append(
+            [
+                f"`{name}`",
+                format_ms(row["step_ms"] / 1e3),
+                solve[0],
+                build[0],
+                rest[0],
+                solve[1],
+                build[1],
+                rest[1],
+                format_count(negative) + (" **(timing bug)**" if negative > 0 else ""),
+            ]
+        )
+    return markdown_table(BREAKDOWN_HEADER, rows) if rows else None
+
+
+def breakdown_lines(
+    summary: pd.DataFrame, figure: Path | None = None, report_dir: Path | None = None
 ) -> list[str]:
-    """Step, solve and build times, iterations, setup and memory; the one-off setup."""
+    """The time breakdown's subsection: its table, the steps with a negative rest named,
+    and the stacked-bar figure when there is one."""
+    table = breakdown_table(summary)
+    if table is None:
+        return []
+    lines = [
+        "### Where each step's time goes",
+        "",
+        "Each warm step split into the solver call, the problem's fill/update and the rest "
+        "(step - solver - fill: Python overhead such as argument checks, conversions and "
+        "the plan's bookkeeping). Medians over every warm step of every successful run, so "
+        "the three need not add up to the median step; the shares are of their sum. The "
+        "rest is clipped at 0: build and solve are nested spans of the step on one clock, so "
+        "a step whose rest is negative is a timing bug, counted in the last column.",
+        "",
+        table,
+        "",
+    ]
+    rows = time_breakdown(summary)
+    negative = rows[rows["negative_rest_steps"] > 0]
+    if not negative.empty:
+        names = ", ".join(
+            f"`{name}` ({int(count)})" for name, count in negative["negative_rest_steps"].items()
+        )
+        lines += [f"**Timing bug: steps whose solver and fill exceed the step**: {names}.", ""]
+    if figure is not None:
+        heading = "#### One stacked bar per controller"
+        lines += _figure_lines(BREAKDOWN_FIGURE, figure, report_dir or Path("."), heading)
+    return lines
+
+
+def compute_section(
+    summary: pd.DataFrame,
+    controller_info: Mapping[str, Mapping[str, Any]],
+    breakdown_figure: Path | None = None,
+    report_dir: Path | None = None,
+) -> list[str]:
+    """Step, solve and build times, iterations, setup and memory; where a step's time goes
+    (with its figure, linked relative to ``report_dir``); the one-off setup."""
     lines = [
         "## Compute",
         "",
@@ -284,6 +375,7 @@ def compute_section(
         "",
         compute_table(summary),
         "",
+        *breakdown_lines(summary, breakdown_figure, report_dir),
     ]
     cold = _cold_setup_rows(controller_info)
     if cold:
@@ -318,8 +410,16 @@ def figures_section(figures: Mapping[str, Path], report_dir: Path) -> list[str]:
         return []
     lines = ["## Figures", ""]
     for caption, figure in figures.items():
-        rel_path = os.path.relpath(figure, report_dir)
-        pdf = Path(figure).with_suffix(".pdf")
-        extra = f" ([PDF]({os.path.relpath(pdf, report_dir)}))" if pdf.exists() else ""
-        lines += [f"### {caption}{extra}", "", f"![{caption}]({rel_path})", ""]
+        lines += _figure_lines(caption, figure, report_dir)
     return lines
+
+
+def _figure_lines(
+    caption: str, figure: Path, report_dir: Path, heading: str | None = None
+) -> list[str]:
+    """A figure's heading (default ``### caption``; with its PDF where written) and image,
+    linked relative to the report."""
+    rel_path = os.path.relpath(figure, report_dir)
+    pdf = Path(figure).with_suffix(".pdf")
+    extra = f" ([PDF]({os.path.relpath(pdf, report_dir)}))" if pdf.exists() else ""
+    return [f"{heading or '### ' + caption}{extra}", "", f"![{caption}]({rel_path})", ""]

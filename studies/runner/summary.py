@@ -220,3 +220,46 @@ def summarise(
     for column, dtype in SUMMARY_COLUMNS.items():
         frame[column] = frame[column].astype(dtype)
     return frame.set_index(by)
+
+
+def time_breakdown(summary: pd.DataFrame, order: Sequence[str] | None = None) -> pd.DataFrame:
+    """The breakdown of :func:`summarise`'s table, one row per controller with one measured
+    (in ``order``, default the summary's): the three parts and their sum in ms, each
+    part's share of the sum, the median step in ms and the negative-rest count.
+
+    The parts are medians over the pooled warm steps, so their sum is close to, but not
+    the same as, the median step (``step_ms``); the shares are of the sum, so that they
+    add up to 1."""
+    names = [n for n in (order if order is not None else summary.index) if n in summary.index]
+    rows = []
+    for name in names:
+        row = summary.loc[name]
+        parts = {
+            key: float(row.get(f"breakdown_{key}_median", math.nan)) * 1e3
+            for key in BREAKDOWN_PARTS
+        }
+        if not all(math.isfinite(v) for v in parts.values()):
+            continue
+        total = sum(parts.values())
+        shares = {
+            f"{key}_share": parts[key] / total if total > 0 else math.nan for key in BREAKDOWN_PARTS
+        }
+        rows.append(
+            {
+                "controller": str(name),
+                **{f"{key}_ms": value for key, value in parts.items()},
+                "total_ms": total,
+                **shares,
+                "step_ms": float(row.get("step_time_median", math.nan)) * 1e3,
+                "negative_rest_steps": float(row.get("breakdown_negative_rest_steps", math.nan)),
+            }
+        )
+    columns = [
+        "controller",
+        *(f"{key}_ms" for key in BREAKDOWN_PARTS),
+        "total_ms",
+        *(f"{key}_share" for key in BREAKDOWN_PARTS),
+        "step_ms",
+        "negative_rest_steps",
+    ]
+    return pd.DataFrame(rows, columns=columns).set_index("controller")
