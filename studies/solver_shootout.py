@@ -50,7 +50,7 @@ from studies.cli import (
     seeds_from_arg,
     split_names,
 )
-from studies.report import course_reproduction, environment, write_report
+from studies.report import BREAKDOWN_FIGURE, course_reproduction, environment, write_report
 from studies.runner import (
     SCENARIOS,
     RunStore,
@@ -257,6 +257,7 @@ def write_outputs(
         figures["Step and solve time distributions"] = plots.plot_time_distributions(
             ok_steps, out_dir, order=order, stem="step_times"
         )[0]
+        figures[BREAKDOWN_FIGURE] = plots.plot_time_breakdown(summary, out_dir, order=order)[0]
         floor = 0.0 if noise_off else noise_floor(problem) * scen.noise_scale
         figures["Aligned error against median step time"] = plots.plot_error_vs_time(
             result.runs, summary, out_dir, floor=floor, stem="error_vs_time"
