@@ -50,6 +50,7 @@ from mpc_zoo.controllers.peers.common import (
     PeerSolveError,
 )
 from mpc_zoo.controllers.planning import StepTimes
+from mpc_zoo.controllers.sqp import DEFAULT_QP_TOL
 from mpc_zoo.model import CONTROL_DIM, STATE_DIM, FloatArray, Problem
 
 MODES: dict[str, str] = {"rti": "SQP_RTI", "sqp": "SQP"}
@@ -203,6 +204,8 @@ class AcadosController(PeerController):
             "max_iter": self.max_iter,
             "globalization": self.globalization,
             "tol": PEER_TOLERANCE,
+            # The QP tolerance of the project's counterpart (rti-osqp, sqp-osqp).
+            "qp_tol": DEFAULT_QP_TOL[(self.mode, "osqp")],
             "packages": list(acados_env.ACADOS_PACKAGES),
             "worker_build": acados_worker.BUILD_VERSION,
         }
@@ -255,17 +258,21 @@ class AcadosController(PeerController):
         with times.solving():
             reply = self._worker.call(request)
         self._new_episode = False
-        code = int(reply[0]) if np.isfinite(reply[0]) else -1
+        header = dict(zip(acados_worker.REPLY_HEADER, reply.tolist(), strict=False))
+        h = len(acados_worker.REPLY_HEADER)
+        code = int(header["status"]) if np.isfinite(header["status"]) else -1
         status = ACADOS_STATUS.get(code, f"acados status {code}")
-        iterations = int(reply[1]) if np.isfinite(reply[1]) else -1
-        if np.isfinite(reply[2]):
-            times.add_reported(float(reply[2]))
+        # QP iterations, as the project's rti/sqp controllers count theirs.
+        iterations = int(header["qp_iterations"]) if np.isfinite(header["qp_iterations"]) else -1
+        if np.isfinite(header["time_tot"]):
+            times.add_reported(header["time_tot"])
         if code != 0:
             raise PeerSolveError(status, status, iterations)
         return PeerSolution(
-            states=reply[4 : 4 + n].reshape(T + 1, STATE_DIM),
-            controls=reply[4 + n :].reshape(T, CONTROL_DIM),
+            states=reply[h : h + n].reshape(T + 1, STATE_DIM),
+            controls=reply[h + n :].reshape(T, CONTROL_DIM),
             status=status,
             iterations=iterations,
-            cost=float(reply[3]),
+            cost=header["cost"],
+            info={"sqp_iterations": header["sqp_iterations"]},
         )

@@ -34,10 +34,12 @@ import numpy as np
 
 STATE_DIM = 3
 CONTROL_DIM = 2
-BUILD_VERSION = 2
+BUILD_VERSION = 5
 """Part of the build cache's key: bump it when the generated solver changes."""
-INACTIVE_BOUND = 1e9
-"""A bound that never binds (acados takes no infinite bounds on nonlinear constraints)."""
+INACTIVE_BOUND = 1e2
+"""A bound that never binds: distances and positions on a map a few metres across stay far
+inside it. acados takes no infinite bounds on nonlinear constraints, and a huge finite one
+is no better for an interior point's scaling."""
 
 
 def request_size(horizon: int) -> int:
@@ -47,10 +49,15 @@ def request_size(horizon: int) -> int:
     return STATE_DIM + 2 * STATE_DIM * (horizon + 1) + 4 + CONTROL_DIM * horizon + 1
 
 
+REPLY_HEADER: tuple[str, ...] = ("status", "sqp_iterations", "qp_iterations", "time_tot", "cost")
+"""The first entries of a step reply: acados' status, its SQP iterations, the QP
+iterations summed over them, its total time (s) and its cost."""
+
+
 def reply_size(horizon: int) -> int:
-    """float64 entries of a step reply: status, iterations, acados' total time (s),
-    acados' cost, states x_0 .. x_T, controls u_0 .. u_{T-1}."""
-    return 4 + STATE_DIM * (horizon + 1) + CONTROL_DIM * horizon
+    """float64 entries of a step reply: :data:`REPLY_HEADER`, then the planned states
+    x_0 .. x_T and controls u_0 .. u_{T-1}."""
+    return len(REPLY_HEADER) + STATE_DIM * (horizon + 1) + CONTROL_DIM * horizon
 
 
 def _load_acados(root: Path) -> None:
@@ -167,14 +174,22 @@ class Solver:
                 solver.constraints_set(k, "ubx", upper)
         status = solver.solve()
         reply = np.empty(reply_size(T))
-        reply[0] = status
-        reply[1] = _scalar(solver.get_stats("sqp_iter"))
-        reply[2] = _scalar(solver.get_stats("time_tot"))
-        reply[3] = _scalar(solver.get_cost())
+        sqp_iterations = int(_scalar(solver.get_stats("sqp_iter")))
+        # qp_iter holds one entry per SQP iteration, after a leading 0.
+        qp_iterations = np.asarray(solver.get_stats("qp_iter"), dtype=float).ravel()
+        header = (
+            status,
+            sqp_iterations,
+            float(np.sum(qp_iterations[1 : sqp_iterations + 1])),
+            _scalar(solver.get_stats("time_tot")),
+            _scalar(solver.get_cost()),
+        )
+        h = len(REPLY_HEADER)
+        reply[:h] = header
         states = np.array([solver.get(k, "x") for k in range(T + 1)])
         controls = np.array([solver.get(k, "u") for k in range(T)])
-        reply[4 : 4 + n] = states.ravel()
-        reply[4 + n :] = controls.ravel()
+        reply[h : h + n] = states.ravel()
+        reply[h + n :] = controls.ravel()
         return reply
 
 
@@ -255,6 +270,11 @@ def build_solver(setup: dict[str, Any]) -> tuple[Any, float]:
     options.qp_solver = "PARTIAL_CONDENSING_HPIPM"
     options.hessian_approx = "GAUSS_NEWTON"
     options.print_level = 0
+    # HPIPM's own default tolerances are so tight that it stopped at its 50-iteration
+    # limit in nearly every QP here; the setup gives those of the project's counterpart.
+    qp_tol = float(setup["qp_tol"])
+    options.qp_solver_tol_stat = options.qp_solver_tol_eq = qp_tol
+    options.qp_solver_tol_ineq = options.qp_solver_tol_comp = qp_tol
     if setup["nlp_solver_type"] == "SQP":
         options.globalization = setup.get("globalization", "FIXED_STEP")
         options.nlp_solver_max_iter = int(setup["max_iter"])

@@ -11,7 +11,7 @@ belong to ``x_{i+1}``, the terminal term folded into the last state weight.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
@@ -42,6 +42,8 @@ class PeerSolution:
     iterations: int = -1
     cost: float | None = None
     """The toolkit's own objective value (its formulation, not the shared one)."""
+    info: dict[str, float] = field(default_factory=dict)
+    """Further figures for the step's ``info``."""
 
 
 class PeerSolveError(RuntimeError):
@@ -136,7 +138,7 @@ class PeerController(PlanningController):
         # states and its dynamics, which the rollout closes. The gap is reported: for a
         # converged solve it shows that the toolkit's model is the project's.
         states = self.cec.rollout(x, controls)
-        info = {"dynamics_gap": float(np.max(np.abs(toolkit_states - states)))}
+        info = {**solution.info, "dynamics_gap": float(np.max(np.abs(toolkit_states - states)))}
         if solution.cost is not None:
             info["cost"] = solution.cost
         self.keep_plan(t, states, controls)

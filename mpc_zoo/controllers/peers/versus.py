@@ -1,0 +1,151 @@
+"""Each peer toolkit next to the project's controller of the same method, in one run.
+
+Pairs (peer, project): do-mpc and rockit with IPOPT against ``nlp-ipopt``, rockit with
+FATROP against ``nlp-fatrop``, acados SQP_RTI against ``rti-osqp`` and acados SQP against
+``sqp-osqp``. Timing: full episodes at one seed (10 by default), ``repeats`` per
+controller, run round-robin over all the controllers so that the machine's slow spells
+hit all alike; the median step time pools every step but each episode's first (cold)
+one. Accuracy: the aligned tracking error over ``accuracy_seeds`` (one episode each).
+Ratios are project / peer (below 1: the project is faster). Targets from the issue that
+asked for this comparison: ``nlp-ipopt`` at most 0.4x ``peer-dompc`` and
+``peer-rockit-ipopt``, ``nlp-fatrop`` at most 0.5x ``peer-rockit-fatrop``, ``rti-osqp``
+at most 0.8x ``peer-acados-rti``, each at equal or lower aligned error.
+
+    python -m mpc_zoo.controllers.peers.versus                       # seed 10, seeds 0-9
+    python -m mpc_zoo.controllers.peers.versus --repeats 1 --accuracy-seeds 0-2
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo.simulate import simulate
+
+PAIRS: tuple[tuple[str, str, float | None], ...] = (
+    ("peer-dompc", "nlp-ipopt", 0.4),
+    ("peer-rockit-ipopt", "nlp-ipopt", 0.4),
+    ("peer-rockit-fatrop", "nlp-fatrop", 0.5),
+    ("peer-acados-rti", "rti-osqp", 0.8),
+    ("peer-acados-sqp", "sqp-osqp", None),
+)
+"""(peer, project counterpart, the most the counterpart's median may be of the peer's)."""
+
+
+@dataclass(frozen=True)
+class Timing:
+    controller: str
+    median_ms: float
+    p95_ms: float
+    solver_reported_median_ms: float
+    """The solver's own account of its time (acados' time_tot), NaN where none."""
+    setup_s: float
+    not_ok_steps: int
+
+
+def timing(name: str, step_times: list[pd.DataFrame], setups: list[float]) -> Timing:
+    warm = pd.concat([frame.iloc[1:] for frame in step_times])
+    reported = warm["solver_reported_time"].to_numpy(dtype=float)
+    reported = reported[np.isfinite(reported)]
+    return Timing(
+        controller=name,
+        median_ms=1e3 * float(np.median(warm["step_time"])),
+        p95_ms=1e3 * float(np.percentile(warm["step_time"], 95)),
+        solver_reported_median_ms=1e3 * float(np.median(reported)) if reported.size else math.nan,
+        setup_s=float(np.median(setups)),
+        not_ok_steps=int(sum((frame["status"] != "ok").sum() for frame in step_times)),
+    )
+
+
+def measure_timing(names: list[str], seed: int, repeats: int) -> dict[str, Timing]:
+    """Round-robin episodes at ``seed``: every controller once, ``repeats`` times."""
+    frames: dict[str, list[pd.DataFrame]] = {n: [] for n in names}
+    setups: dict[str, list[float]] = {n: [] for n in names}
+    for _ in range(repeats):
+        for name in names:
+            ctrl = controllers.make(name)
+            frames[name].append(simulate(ctrl, seed=seed).to_frame())
+            setups[name].append(float(ctrl.setup_info.get("setup_time", math.nan)))
+            close = getattr(ctrl, "close", None)
+            if callable(close):  # the acados peer's worker process
+                close()
+    return {n: timing(n, frames[n], setups[n]) for n in names}
+
+
+def measure_accuracy(names: list[str], seeds: list[int]) -> dict[str, tuple[float, float]]:
+    """Mean and sample standard deviation of the aligned error over ``seeds``."""
+    out: dict[str, tuple[float, float]] = {}
+    for name in names:
+        ctrl = controllers.make(name)
+        errors = [simulate(ctrl, seed=s).metrics()["aligned_error_trans"] for s in seeds]
+        close = getattr(ctrl, "close", None)
+        if callable(close):
+            close()
+        spread = float(np.std(errors, ddof=1)) if len(errors) > 1 else math.nan
+        out[name] = (float(np.mean(errors)), spread)
+    return out
+
+
+def parse_seeds(text: str) -> list[int]:
+    seeds: list[int] = []
+    for part in text.split(","):
+        low, _, high = part.partition("-")
+        seeds.extend(range(int(low), int(high or low) + 1))
+    return seeds
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seed", type=int, default=10, help="timing seed (default 10)")
+    parser.add_argument("--repeats", type=int, default=2, help="timing episodes per controller")
+    parser.add_argument("--accuracy-seeds", default="0-9", help="seeds of the aligned error")
+    args = parser.parse_args(argv)
+    installed = set(controllers.available())
+    pairs = [p for p in PAIRS if p[0] in installed and p[1] in installed]
+    for peer, project, _ in PAIRS:
+        if (peer, project) not in {(p, q) for p, q, _ in pairs}:
+            missing = [n for n in (peer, project) if n not in installed]
+            hints = "; ".join(f"{n}: {controllers.spec(n).install_hint}" for n in missing)
+            print(f"skipped {peer} vs {project}: not installed ({hints})")
+    names = sorted({n for p in pairs for n in p[:2]})
+    times = measure_timing(names, args.seed, args.repeats)
+    errors = measure_accuracy(names, parse_seeds(args.accuracy_seeds))
+    print(
+        f"\nstep time at seed {args.seed} ({args.repeats} episodes each, round-robin, warm "
+        f"steps pooled), aligned error over seeds {args.accuracy_seeds}\n"
+    )
+    print(
+        "| controller | median [ms] | p95 [ms] | solver's own [ms] | setup [s] | not ok "
+        "| aligned error |"
+    )
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for name in names:
+        t, (mean, std) = times[name], errors[name]
+        print(
+            f"| `{name}` | {t.median_ms:.3f} | {t.p95_ms:.3f} | "
+            f"{t.solver_reported_median_ms:.3f} | {t.setup_s:.2f} | {t.not_ok_steps} | "
+            f"{mean:.2f} ± {std:.2f} |"
+        )
+    print("\n| project vs peer | time ratio (project / peer) | target | error (project - peer) |")
+    print("| --- | --- | --- | --- |")
+    for peer, project, target in pairs:
+        ratio = times[project].median_ms / times[peer].median_ms
+        error_gap = errors[project][0] - errors[peer][0]
+        verdict = (
+            "-" if target is None else f"<= {target}: {'met' if ratio <= target else 'MISSED'}"
+        )
+        error_verdict = "met" if error_gap <= 0 else "MISSED (project error higher)"
+        print(
+            f"| `{project}` vs `{peer}` | {ratio:.3f} | {verdict} | {error_gap:+.2f} "
+            f"({error_verdict}) |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
