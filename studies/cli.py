@@ -189,15 +189,19 @@ class StudyArgumentParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
+class _StderrHandler(logging.Handler):
+    """Writes each record as one ``warning:`` line to whatever ``sys.stderr`` is now
+    (not the stream of the moment it was made, which a test harness may have closed)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        print(f"{record.levelname.lower()}: {record.getMessage()}", file=sys.stderr)
+
+
 def configure_logging() -> None:
     """The runner's warnings (damaged files on resume) as one ``warning:`` line each."""
     logger = logging.getLogger("studies.runner")
-    if not any(getattr(h, "_study_cli", False) for h in logger.handlers):
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("warning: %(message)s"))
-        handler._study_cli = True  # type: ignore[attr-defined]
-        logger.addHandler(handler)
-        logger.propagate = False
+    if not any(isinstance(h, _StderrHandler) for h in logger.handlers):
+        logger.addHandler(_StderrHandler(logging.WARNING))
 
 
 def add_folder_arguments(parser: argparse.ArgumentParser, default_name: str) -> None:

@@ -64,13 +64,7 @@ from studies.runner import (
 
 QUICK_SEEDS = (0, 1)
 QUICK_STEPS = 40
-NOISE_MODE_SENTENCES = {
-    "crn": "common random numbers: each seed's whole noise sequence is drawn up front, so "
-    "every controller meets the same noise",
-    "course": "drawn as the public course loop did: np.random.seed(seed), then one draw per "
-    "step; every controller meets the same noise, from the course's stream",
-    "off": "no motion noise",
-}
+COMMAND = ("python", "-m", "studies.solver_shootout")
 SUMMARY_FILE = "summary.csv"
 REPORT_FILE = "report.md"
 
@@ -204,10 +198,8 @@ def seeds_label(seeds: Sequence[int]) -> str:
 
 def config_lines(config: StudyConfig, result: StudyResult) -> list[str]:
     scen = scenario(config.scenario)
-    noise_mode = scen.noise_mode or config.noise_mode
     return [
         f"scenario `{scen.name}`: {scen.description} (plant noise scale {scen.noise_scale:g})",
-        f"noise mode `{noise_mode}` ({NOISE_MODE_SENTENCES[noise_mode]})",
         f"seeds {', '.join(str(s) for s in config.seeds)}; {config.steps()} steps per episode "
         f"(dt = {scen.problem.dt:g} s)",
         f"controllers: {', '.join(f'`{n}`' for n in dict.fromkeys(result.runs['controller']))}",
@@ -224,6 +216,7 @@ def write_outputs(
     make_plots: bool = True,
     plot_seed: int | None = None,
     gif: str | None = None,
+    command_line: Sequence[str] | None = None,
 ) -> dict[str, Path]:
     """The separate writing step: summary CSV, figures, optional GIF and the report."""
     config = result.config
@@ -285,6 +278,8 @@ def write_outputs(
         env=environment(),
         reproduction=course_reproduction(),
         elapsed_s=result.elapsed_s,
+        command_line=command_line,
+        noise_mode=scen.noise_mode or config.noise_mode,
     )
     written["report"] = report_path
     return written
@@ -318,6 +313,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             make_plots=not args.no_plots,
             plot_seed=args.plot_seed,
             gif=args.gif,
+            command_line=[*COMMAND, *(sys.argv[1:] if argv is None else argv)],
         )
     except KeyboardInterrupt:
         return interrupted(store)

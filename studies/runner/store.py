@@ -162,21 +162,28 @@ class RunStore:
             files += sorted(p for p in self.parts_dir.iterdir() if p.name.endswith(self._suffix))
         return files
 
-    def load_steps(self, set_aside_damaged: bool = False) -> pd.DataFrame:
-        """Every step row stored; an unreadable file is logged and skipped, and with
-        ``set_aside_damaged`` renamed so that it is never read again."""
+    def load_steps(self) -> pd.DataFrame:
+        """Every step row stored; an unreadable file is logged and skipped."""
+        return self._load_steps(set_aside_damaged=False)[0]
+
+    def _load_steps(self, set_aside_damaged: bool) -> tuple[pd.DataFrame, list[Path]]:
+        """The step rows and the files that could not be read (with
+        ``set_aside_damaged`` renamed so that they are never read again)."""
         frames = []
+        damaged: list[Path] = []
         for path in self._step_files():
             try:
                 frames.append(self._read_steps_file(path))
             except Exception as exc:  # truncated, garbage, another schema: redo its runs
                 log.warning("%s: unreadable (%s); its runs are redone", path, _short(exc))
+                damaged.append(path)
                 if set_aside_damaged:
                     path.rename(path.with_name(path.name + DAMAGED_SUFFIX))
         if not frames:
-            return empty_table(self.step_schema)
+            return empty_table(self.step_schema), damaged
         steps = pd.concat(frames, ignore_index=True)
-        return steps.drop_duplicates(subset=[*self.key, "t"], keep="last").reset_index(drop=True)
+        steps = steps.drop_duplicates(subset=[*self.key, "t"], keep="last")
+        return steps.reset_index(drop=True), damaged
 
     def load_for_resume(self) -> pd.DataFrame:
         """The stored runs a resumed study may keep.
@@ -190,9 +197,9 @@ class RunStore:
         if problem:
             log.warning("%s: %s", self.runs_path, problem)
         if self.write_steps and not runs.empty:
-            steps = self.load_steps(set_aside_damaged=True)
+            steps, damaged = self._load_steps(set_aside_damaged=True)
             incomplete = self.incomplete_runs(runs, steps)
-            if incomplete:
+            if incomplete and not damaged:  # a damaged file's line has said it already
                 shown = ", ".join(incomplete[:3]) + (", ..." if len(incomplete) > 3 else "")
                 log.warning(
                     "%s: %d run(s) listed in %s lack complete steps (%s); they are redone",
@@ -201,6 +208,7 @@ class RunStore:
                     self.runs_path.name,
                     shown,
                 )
+            if incomplete:
                 labels = self._labels(runs)
                 runs = runs[[label not in set(incomplete) for label in labels]]
                 runs = runs.reset_index(drop=True)
@@ -246,19 +254,21 @@ class RunStore:
             table.to_csv(tmp, index=False)
 
     def append(self, outcome: RunOutcome) -> None:
+        """Record one finished run: its steps part first, then its row, so that a row on
+        disk means its steps are there too (the row is the run's commit mark)."""
         self.directory.mkdir(parents=True, exist_ok=True)
         row = coerce(pd.DataFrame([outcome.row]), self.run_schema)
+        if self.write_steps and outcome.steps is not None:
+            steps = coerce(outcome.steps, self.step_schema)
+            stem = _safe("__".join(str(v) for v in (row.iloc[0][k] for k in self.key)))
+            with replaced_atomically(self.parts_dir / f"{stem}{self._suffix}") as tmp:
+                self._write_steps_file(steps, tmp)
         new_file = not self.runs_path.exists() or self.runs_path.stat().st_size == 0
         text = row.to_csv(index=False, header=new_file)
         with open(self.runs_path, "a", encoding="utf-8") as handle:
             handle.write(text)
             handle.flush()
             os.fsync(handle.fileno())
-        if self.write_steps and outcome.steps is not None:
-            steps = coerce(outcome.steps, self.step_schema)
-            stem = _safe("__".join(str(v) for v in (row.iloc[0][k] for k in self.key)))
-            with replaced_atomically(self.parts_dir / f"{stem}{self._suffix}") as tmp:
-                self._write_steps_file(steps, tmp)
 
     def _write_steps_file(self, steps: pd.DataFrame, path: Path) -> None:
         # Stored as float32 (7 significant digits: 0.1 um in position, 0.1 us in time)
@@ -273,7 +283,8 @@ class RunStore:
             compact.to_csv(path, index=False, compression="gzip", float_format="%.7g")
 
     def finalize(self, keep_keys: pd.DataFrame | None = None) -> pd.DataFrame:
-        """Merge the step parts into one table (only runs in ``keep_keys``), drop the parts.
+        """Merge the step parts into one table (only runs in ``keep_keys``, in its order),
+        drop the parts.
 
         Raises :class:`StoreIntegrityError` if a successful run of ``keep_keys`` has no
         complete steps: a steps table that silently lacks a run is never written."""
@@ -281,8 +292,11 @@ class RunStore:
             return empty_table(self.step_schema)
         steps = self.load_steps()
         if keep_keys is not None:
-            keys = keep_keys[list(self.key)].drop_duplicates()
+            # in the order of keep_keys (the study's order), each run's steps by t
+            keys = keep_keys[list(self.key)].drop_duplicates().reset_index(drop=True)
+            keys = keys.assign(_position=range(len(keys)))
             steps = steps.merge(keys, on=list(self.key), how="inner")
+            steps = steps.sort_values(["_position", "t"], kind="stable")
             steps = coerce(steps, self.step_schema)
             incomplete = self.incomplete_runs(keep_keys, steps)
             if incomplete:

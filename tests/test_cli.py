@@ -1,0 +1,283 @@
+"""Every study CLI: bad input is one line and exit 2 before anything runs, Ctrl-C is one
+line and exit 130, and the exit status tells whether the runs failed (issue 12, points
+2-4). The CLIs run as subprocesses, as a user runs them."""
+
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo.controllers import registry
+from mpc_zoo.controllers.base import Controller, ControllerError, Status, StepResult
+from mpc_zoo.controllers.baseline import ProportionalController
+from mpc_zoo.model import FloatArray, Problem
+from studies import solver_shootout, sweep
+from studies.runner import RunStore
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = ["--seeds", "0-1", "--steps", "10", "--jobs", "1", "--no-plots"]
+
+
+class FailingController(Controller):
+    """Raises at step 1 on the seeds in ``fail_seeds`` (every seed when empty); elsewhere
+    it drives straight on."""
+
+    name = "test-failing"
+
+    def __init__(self, problem: Problem | None = None, fail_seeds: tuple[int, ...] = ()) -> None:
+        super().__init__(problem)
+        self.fail_seeds = tuple(fail_seeds)
+        self._seed: int | None = None
+
+    def reset(self, seed: int | None = None, problem: Problem | None = None) -> None:
+        self._seed = seed
+        super().reset(seed=seed, problem=problem)
+
+    def compute(self, t: int, x: FloatArray) -> StepResult:
+        if t == 1 and (not self.fail_seeds or self._seed in self.fail_seeds):
+            raise ControllerError(f"deliberate failure on seed {self._seed}")
+        return StepResult(control=np.array([0.2, 0.0]), status=Status.OK, iterations=0)
+
+
+class BlockedOnSeed(ProportionalController):
+    """The baseline, but on seed 1 its first step waits until ``release_file`` exists
+    (or an hour: a safety net the tests never reach)."""
+
+    name = "test-blocked-on-seed"
+
+    def __init__(self, problem: Problem | None = None, release_file: str = "") -> None:
+        super().__init__(problem)
+        self.release_file = Path(release_file)
+        self._seed: int | None = None
+
+    def reset(self, seed: int | None = None, problem: Problem | None = None) -> None:
+        self._seed = seed
+        super().reset(seed=seed, problem=problem)
+
+    def compute(self, t: int, x: FloatArray) -> StepResult:
+        if t == 0 and self._seed == 1:
+            give_up = time.monotonic() + 3600.0
+            while not self.release_file.exists() and time.monotonic() < give_up:
+                time.sleep(0.02)
+        return super().compute(t, x)
+
+
+def _cli(module: str, *args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", f"studies.{module}", *args],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=timeout,
+        check=False,
+    )
+
+
+def _closed_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])  # closed again when the block ends
+
+
+@pytest.fixture
+def failing() -> Iterator[str]:
+    spec = controllers.ControllerSpec(
+        name="test-failing",
+        factory="tests.test_cli:FailingController",
+        description="raises at step 1",
+        family="test",
+    )
+    controllers.register(spec, overwrite=True)
+    yield spec.name
+    registry._REGISTRY.pop(spec.name, None)
+    registry._is_available.cache_clear()
+
+
+@pytest.mark.parametrize(
+    ("module", "args", "message"),
+    [
+        (
+            "solver_shootout",
+            ["--controllers", "rti-osqp", "--set", "rti-osqp:nonexistent=1"],
+            "unknown CEC setting(s) ['nonexistent']; settings: Q, R, gamma, horizon",
+        ),
+        (
+            "solver_shootout",
+            ["--controllers", "rti-osqp", "--set", "rti-osqp:horizon=0"],
+            "horizon must be a positive integer, got 0",
+        ),
+        (
+            "solver_shootout",
+            ["--controllers", "rti-osqp", "--set", "rti-osqp:Q=notanumber"],
+            "Q must be a 2x2 matrix, got 'notanumber'",
+        ),
+        (
+            "solver_shootout",
+            ["--controllers", "baseline-p", "--set", "baseline-p:gain=2"],
+            "no setting named 'gain'; its settings: k_omega, k_v",
+        ),
+        (
+            "sweep",
+            ["--controllers", "rti-osqp", "--grid", "horizn=5,10"],
+            "unknown CEC setting(s) ['horizn']",
+        ),
+        (
+            "solver_shootout",
+            ["--controllers", "baseline-p", "--preset", "nosuch"],
+            "--preset 'nosuch': no controller of this study knows it",
+        ),
+        (
+            "solver_shootout",
+            ["--controllers", "baseline-p", "--plot-seed", "99"],
+            "--plot-seed 99 is not one of this study's seeds (0, 1)",
+        ),
+        (
+            "solver_shootout",
+            ["--controllers", "baseline-p", "--seeds", "5-2"],
+            "the range 5-2 is reversed (did you mean 2-5?)",
+        ),
+        ("tracking", ["nosuch"], "unknown controller(s): nosuch"),
+        ("tracking", ["baseline-p", "--seeds", "abc"], "'abc' is not a seed"),
+        ("tracking", ["baseline-p", "--seeds", "5-2"], "reversed"),
+        ("tracking", ["baseline-p", "--set", "k_v=-1"], "k_v must be > 0, got -1"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2_before_anything_runs(
+    module: str, args: list[str], message: str, tmp_path: Path
+) -> None:
+    out = tmp_path / "out"
+    extra = [] if module == "tracking" else [*TINY, "--out", str(out)]
+    # later options win: the case's own --seeds overrides TINY's
+    done = _cli(module, *extra, *args)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], done.stderr
+    assert "Traceback" not in done.stderr
+    assert not out.exists()  # nothing run, nothing written
+
+
+def test_an_output_root_that_cannot_be_written_is_refused(tmp_path: Path) -> None:
+    a_file = tmp_path / "results.txt"
+    a_file.write_text("not a folder")
+    done = _cli("solver_shootout", "--controllers", "baseline-p", *TINY, "--out", str(a_file))
+    assert done.returncode == 2
+    assert done.stderr.strip().endswith(f"{a_file} is a file, not a folder (see --help)")
+    below = a_file / "deeper"
+    done = _cli("sweep", "--controllers", "baseline-p", "--grid", "k_v=0.3", "--out", str(below))
+    assert done.returncode == 2 and "is a file, not a folder" in done.stderr
+    if Path("/sys").is_dir() and sys.platform.startswith("linux"):  # writable by nobody
+        done = _cli("solver_shootout", "--controllers", "baseline-p", *TINY, "--out", "/sys/x")
+        assert done.returncode == 2, done.stderr
+        assert "--out /sys/x: cannot write there" in done.stderr
+    assert a_file.read_text() == "not a folder"
+
+
+def test_a_dask_scheduler_that_does_not_answer_is_one_line(tmp_path: Path) -> None:
+    pytest.importorskip("distributed")
+    address = f"tcp://127.0.0.1:{_closed_port()}"
+    args = ["--controllers", "baseline-p", *TINY, "--out", str(tmp_path / "out")]
+    done = _cli("solver_shootout", *args, "--executor", "dask", "--dask-scheduler", address)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"--dask-scheduler {address}: nothing answers" in lines[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_every_run_failing_exits_1_with_the_first_failure(
+    failing: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["--controllers", failing, *TINY, "--out", str(tmp_path)]
+    assert solver_shootout.main(argv) == 1
+    err = capsys.readouterr().err
+    assert "all 2 runs failed, first: test-failing seed 0: ControllerError: deliberate" in err
+
+
+@pytest.mark.parametrize("executor", ["serial", "process"])
+def test_some_runs_failing_exits_0_and_says_how_many(
+    executor: str, failing: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # the process executor's workers build the controller from the factory path alone
+    argv = ["--controllers", "baseline-p", failing, *TINY, "--out", str(tmp_path)]
+    argv += ["--set", f"{failing}:fail_seeds=(1,)", "--executor", executor, "--jobs", "2"]
+    assert solver_shootout.main(argv) == 0
+    err = capsys.readouterr().err
+    assert "1 of 4 runs failed, first: test-failing seed 1: ControllerError" in err
+    runs = RunStore(tmp_path / "solver_shootout-course").load_runs()
+    assert list(runs["status"]) == ["ok", "ok", "ok", "failed"]
+
+
+def test_a_sweep_where_every_run_fails_exits_1(
+    failing: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["--controllers", failing, "--grid", "fail_seeds=(),(0, 1)", *TINY]
+    argv += ["--out", str(tmp_path)]
+    assert sweep.main(argv) == 1
+    assert "all 4 runs failed, first: test-failing seed 0" in capsys.readouterr().err
+
+
+_INTERRUPTIBLE = """
+import sys
+import mpc_zoo.controllers as controllers
+controllers.register(controllers.ControllerSpec(
+    name="test-blocked-on-seed", factory="tests.test_cli:BlockedOnSeed",
+    description="blocks on seed 1", family="test", settings={{"release_file": {release!r}}}))
+from studies.solver_shootout import main
+sys.exit(main({argv!r}))
+"""
+
+
+@pytest.mark.parametrize("executor", ["serial", "process"])
+def test_ctrl_c_is_one_line_exit_130_and_resume_finishes(executor: str, tmp_path: Path) -> None:
+    release = tmp_path / "release"
+    argv = ["--controllers", "test-blocked-on-seed", "--seeds", "0-2", "--steps", "10"]
+    argv += ["--no-plots", "--out", str(tmp_path / "out"), "--executor", executor]
+    argv += ["--jobs", "1"]
+    script = _INTERRUPTIBLE.format(release=str(release), argv=argv)
+    child = subprocess.Popen(
+        [sys.executable, "-c", script],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    runs_csv = tmp_path / "out" / "solver_shootout-course.partial" / "runs.csv"
+    try:
+        deadline = time.monotonic() + 120
+        # seed 0 is recorded, seed 1 is blocked: interrupt now
+        while not (runs_csv.exists() and len(runs_csv.read_text().splitlines()) == 2):
+            assert child.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        child.send_signal(signal.SIGINT)
+        _, err = child.communicate(timeout=60)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    assert child.returncode == 130, err
+    assert "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("interrupted: 1 run(s) kept in ") and "--resume" in last
+    assert not (tmp_path / "out" / "solver_shootout-course").exists()  # nothing published
+    release.touch()
+    resumed = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            _INTERRUPTIBLE.format(release=str(release), argv=[*argv, "--resume"]),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert "3 runs (2 new, 0 failed)" in resumed.stdout
