@@ -77,7 +77,7 @@ import json
 import math
 import time
 import tracemalloc
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, TypeVar
@@ -749,6 +749,10 @@ class _Stencils:
         return self.buffer
 
 
+_CHUNK_VALUES = 2**16
+"""Q-values per chunk of :meth:`_QOperator.q_chunks` (512 KiB: a core's L2 cache)."""
+
+
 class _QOperator:
     """Q-values of every grid state and control at one time step, by three products.
 
@@ -796,15 +800,33 @@ class _QOperator:
         unsafe = tables.unsafe.transpose(0, 2, 1)  # (t, y, x)
         self.state_cost = state[None] + tables.collision_cost * unsafe[:, None]
         self.safe = (~unsafe).astype(float)
+        per_chunk = max(1, _CHUNK_VALUES // (self.n_controls * ny * nx))
+        self._chunks = [slice(h, min(h + per_chunk, nth)) for h in range(0, nth, per_chunk)]
 
     @property
     def state_shape(self) -> tuple[int, int, int, int]:
         return (self.n_t, self.n_theta, self.n_y, self.n_x)
 
+    def q_chunks(self, t: int, v_next: FloatArray) -> Iterator[tuple[slice, FloatArray]]:
+        """:meth:`q_values` a few headings at a time, ``(headings, q[headings])``: small
+        enough to stay in cache between the last product and the reduction that reads it
+        (the "fine" grid has 4.7 million Q-values per time step)."""
+        if self.forbid:
+            yield slice(None), self.q_values(t, v_next)
+            return
+        self._position_expectations(t, v_next)
+        stacked = self.stacked.reshape(self.n_theta, self.n_v, self.width + 1, -1)
+        for headings in self._chunks:
+            q = np.matmul(self.theta_op[t][headings], stacked[headings])
+            yield headings, q.reshape(-1, self.n_controls, self.n_y * self.n_x)
+
     def q_values(self, t: int, v_next: FloatArray) -> FloatArray:
         """``gamma E[V_{t+1}] + l_u`` for every state and control (class docstring)."""
         if not self.forbid:
-            return self._heading_product(t, v_next)
+            self._position_expectations(t, v_next)
+            stacked = self.stacked.reshape(self.n_theta, self.n_v, self.width + 1, -1)
+            q = np.matmul(self.theta_op[t], stacked)  # (th, v, w, y x)
+            return q.reshape(self.n_theta, self.n_controls, -1)
         safe = self.safe[(t + 1) % self.n_t]
         by_control = (self.n_theta, self.n_v, self.n_omega, self.n_y * self.n_x)
         plain = self._heading_product(t, v_next).reshape(by_control)
@@ -816,14 +838,19 @@ class _QOperator:
         return q.reshape(self.n_theta, self.n_controls, -1)
 
     def _heading_product(self, t: int, v_next: FloatArray) -> FloatArray:
+        """The plain expectations ``E[V_{t+1}]`` (the "forbid" theta operator)."""
+        nth, nv, width = self.n_theta, self.n_v, self.width
+        self._position_expectations(t, v_next)
+        stacked = self.stacked.reshape(nth, nv, width + 1, -1)
+        return np.matmul(self.theta_op[t], stacked).reshape(nth, self.n_controls, -1)
+
+    def _position_expectations(self, t: int, v_next: FloatArray) -> None:
+        """``G`` (class docstring) into the first K rows of :attr:`stacked`."""
         nth, ny, nx, nv, width = self.n_theta, self.n_y, self.n_x, self.n_v, self.width
         reached = v_next[self.headings[t]].reshape(nth, 1, width * ny, nx)  # (th, 1, K y', x')
         after_x = np.matmul(reached, self.x_kernel.at(t)).reshape(nth, nv, width, ny, nx)
         # One (y, y') block per (th, v), the same for every reached heading k.
         np.matmul(self.y_kernel.at(t)[:, :, None], after_x, out=self.stacked[:, :, :width])
-        stacked = self.stacked.reshape(nth, nv, width + 1, ny * nx)
-        q = np.matmul(self.theta_op[t], stacked)  # (th, v, w, y x)
-        return q.reshape(nth, self.n_controls, ny * nx)
 
     def _position_mass(self, t: int, safe: FloatArray) -> FloatArray:
         """Probability of a safe next position, per ``(th, v, y, x)``, as (th, v, 1, y x)."""
@@ -861,8 +888,10 @@ class Solution:
 def _value_sweep(op: _QOperator, value: FloatArray) -> float:
     """One backward (Gauss-Seidel in time) value-iteration sweep, in place; its residual."""
     residual = 0.0
+    best = np.empty((op.n_theta, op.n_y * op.n_x))
     for t in range(op.n_t - 1, -1, -1):
-        best = op.q_values(t, value[(t + 1) % op.n_t]).min(axis=1)
+        for headings, q in op.q_chunks(t, value[(t + 1) % op.n_t]):
+            q.min(axis=1, out=best[headings])
         updated = best.reshape(value.shape[1:]) + op.state_cost[t]
         residual = max(residual, float(np.max(np.abs(updated - value[t]))))
         value[t] = updated
@@ -879,10 +908,13 @@ def _greedy_sweep(op: _QOperator, value: FloatArray) -> tuple[FloatArray, NDArra
     new = np.empty_like(value)
     policy = np.empty(value.shape, dtype=np.intp)
     order = np.arange(op.n_controls)[None, :, None]
+    best = np.empty((op.n_theta, op.n_y * op.n_x))
+    first = np.empty(best.shape, dtype=np.intp)
     for t in range(op.n_t - 1, -1, -1):
-        q = op.q_values(t, value[(t + 1) % op.n_t])
-        best = q.min(axis=1)
-        first = np.where(q == best[:, None], order, op.n_controls).min(axis=1)
+        for headings, q in op.q_chunks(t, value[(t + 1) % op.n_t]):
+            q.min(axis=1, out=best[headings])
+            ties = np.where(q == best[headings, None], order, op.n_controls)
+            ties.min(axis=1, out=first[headings])
         new[t] = best.reshape(value.shape[1:]) + op.state_cost[t]
         policy[t] = first.reshape(value.shape[1:])
     return new, policy, float(np.max(np.abs(new - value)))
@@ -894,17 +926,16 @@ def _evaluate(
     """Policy evaluation by backward (Gauss-Seidel in time) sweeps until a sweep changes
     V by less than ``eval_tol``; the policy's Q-value is read off the all-controls
     product, which is a few dense products, far cheaper than gathering its stencil."""
-    n_cells = op.n_y * op.n_x
-    theta = np.arange(op.n_theta)[:, None, None]
-    cell = np.arange(n_cells).reshape(1, op.n_y, op.n_x)
-    chosen = (theta * op.n_controls + policy) * n_cells + cell  # into q.ravel()
+    chosen = policy.reshape(op.n_t, op.n_theta, 1, -1)  # (t, th, 1, y x)
     value = value.copy()
+    policy_q = np.empty((op.n_theta, op.n_y * op.n_x))
     sweeps = 0
     for sweeps in range(1, settings.max_eval_sweeps + 1):  # noqa: B007 - reported
         change = 0.0
         for t in range(op.n_t - 1, -1, -1):
-            q = op.q_values(t, value[(t + 1) % op.n_t])
-            updated = op.state_cost[t] + np.take(q, chosen[t])
+            for headings, q in op.q_chunks(t, value[(t + 1) % op.n_t]):
+                policy_q[headings] = np.take_along_axis(q, chosen[t, headings], axis=1)[:, 0]
+            updated = op.state_cost[t] + policy_q.reshape(value.shape[1:])
             change = max(change, float(np.max(np.abs(updated - value[t]))))
             value[t] = updated
         if change < settings.eval_tol:
