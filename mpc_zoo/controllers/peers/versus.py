@@ -25,6 +25,7 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
+from mpc_zoo.model import FloatArray
 from mpc_zoo.simulate import simulate
 
 PAIRS: tuple[tuple[str, str, float | None], ...] = (
@@ -77,18 +78,26 @@ def measure_timing(names: list[str], seed: int, repeats: int) -> dict[str, Timin
     return {n: timing(n, frames[n], setups[n]) for n in names}
 
 
-def measure_accuracy(names: list[str], seeds: list[int]) -> dict[str, tuple[float, float]]:
-    """Mean and sample standard deviation of the aligned error over ``seeds``."""
-    out: dict[str, tuple[float, float]] = {}
+def measure_accuracy(names: list[str], seeds: list[int]) -> dict[str, FloatArray]:
+    """The aligned error of each controller at each of ``seeds`` (common random numbers:
+    every controller meets the same noise at a seed, so errors compare seed by seed)."""
+    out: dict[str, FloatArray] = {}
     for name in names:
         ctrl = controllers.make(name)
-        errors = [simulate(ctrl, seed=s).metrics()["aligned_error_trans"] for s in seeds]
+        out[name] = np.array(
+            [simulate(ctrl, seed=s).metrics()["aligned_error_trans"] for s in seeds]
+        )
         close = getattr(ctrl, "close", None)
         if callable(close):
             close()
-        spread = float(np.std(errors, ddof=1)) if len(errors) > 1 else math.nan
-        out[name] = (float(np.mean(errors)), spread)
     return out
+
+
+def paired_difference(project: FloatArray, peer: FloatArray) -> tuple[float, float]:
+    """Mean and standard error of ``project - peer`` over the seeds."""
+    diff = project - peer
+    sem = float(np.std(diff, ddof=1) / np.sqrt(diff.size)) if diff.size > 1 else math.nan
+    return float(np.mean(diff)), sem
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -125,23 +134,30 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for name in names:
-        t, (mean, std) = times[name], errors[name]
+        t, e = times[name], errors[name]
+        spread = float(np.std(e, ddof=1)) if e.size > 1 else math.nan
         print(
             f"| `{name}` | {t.median_ms:.3f} | {t.p95_ms:.3f} | "
             f"{t.solver_reported_median_ms:.3f} | {t.setup_s:.2f} | {t.not_ok_steps} | "
-            f"{mean:.2f} ± {std:.2f} |"
+            f"{np.mean(e):.2f} ± {spread:.2f} |"
         )
-    print("\n| project vs peer | time ratio (project / peer) | target | error (project - peer) |")
+    print(
+        "\n| project vs peer | time ratio (project / peer) | target "
+        "| aligned error, project - peer (paired) |"
+    )
     print("| --- | --- | --- | --- |")
     for peer, project, target in pairs:
         ratio = times[project].median_ms / times[peer].median_ms
-        error_gap = errors[project][0] - errors[peer][0]
+        mean, sem = paired_difference(errors[project], errors[peer])
         verdict = (
             "-" if target is None else f"<= {target}: {'met' if ratio <= target else 'MISSED'}"
         )
-        error_verdict = "met" if error_gap <= 0 else "MISSED (project error higher)"
+        # "Equal or lower": the paired difference is not above zero by more than two
+        # standard errors (seed-to-seed noise).
+        equal_or_lower = mean <= 0.0 or (math.isfinite(sem) and mean <= 2.0 * sem)
+        error_verdict = "equal or lower" if equal_or_lower else "HIGHER"
         print(
-            f"| `{project}` vs `{peer}` | {ratio:.3f} | {verdict} | {error_gap:+.2f} "
+            f"| `{project}` vs `{peer}` | {ratio:.3f} | {verdict} | {mean:+.2f} ± {sem:.2f} "
             f"({error_verdict}) |"
         )
     return 0
