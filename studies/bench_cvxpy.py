@@ -22,7 +22,6 @@ Timings on a shared 2-core machine are noisy; compare rows of one run, not acros
 
 from __future__ import annotations
 
-import argparse
 import sys
 from collections import Counter
 from typing import Any
@@ -34,6 +33,7 @@ import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.base import Controller
 from mpc_zoo.model import Problem
 from mpc_zoo.simulate import simulate
+from studies.cli import StudyArgumentParser
 
 TARGET_COMPILE_MS = 30.0
 TARGET_RESOLVE_MEDIAN_MS = 3.0
@@ -154,7 +154,9 @@ def print_report(rows: list[dict[str, Any]], label: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = StudyArgumentParser(
+        prog="python -m studies.bench_cvxpy", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--seed", type=int, default=10)
     parser.add_argument("--backends", nargs="*", default=None, help="default: every ltv-*")
     parser.add_argument(

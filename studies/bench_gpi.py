@@ -27,7 +27,6 @@ solver; ``gpi-lookahead`` median <= 0.3 ms per step.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import multiprocessing
 import resource
@@ -43,7 +42,7 @@ from mpc_zoo import gpi, gpi_reference
 from mpc_zoo.controllers.gpi import GPIController
 from mpc_zoo.model import FloatArray, Problem
 from mpc_zoo.simulate import simulate
-from studies.cli import parse_settings
+from studies.cli import StudyArgumentParser, parse_settings
 
 SOLVERS = ("fast", "previous")
 SEED_GRID = (100, 21, 21, 10, 6, 11)
@@ -220,7 +219,9 @@ def report_lookahead(solvers: tuple[str, ...], episodes: int, seed: int) -> list
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = StudyArgumentParser(
+        prog="python -m studies.bench_gpi", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--presets", nargs="+", default=["seed", "tuned"])
     parser.add_argument("--set", nargs="*", default=[], help="GPI settings key=value")
     parser.add_argument("--repeats", type=int, default=3, help="cold runs per preset and solver")
@@ -231,9 +232,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.episodes < 0:
         parser.error("--repeats must be >= 1 and --episodes >= 0")
-    overrides = parse_settings(args.set)
-    for preset in args.presets:  # fail early on a bad name, before any long build
-        gpi.resolve_settings(preset, **overrides)
+    try:
+        overrides = parse_settings(args.set)
+        for preset in args.presets:  # fail early on a bad name, before any long build
+            gpi.resolve_settings(preset, **overrides)
+    except (TypeError, ValueError) as exc:
+        parser.error(" ".join(str(exc).split()))
     solvers = SOLVERS[:1] if args.no_baseline else SOLVERS
     context = multiprocessing.get_context("spawn")
     # Alternating fast and previous runs, so that slow spells of the machine hit both.

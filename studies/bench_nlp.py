@@ -24,14 +24,14 @@ the course solutions did.
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.simulate import simulate
+from mpc_zoo.simulate import NOISE_MODES, simulate
+from studies.cli import StudyArgumentParser, UsageError, check_controllers
 
 DEFAULT_CONTROLLERS = ("nlp-ipopt", "nlp-fatrop", "nlp-ipopt-rebuild")
 REBUILD = "nlp-ipopt-rebuild"
@@ -86,10 +86,12 @@ def summarise(name: str, episodes: list[tuple[pd.DataFrame, dict]]) -> dict[str,
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = StudyArgumentParser(
+        prog="python -m studies.bench_nlp", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--controllers", nargs="+", default=list(DEFAULT_CONTROLLERS))
     parser.add_argument("--seed", type=int, default=10)
-    parser.add_argument("--noise", default="crn")
+    parser.add_argument("--noise", default="crn", choices=NOISE_MODES)
     parser.add_argument(
         "--repeats",
         type=int,
@@ -104,6 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error(f"--repeats must be at least 1, got {args.repeats}")
+    try:
+        check_controllers(args.controllers)
+    except UsageError as exc:
+        parser.error(str(exc))
     variants = [(name, False) for name in args.controllers]
     if not args.no_sx:
         variants += [(name, True) for name in args.controllers if name != REBUILD]

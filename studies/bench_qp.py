@@ -17,7 +17,6 @@ same invocation.
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 import numpy as np
@@ -27,6 +26,7 @@ import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.registry import spec
 from mpc_zoo.metrics import percentiles
 from mpc_zoo.simulate import simulate
+from studies.cli import StudyArgumentParser, UsageError, check_controllers
 
 # Targets of the issue (ms, whole step including the build), checked in the printout.
 TARGETS: dict[str, dict[str, float]] = {
@@ -64,26 +64,40 @@ def bench(name: str, seed: int = 10) -> dict[str, float | str]:
 
 
 def _verdict(row: pd.Series) -> str:
+    """``"median 0.350 ms <= 0.4 ms: met; p95 0.912 ms > 0.8 ms: MISSED"`` for a
+    controller with targets, "" for one without."""
     target = TARGETS.get(str(row.name))
     if not target:
         return ""
     parts = []
     for key, limit in target.items():
         value = float(row[f"step_{key}"])
-        parts.append(f"{key} {value:.3f} {'<=' if value <= limit else '>'} {limit}")
+        met = value <= limit
+        parts.append(
+            f"{key} {value:.3f} ms {'<=' if met else '>'} {limit:g} ms: "
+            + ("met" if met else "MISSED")
+        )
     return "; ".join(parts)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = StudyArgumentParser(
+        prog="python -m studies.bench_qp", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("controllers", nargs="*", help="default: the whole sqp family")
     parser.add_argument("--seed", type=int, default=10)
     args = parser.parse_args(argv)
     names = args.controllers or sqp_family()
+    try:
+        check_controllers(names)
+    except UsageError as exc:
+        parser.error(str(exc))
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
     rows = []
-    for name in names:
+    for index, name in enumerate(names, start=1):
         rows.append(bench(name, args.seed))
-        print(f"  {name}: done", file=sys.stderr, flush=True)
+        print(f"  [{index}/{len(names)}] {name}: done", file=sys.stderr, flush=True)
     table = pd.DataFrame(rows).set_index("controller")
     with pd.option_context("display.width", 250, "display.max_columns", 40):
         print(f"time per step in ms over one episode (seed {args.seed}); total_s = sum of steps")

@@ -13,6 +13,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 import mpc_zoo.controllers as controllers
@@ -281,3 +282,37 @@ def test_ctrl_c_is_one_line_exit_130_and_resume_finishes(executor: str, tmp_path
     )
     assert resumed.returncode == 0, resumed.stderr
     assert "3 runs (2 new, 0 failed)" in resumed.stdout
+
+
+@pytest.mark.parametrize(
+    ("module", "args", "message"),
+    [
+        ("bench_qp", ["nosuch"], "unknown controller(s): nosuch"),
+        ("bench_nlp", ["--controllers", "nosuch"], "unknown controller(s): nosuch"),
+        ("bench_gpi", ["--set", "nosuch=1"], "unknown GPI setting(s) ['nosuch']"),
+        ("bench_gpi", ["--presets", "nosuch"], "unknown preset 'nosuch'"),
+    ],
+)
+def test_benchmarks_speak_in_one_line_errors_too(
+    module: str, args: list[str], message: str
+) -> None:
+    done = _cli(module, *args)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], done.stderr
+
+
+def test_tracking_shows_progress_and_prints_times_with_units() -> None:
+    done = _cli("tracking", "baseline-p", "--seeds", "10", "--noise", "course")
+    assert done.returncode == 0, done.stderr
+    assert "tracking: 100%" in done.stderr and "1/1" in done.stderr  # the progress bar
+    assert "step_time_median [ms]" in done.stdout
+    assert "144.4" in done.stdout  # seed 10's course error, the course loop's figure
+
+
+def test_bench_qp_says_met_or_missed_for_every_target() -> None:
+    from studies.bench_qp import _verdict
+
+    row = pd.Series({"step_median": 0.3, "step_p95": 0.9}, name="rti-osqp")
+    assert _verdict(row) == "median 0.300 ms <= 0.4 ms: met; p95 0.900 ms > 0.8 ms: MISSED"
+    assert _verdict(pd.Series({"step_median": 1.0}, name="no-target")) == ""
