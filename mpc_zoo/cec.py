@@ -13,10 +13,15 @@ with ``e_i`` the error state of the predicted ``x_i`` against ``r_{t+i}``::
          map_lower(x) <= p_{i+1} <= map_upper(x)
 
 The state cost is charged on the *predicted* states ``x_1 .. x_T`` (the cost of ``x_0``
-is a constant). ``margin_i`` is noise-aware by default: ``margin_sigmas`` standard
-deviations of the position noise accumulated over ``min(i, margin_growth_steps)``
-steps, so that a one-step noise excursion toward an obstacle stays outside it with high
-probability. The slack keeps every instance feasible when noise has already pushed the
+is a constant). ``margin_i`` is noise-aware by default (``margin_rule``, see
+:func:`margin_model`): ``"sigma_multiple"`` takes ``margin_sigmas`` standard deviations
+of the position noise accumulated over ``min(i, margin_growth_steps)`` steps, so that a
+one-step noise excursion toward an obstacle stays outside it with high probability;
+``"risk"`` derives it from a per-stage collision risk as a chance constraint on the
+predicted position (:mod:`mpc_zoo.risk`). With ``heading_room`` the margin of a
+predicted state that faces an obstacle grows by the noise of the steps the robot needs
+to turn side-on (it cannot back away), so ``margin_{i+1}`` is then a function of
+``x_{i+1}``. The slack keeps every instance feasible when noise has already pushed the
 robot inside the margin.
 
 The map bounds are hard bounds on the predicted positions, ``map_min + map_margin`` and
@@ -47,6 +52,9 @@ from mpc_zoo.model import (
 )
 from mpc_zoo.presets import COST_WEIGHTS, resolve_preset
 from mpc_zoo.presets import DEFAULT_PRESET as SHARED_DEFAULT_PRESET
+from mpc_zoo.risk import MarginModel, risk_quantile, stage_margins, turn_away_steps
+
+MARGIN_RULES: tuple[str, ...] = ("sigma_multiple", "risk")
 
 
 @dataclass(frozen=True)
@@ -72,6 +80,14 @@ class CECSettings:
     """Noise-aware margin: this many standard deviations of the accumulated position noise."""
     margin_growth_steps: int = 1
     """Noise accumulates over min(i, this) steps for predicted state i (1 = one step)."""
+    margin_rule: str = "sigma_multiple"
+    """``"sigma_multiple"``: ``margin_sigmas`` standard deviations; ``"risk"``: the
+    chance constraint of per-stage risk ``collision_risk`` (:func:`margin_model`)."""
+    collision_risk: float = 3.2e-5
+    """Per-stage collision risk of the ``"risk"`` rule (3.2e-5 is 4.0 standard deviations)."""
+    heading_room: bool = False
+    """Add the steps needed to turn side-on to the noise accumulation of a predicted state
+    that faces an obstacle (:class:`mpc_zoo.risk.MarginModel`)."""
     slack_penalty: float = 1000.0
     """Weight of the exact L1 penalty on constraint violation (per metre)."""
     map_margin: float = 0.0
@@ -104,6 +120,13 @@ class CECSettings:
             )
         if not math.isfinite(self.slack_penalty) or self.slack_penalty <= 0:
             raise ValueError(f"slack_penalty must be > 0, got {self.slack_penalty!r}")
+        if self.margin_rule not in MARGIN_RULES:
+            raise ValueError(f"margin_rule must be one of {MARGIN_RULES}, got {self.margin_rule!r}")
+        risk_quantile(self.collision_risk)  # a ValueError naming collision_risk if bad
+        if not isinstance(self.heading_room, bool):
+            raise ValueError(f"heading_room must be True or False, got {self.heading_room!r}")
+        if self.heading_room and self.margin is not None:
+            raise ValueError("heading_room needs a noise-aware margin (margin=None)")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -122,6 +145,20 @@ PRESETS: dict[str, CECSettings] = {
     # crn / 22.11 course, no collision; the one-step margin gave 21.96 but 2 collision
     # steps in course mode); the figures quoted elsewhere are on seeds 0-19.
     "tuned": CECSettings(**COST_WEIGHTS["tuned"].all_fields(), margin_growth_steps=2),
+    # Today's tuned margin under its own name, so that its figures stay reproducible
+    # whatever "tuned" becomes.
+    "tuned-sigma": CECSettings(**COST_WEIGHTS["tuned"].all_fields(), margin_growth_steps=2),
+    # The tuned weights with the margin from a risk level (mpc_zoo.risk; README, "Safety"):
+    # per-stage risk 3.2e-5 (4.0 sigma) of the noise accumulated over two steps, plus
+    # heading room. Chosen with nlp-fatrop and rti-osqp on held-out seeds 1000-1199 in
+    # both noise modes against a larger uniform margin and other risk levels.
+    "tuned-risk": CECSettings(
+        **COST_WEIGHTS["tuned"].all_fields(),
+        margin_growth_steps=2,
+        margin_rule="risk",
+        collision_risk=3.2e-5,
+        heading_room=True,
+    ),
 }
 DEFAULT_PRESET = SHARED_DEFAULT_PRESET
 
@@ -174,12 +211,41 @@ def weighted_state_cost(w: CECWeights, errors: FloatArray) -> FloatArray:
 
 
 def margins(problem: Problem, settings: CECSettings) -> FloatArray:
-    """Obstacle margin for the predicted states x_1 .. x_T, shape (T,)."""
+    """Obstacle margin for the predicted states x_1 .. x_T, shape (T,), for a state that
+    faces no obstacle (with ``heading_room``, :func:`margin_model` gives the rest)."""
     steps = np.minimum(np.arange(1, settings.horizon + 1), settings.margin_growth_steps)
     if settings.margin is not None:
         return np.full(settings.horizon, float(settings.margin))
     sigma_xy = 0.5 * (problem.sigma[0] + problem.sigma[1])
+    if settings.margin_rule == "risk":
+        return stage_margins(
+            sigma_xy,
+            settings.horizon,
+            settings.collision_risk,
+            growth_cap=settings.margin_growth_steps,
+            sigma_theta=problem.sigma[2],
+            step_length=float(problem.u_upper[0]) * problem.dt,
+        )
     return settings.margin_sigmas * sigma_xy * np.sqrt(steps)
+
+
+def margin_model(problem: Problem, settings: CECSettings) -> MarginModel:
+    """The margins of :func:`margins` and, with ``heading_room``, the room a predicted
+    state facing an obstacle adds (the noise of the steps it needs to turn side-on)."""
+    stage = margins(problem, settings)
+    if not settings.heading_room:
+        return MarginModel(stage_margins=stage)
+    sigma_xy = 0.5 * (problem.sigma[0] + problem.sigma[1])
+    z = (
+        risk_quantile(settings.collision_risk)
+        if settings.margin_rule == "risk"
+        else settings.margin_sigmas
+    )
+    return MarginModel(
+        stage_margins=stage,
+        room_margin=z * sigma_xy,
+        turn_steps=turn_away_steps(float(problem.u_upper[1]), problem.dt),
+    )
 
 
 def map_bounds(
@@ -220,7 +286,8 @@ def feasible_guess(
 def constraint_violation(problem: Problem, settings: CECSettings, states: FloatArray) -> FloatArray:
     """Violation (>= 0) of the obstacle constraints by states x_1 .. x_T, shape (T, n_obs)."""
     d = obstacle_distances(problem, states[1:])
-    return np.maximum(0.0, margins(problem, settings)[:, None] - d)
+    model = margin_model(problem, settings)
+    return np.maximum(0.0, model.state_margins(states[1:], problem.obstacle_centers) - d)
 
 
 def objective(

@@ -171,11 +171,15 @@ class CECProblem:
         self.Q_factor = np.linalg.cholesky(self.weights.Q)
         """L with Q = L L': the position residual of a sum of squares is ``p' L``."""
         self.R_factor = np.linalg.cholesky(self.weights.R)
-        self.margins = cec.margins(problem, settings)
+        self.margin_model = cec.margin_model(problem, settings)
+        """The margins and, with ``heading_room``, how a state facing an obstacle adds
+        to them (:class:`mpc_zoo.risk.MarginModel`)."""
+        self.margins = self.margin_model.stage_margins
+        """The margin of x_{i+1} facing no obstacle, (T,)."""
         self.obstacle_centers = problem.obstacle_centers
         self.obstacle_radii = problem.obstacle_radii
         self.inflated_radii = self.obstacle_radii[None, :] + self.margins[:, None]
-        """Obstacle radius plus the margin of x_{i+1}, (T, n_obs)."""
+        """Obstacle radius plus the margin of x_{i+1} facing no obstacle, (T, n_obs)."""
         self.u_lower = problem.u_lower
         self.u_upper = problem.u_upper
         self.jacobians = jacobian_structure(problem)
@@ -258,10 +262,14 @@ class CECProblem:
         reference = self.reference_terms(t)
         heading_error = states[1:, 2] - reference.references[:, 2]
         # Tangent half-spaces at the projections of the nominal points onto the inflated
-        # circles (radius + margin of that step).
-        normals, bounds = cec.obstacle_halfspaces(
-            self.obstacle_centers, self.inflated_radii, states[1:, :2]
-        )
+        # circles (radius + margin of that step). A heading-aware margin is taken at the
+        # nominal heading: a constant of this QP, re-evaluated at every linearisation.
+        inflated = self.inflated_radii
+        if self.margin_model.heading_aware:
+            inflated = self.obstacle_radii[None, :] + self.margin_model.state_margins(
+                states[1:], self.obstacle_centers
+            )
+        normals, bounds = cec.obstacle_halfspaces(self.obstacle_centers, inflated, states[1:, :2])
         lower, upper = self.map_bounds(x)
         return LinearisedQP(
             t=t,
@@ -325,5 +333,6 @@ class CECProblem:
         rows = []
         for j in range(self.n_obstacles):
             dist = ca.sqrt((x[0] - centers[j, 0]) ** 2 + (x[1] - centers[j, 1]) ** 2)
-            rows.append(dist + slacks[j] - (radii[j] + self.margins[i]))
+            margin = self.margin_model.symbolic_margin(i + 1, x, centers[j], dist)
+            rows.append(dist + slacks[j] - (radii[j] + margin))
         return rows

@@ -205,36 +205,34 @@ def facing_room_steps(facing_cosine: Any, turn_steps: float) -> Any:
 
 @dataclass(frozen=True)
 class MarginModel:
-    """The obstacle margin of every predicted stage, as ``z`` times a spread.
+    """The obstacle margin of every predicted stage, and its heading room.
 
-    ``stage_variance[k-1]`` is the variance of the open-loop position error at stage k;
-    with ``turn_steps > 0`` a stage whose predicted heading faces an obstacle gets
-    ``sigma_xy^2 * facing_room_steps(...)`` more (module docstring, "Heading room").
+    ``stage_margins[k-1]`` is the margin of stage k for a state that faces no obstacle,
+    ``z`` times the prediction's spread there. With ``turn_steps > 0`` a state facing an
+    obstacle adds ``facing_room_steps(cos phi, turn_steps)`` steps of position noise to
+    that spread, in quadrature: ``sqrt(m_k^2 + room_margin^2 * room)``, where
+    ``room_margin = z * sigma_xy`` is the margin one step of noise asks for (module
+    docstring, "Heading room").
     """
 
-    z: float
-    """Standard deviations of margin: ``Phi^{-1}(1 - eps)`` or a sigma multiple."""
-    stage_variance: FloatArray
-    """(T,) variance of the prediction at stages 1 .. T, without heading room."""
-    sigma_xy: float
+    stage_margins: FloatArray
+    """(T,) margins of stages 1 .. T without heading room."""
+    room_margin: float = 0.0
+    """``z * sigma_xy``: the margin of one step of position noise."""
     turn_steps: float = 0.0
     """Steps to turn side-on from facing an obstacle; 0 turns the heading room off."""
 
     @property
     def heading_aware(self) -> bool:
-        return self.turn_steps > 0.0
-
-    def stage_margins(self) -> FloatArray:
-        """(T,) the margins without heading room (a state that faces no obstacle)."""
-        return self.z * np.sqrt(self.stage_variance)
+        return self.turn_steps > 0.0 and self.room_margin > 0.0
 
     def state_margins(self, states: FloatArray, centers: FloatArray) -> FloatArray:
         """(T, m) the margin of each predicted state x_1 .. x_T (``states`` (T, 3))
         against each obstacle centre (``centers`` (m, 2))."""
         states = np.asarray(states, dtype=float)
-        base = np.broadcast_to(self.stage_variance[:, None], (states.shape[0], len(centers)))
+        base = np.broadcast_to(self.stage_margins[:, None], (states.shape[0], len(centers)))
         if not self.heading_aware:
-            return self.z * np.sqrt(base)
+            return base.copy()
         to_centre = np.asarray(centers, dtype=float)[None, :, :] - states[:, None, :2]
         distance = np.maximum(np.hypot(to_centre[..., 0], to_centre[..., 1]), 1e-9)
         heading = states[:, 2, None]
@@ -242,18 +240,18 @@ class MarginModel:
             distance
         )
         room = facing_room_steps(facing, self.turn_steps)
-        return self.z * np.sqrt(base + self.sigma_xy**2 * room)
+        return np.sqrt(base**2 + self.room_margin**2 * room)
 
     def symbolic_margin(self, stage: int, x: Any, center: FloatArray, distance: Any) -> Any:
         """The margin of predicted state ``x`` (CasADi, stage 1 .. T) against one
         obstacle, ``distance`` being the expression of ``||p - center||``."""
         import casadi as ca
 
-        variance = float(self.stage_variance[stage - 1])
+        base = float(self.stage_margins[stage - 1])
         if not self.heading_aware:
-            return self.z * math.sqrt(variance)
+            return base
         facing = (
             ca.cos(x[2]) * (float(center[0]) - x[0]) + ca.sin(x[2]) * (float(center[1]) - x[1])
         ) / distance
         room = facing_room_steps(facing, self.turn_steps)
-        return self.z * ca.sqrt(variance + self.sigma_xy**2 * room)
+        return ca.sqrt(base**2 + self.room_margin**2 * room)

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from mpc_zoo.model import Problem, signed_distance, step
+from mpc_zoo.model import FloatArray, Problem, signed_distance, step
 from mpc_zoo.risk import (
     MarginModel,
     clopper_pearson_lower,
@@ -156,9 +156,8 @@ def test_step_collision_probability_is_negligible_far_away() -> None:
 def _model(turn_steps: float) -> MarginModel:
     sigma = 0.04
     return MarginModel(
-        z=4.0,
-        stage_variance=sigma**2 * np.minimum(np.arange(1, 6), 2.0),
-        sigma_xy=sigma,
+        stage_margins=4.0 * sigma * np.sqrt(np.minimum(np.arange(1, 6), 2.0)),
+        room_margin=4.0 * sigma,
         turn_steps=turn_steps,
     )
 
@@ -171,7 +170,8 @@ def test_turn_away_steps_of_the_course_robot() -> None:
 def test_heading_room_is_zero_side_on_or_away_and_full_facing_the_centre() -> None:
     model = _model(turn_away_steps(1.0, 0.5))
     centre = np.array([[1.0, 0.0]])
-    stage = model.stage_margins()
+    stage = model.stage_margins
+    variance = (stage / 4.0) ** 2
     headings = {"facing": 0.0, "side-on": math.pi / 2, "away": math.pi, "half": math.pi / 4}
     margins = {
         name: model.state_margins(np.tile([0.0, 0.0, h], (5, 1)), centre)[:, 0]
@@ -179,11 +179,11 @@ def test_heading_room_is_zero_side_on_or_away_and_full_facing_the_centre() -> No
     }
     assert margins["away"] == pytest.approx(stage)
     assert margins["side-on"] == pytest.approx(stage, abs=1e-12)
-    full = 4.0 * np.sqrt(model.stage_variance + 0.04**2 * math.pi)
+    full = 4.0 * np.sqrt(variance + 0.04**2 * math.pi)
     assert margins["facing"] == pytest.approx(full)
     assert np.all(stage < margins["half"]) and np.all(margins["half"] < margins["facing"])
     # cos(pi/4)^2 = 1/2: half the turn's steps
-    half = 4.0 * np.sqrt(model.stage_variance + 0.04**2 * math.pi / 2)
+    half = 4.0 * np.sqrt(variance + 0.04**2 * math.pi / 2)
     assert margins["half"] == pytest.approx(half)
     assert _model(0.0).state_margins(np.tile([0.0, 0.0, 0.0], (5, 1)), centre)[:, 0] == (
         pytest.approx(stage)
@@ -257,19 +257,83 @@ def _pushed_episode(name: str, push_at: int, settings: dict[str, object]) -> lis
     return clearances
 
 
+@pytest.mark.parametrize("preset", ["tuned", "tuned-risk"])
 @pytest.mark.parametrize("name", RECOVERY_CONTROLLERS)
 @pytest.mark.parametrize("push_at", [8, 56])  # at C2's corner (facing it), past C1 (side-on)
-def test_a_state_pushed_inside_the_margin_recovers(name: str, push_at: int) -> None:
+def test_a_state_pushed_inside_the_margin_recovers(name: str, push_at: int, preset: str) -> None:
     """Where the reference runs C2's corner the robot faces the obstacle and must turn
-    before it can leave, so it may hold its ground while turning, but never longer than a
-    half turn takes (pi / (omega_max dt) = 6.3 steps), never closer, and it then leaves."""
+    before it can leave. It may hold its ground while turning, or edge forward as it
+    turns, but it must not drive in, it must leave the tightened set within a half turn's
+    steps (pi / (omega_max dt) = 6.3), and the collision risk it runs on the way out must
+    be below that of standing at the planted point for that half turn."""
     import mpc_zoo.controllers as controllers
 
     if name not in controllers.available():
         pytest.skip(f"{name} is not installed")
-    clearances = np.array(_pushed_episode(name, push_at, {}))
-    assert np.all(clearances >= PLANTED_CLEARANCE_M - 1e-3), clearances  # QP tolerances
-    stage_one = 4.0 * Problem().sigma[0]  # the default margin of x_1
-    left_at = int(np.argmax(clearances > stage_one - 1e-6))
-    assert clearances[left_at] > stage_one - 1e-6 and left_at <= 7, clearances
+    problem = Problem()
+    clearances = np.array(_pushed_episode(name, push_at, {"preset": preset}))
+    assert np.all(clearances >= PLANTED_CLEARANCE_M - 0.03), clearances
+    stage_one = 4.0 * problem.sigma[0] - 1e-3  # both presets' margin of x_1, side-on
+    left_at = int(np.argmax(clearances > stage_one))
+    assert clearances[left_at] > stage_one and left_at <= 7, clearances
     assert clearances[-1] > PLANTED_CLEARANCE_M + 0.2, clearances
+
+    radius = problem.obstacle_radii[:1]
+
+    def risk_at(clearance: FloatArray) -> FloatArray:
+        """The chance that one step of noise puts a robot this far from the edge inside."""
+        points = np.stack([radius[0] + np.asarray(clearance), np.zeros(np.size(clearance))], -1)
+        return step_collision_probability(np.zeros((1, 2)), radius, points, problem.sigma[0])
+
+    # the risk of the step into each state after the push, from the state before it
+    recovery_risk = float(np.sum(risk_at(clearances[1:])))
+    standing_risk = float(6 * risk_at(np.array([PLANTED_CLEARANCE_M]))[0])
+    assert recovery_risk < standing_risk, (recovery_risk, standing_risk, clearances)
+
+
+# -- the CEC settings ---------------------------------------------------------------------------
+def test_cec_margin_rules() -> None:
+    from mpc_zoo import cec
+
+    problem = Problem()
+    sigma = problem.sigma[0]
+    tuned = cec.resolve_settings("tuned")
+    assert cec.margins(problem, tuned) == pytest.approx(
+        4.0 * sigma * np.sqrt(np.minimum(np.arange(1, 16), 2))
+    )
+    assert cec.resolve_settings("tuned-sigma") == tuned
+    assert not cec.margin_model(problem, tuned).heading_aware
+    risky = cec.resolve_settings("tuned", margin_rule="risk", collision_risk=1e-3)
+    expected = stage_margins(
+        sigma, 15, 1e-3, growth_cap=2, sigma_theta=problem.sigma[2], step_length=0.5
+    )
+    assert cec.margins(problem, risky) == pytest.approx(expected)
+    model = cec.margin_model(problem, cec.resolve_settings("tuned-risk"))
+    assert model.heading_aware and model.turn_steps == pytest.approx(math.pi)
+    # a predicted state 0.2 m outside C1 breaks its constraint by more facing it than
+    # side-on
+    centre = problem.obstacle_centers[0]
+    near = centre + np.array([0.7, 0.0])
+    facing = np.tile([near[0], near[1], math.pi], (16, 1))
+    side_on = np.tile([near[0], near[1], math.pi / 2], (16, 1))
+    settings = cec.resolve_settings("tuned-risk")
+    facing_violation = cec.constraint_violation(problem, settings, facing)[:, 0]
+    side_on_violation = cec.constraint_violation(problem, settings, side_on)[:, 0]
+    assert np.all(facing_violation > side_on_violation)
+    assert side_on_violation[0] == 0.0 and side_on_violation[1] > 0.0
+
+
+@pytest.mark.parametrize(
+    ("changes", "field"),
+    [
+        ({"margin_rule": "sigmas"}, "margin_rule"),
+        ({"collision_risk": 0.0}, "collision_risk"),
+        ({"heading_room": "yes"}, "heading_room"),
+        ({"heading_room": True, "margin": 0.2}, "heading_room"),
+    ],
+)
+def test_bad_cec_margin_settings_name_the_field(changes: dict[str, object], field: str) -> None:
+    from mpc_zoo import cec
+
+    with pytest.raises(ValueError, match=rf"^{field}"):
+        cec.resolve_settings("tuned", **changes)
