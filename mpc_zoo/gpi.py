@@ -814,9 +814,10 @@ class _QOperator:
         if self.forbid:
             yield slice(None), self.q_values(t, v_next)
             return
-        self._position_expectations(t, v_next)
+        x_kernel, y_kernel = self.x_kernel.at(t), self.y_kernel.at(t)
         stacked = self.stacked.reshape(self.n_theta, self.n_v, self.width + 1, -1)
         for headings in self._chunks:
+            self._position_expectations(t, v_next, x_kernel, y_kernel, headings)
             q = np.matmul(self.theta_op[t][headings], stacked[headings])
             yield headings, q.reshape(-1, self.n_controls, self.n_y * self.n_x)
 
@@ -844,13 +845,25 @@ class _QOperator:
         stacked = self.stacked.reshape(nth, nv, width + 1, -1)
         return np.matmul(self.theta_op[t], stacked).reshape(nth, self.n_controls, -1)
 
-    def _position_expectations(self, t: int, v_next: FloatArray) -> None:
-        """``G`` (class docstring) into the first K rows of :attr:`stacked`."""
-        nth, ny, nx, nv, width = self.n_theta, self.n_y, self.n_x, self.n_v, self.width
-        reached = v_next[self.headings[t]].reshape(nth, 1, width * ny, nx)  # (th, 1, K y', x')
-        after_x = np.matmul(reached, self.x_kernel.at(t)).reshape(nth, nv, width, ny, nx)
+    def _position_expectations(
+        self,
+        t: int,
+        v_next: FloatArray,
+        x_kernel: FloatArray | None = None,
+        y_kernel: FloatArray | None = None,
+        headings: slice = slice(None),
+    ) -> None:
+        """``G`` (class docstring) into the first K rows of :attr:`stacked`, for the
+        ``headings`` only (the kernels are time step ``t``'s, filled when not given)."""
+        ny, nx, nv, width = self.n_y, self.n_x, self.n_v, self.width
+        x_kernel = self.x_kernel.at(t) if x_kernel is None else x_kernel
+        y_kernel = self.y_kernel.at(t) if y_kernel is None else y_kernel
+        reached = v_next[self.headings[t, headings]]  # (th, K, y', x')
+        reached = reached.reshape(-1, 1, width * ny, nx)
+        after_x = np.matmul(reached, x_kernel[headings]).reshape(-1, nv, width, ny, nx)
         # One (y, y') block per (th, v), the same for every reached heading k.
-        np.matmul(self.y_kernel.at(t)[:, :, None], after_x, out=self.stacked[:, :, :width])
+        out = self.stacked[headings, :, :width]
+        np.matmul(y_kernel[headings, :, None], after_x, out=out)
 
     def _position_mass(self, t: int, safe: FloatArray) -> FloatArray:
         """Probability of a safe next position, per ``(th, v, y, x)``, as (th, v, 1, y x)."""
