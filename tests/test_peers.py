@@ -185,3 +185,13 @@ def test_rti_iterated_at_one_state_converges_to_the_project_optimum(
         agree += abs(value - optimum) <= 1e-3 * max(1.0, abs(optimum))
     assert compared == 30
     assert agree >= 0.8 * compared, f"{agree}/{compared}"
+
+
+@needs("peer-rockit-fatrop")
+@pytest.mark.skipif(
+    "heading_room" not in cec.CECSettings.__dataclass_fields__,
+    reason="this CEC problem has no heading-aware margin",
+)
+def test_a_peer_refuses_a_heading_aware_margin_it_cannot_write() -> None:
+    with pytest.raises(ControllerError, match="heading-aware"):
+        controllers.make("peer-rockit-fatrop", heading_room=True)

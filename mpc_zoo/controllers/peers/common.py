@@ -18,7 +18,7 @@ import numpy as np
 
 from mpc_zoo import cec
 from mpc_zoo.cec_problem import Nominal
-from mpc_zoo.controllers.base import Status, StepResult
+from mpc_zoo.controllers.base import ControllerError, Status, StepResult
 from mpc_zoo.controllers.planning import PlanningController, StepTimes
 from mpc_zoo.model import CONTROL_DIM, STATE_DIM, FloatArray, Problem
 
@@ -74,7 +74,18 @@ class PeerController(PlanningController):
         **cec_overrides: Any,
     ) -> None:
         super().__init__(problem, preset, cec_overrides)
+        self._check_supported()
         self._timed_build()
+
+    def _check_supported(self) -> None:
+        """The peers take one margin per predicted state (``cec.margins``); a margin that
+        depends on the heading (a settings option of the shared problem) is not written
+        in any toolkit here, so it is refused rather than silently dropped."""
+        margin_model = getattr(self.cec, "margin_model", None)
+        if margin_model is not None and getattr(margin_model, "heading_aware", False):
+            raise ControllerError(
+                f"{self.name} supports stage margins only, not a heading-aware margin"
+            )
 
     # -- to implement ------------------------------------------------------------------
     def build(self) -> dict[str, float]:
@@ -98,6 +109,7 @@ class PeerController(PlanningController):
         self.setup_info.update(extra)
 
     def on_rebind(self) -> None:
+        self._check_supported()
         self._timed_build()
 
     def on_reset(self) -> None:
