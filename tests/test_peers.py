@@ -33,7 +33,7 @@ AVAILABLE = set(controllers.available(include_benchmark=True))
 
 # The share of the 240 states of a rollout at which a peer's plan must score (by the
 # shared objective) within 1e-3 of the project NLP's optimum. Measured on seed 0: rockit
-# IPOPT 96.7 %, rockit FATROP 94.2 %, acados SQP 97.5 % (2 of its steps reach SQP's
+# IPOPT 95.8 %, rockit FATROP 94.2 %, acados SQP 97.5 % (2 of its steps reach SQP's
 # iteration limit and fall back), do-mpc 85.4 % (its warm start reuses the previous
 # solution unshifted and settles in other local minima near the obstacles). The rest are
 # different local minima, on both sides: counted by the agreement report, not hidden.

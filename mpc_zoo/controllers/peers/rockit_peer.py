@@ -112,7 +112,9 @@ class RockitController(PeerController):
         ocp.add_objective(ocp.sum(control_weight * ca.bilin(R, u, u)))
         ocp.subject_to(ocp.at_t0(x) == x_now)
         ocp.subject_to(problem.u_lower <= (u <= problem.u_upper))
-        ocp.subject_to(slack >= 0, include_first=False)
+        # Sample 0's slacks have no cost and no constraint of their own: bounded at 0
+        # too, so that they are not a free direction for the solver.
+        ocp.subject_to(slack >= 0)
         radii = problem.obstacle_radii
         for j, distance in enumerate(obstacle_distances_casadi(problem.obstacle_centers, x)):
             ocp.subject_to(distance + slack[j] >= radii[j] + margin, include_first=False)
