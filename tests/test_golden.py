@@ -17,6 +17,7 @@ from tests.golden.closed_loop import (
     FLOAT_COLUMNS,
     GOLDEN_FILE,
     KEY,
+    PEER_FAMILY,
     golden_cases,
     run_cases,
 )
@@ -36,7 +37,12 @@ def replayed() -> pd.DataFrame:
 
 def test_golden_record_covers_every_available_controller(golden: pd.DataFrame) -> None:
     recorded = set(golden.index.get_level_values("controller"))
-    missing = set(controllers.available(include_benchmark=True)) - recorded
+    pinned = {
+        n
+        for n in controllers.available(include_benchmark=True)
+        if controllers.spec(n).family != PEER_FAMILY
+    }
+    missing = pinned - recorded
     assert not missing, f"controllers without a golden record: {sorted(missing)}"
 
 

@@ -32,6 +32,10 @@ FLOAT_COLUMNS = (
 )
 COUNT_COLUMNS = ("collision_steps", "n_fallback", "n_failed")
 KEY = ("controller", "noise_mode", "seed")
+PEER_FAMILY = "peer"
+"""Not pinned here: the peer toolkits' closed loops follow their own versions (rockit,
+do-mpc, acados), not this project's code; tests/test_peers.py checks that they solve the
+shared problem."""
 
 
 def golden_cases() -> list[tuple[str, str, int]]:
@@ -40,6 +44,8 @@ def golden_cases() -> list[tuple[str, str, int]]:
     cases = []
     for name in controllers.available(include_benchmark=True):
         spec = controllers.spec(name)
+        if spec.family == PEER_FAMILY:
+            continue
         seeds = BENCHMARK_ONLY_SEEDS if spec.benchmark_only else SEEDS
         cases += [(name, mode, seed) for mode in NOISE_MODES for seed in seeds]
     return cases
