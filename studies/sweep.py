@@ -160,7 +160,7 @@ def sweep_tasks(
     noise_mode = scen.noise_mode or config.noise_mode
     dtypes = {k: column_dtype(v) for k, v in grid.items()}
     tag_schema = {"variant": "str", **{k: d for k, d in dtypes.items() if k not in SCENARIO_KEYS}}
-    tasks = []
+    tasks: list[RunTask] = []
     for name in config.controller_names():
         for values in itertools.product(*grid.values()):
             point = dict(zip(grid, values, strict=True))

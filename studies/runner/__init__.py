@@ -20,6 +20,7 @@ The package's modules are the runner's rooms, in the order data flows through th
 Everything public is re-exported here: ``from studies.runner import run_study``.
 """
 
+from mpc_zoo.scenarios import Scenario
 from studies.runner.checks import (
     SchedulerUnreachable,
     SettingsError,
@@ -31,7 +32,6 @@ from studies.runner.config import (
     DEFAULT_OUT_ROOT,
     EXECUTORS,
     SCENARIOS,
-    Scenario,
     StudyConfig,
     accepts_setting,
     default_study_name,

@@ -112,11 +112,12 @@ def check_scheduler(address: str, timeout_s: float = SCHEDULER_PROBE_TIMEOUT_S) 
         why = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
         raise SchedulerUnreachable(f"--dask-scheduler {address}: nothing answers ({why})") from None
     try:
-        from distributed.comm import connect
+        from distributed.comm import core as dask_comm
     except ImportError:
         return  # the executor itself reports the missing package
 
     async def handshake() -> None:
+        connect: Any = dask_comm.connect  # untyped in distributed
         comm = await connect(f"tcp://{host}:{port}", timeout=timeout_s)
         await comm.close()
 

@@ -63,7 +63,7 @@ class RunOutcome:
 
     @property
     def ok(self) -> bool:
-        return self.row["status"] == RUN_OK
+        return bool(self.row["status"] == RUN_OK)
 
 
 def _base_row(task: RunTask) -> dict[str, Any]:
