@@ -322,3 +322,29 @@ def test_cvxpy_qp_matches_the_sqp_qp_on_the_same_linearisation(map_margin: float
         # Measured agreement is ~1e-7; 1e-6 leaves room for solver round-off only.
         np.testing.assert_allclose(a.control, b.control, atol=1e-6)
         np.testing.assert_allclose(a.plan_controls, b.plan_controls, atol=1e-6)
+
+
+def test_solving_about_a_given_nominal_leaves_the_plan_alone(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from cvxpy.error import SolverError
+
+    ctrl = LTVController()
+    x = np.array(ctrl.problem.x0)
+    first = ctrl.step(0, x)
+    kept = ctrl.nominal(1, first.plan_states[1])
+    states, controls = feasible_guess(ctrl.problem, ctrl.settings, 1, first.plan_states[1])
+    result = ctrl.solve_linearised(1, first.plan_states[1], states, controls)
+    assert result.status == Status.OK
+    again = ctrl.nominal(1, first.plan_states[1])
+    np.testing.assert_array_equal(again.controls, kept.controls)
+
+    # a failed solve about a given nominal returns that nominal's controls
+    def raise_error(**_: object) -> None:
+        raise SolverError("injected")
+
+    monkeypatch.setattr(ctrl.cvx_problem, "solve", raise_error)
+    failed = ctrl.solve_linearised(1, first.plan_states[1], states, controls)
+    assert failed.status == Status.FALLBACK and "nominal controls returned" in failed.message
+    np.testing.assert_array_equal(failed.control, controls[0])
+    np.testing.assert_array_equal(ctrl.nominal(1, first.plan_states[1]).controls, kept.controls)

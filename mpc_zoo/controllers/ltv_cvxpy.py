@@ -318,6 +318,8 @@ class _SolveOutcome:
     message: str
     iterations: int
     info: dict[str, float]
+    plan: Nominal | None = None
+    """The QP's plan (its predicted states, its controls inside U) when it solved."""
 
 
 class LTVController(PlanningController):
@@ -385,9 +387,20 @@ class LTVController(PlanningController):
         times = StepTimes()
         with times.building():
             nominal = self.nominal(t, x)
-        result = self._solve_linearisation(t, x, nominal, times)
-        result.info["nominal_from_plan"] = float(nominal.source == "shifted-plan")
-        return result
+        outcome = self._solve_about(t, x, nominal, times)
+        outcome.info["nominal_from_plan"] = float(nominal.source == "shifted-plan")
+        if outcome.plan is None:
+            return self.fall_back(
+                t,
+                x,
+                outcome.message or f"solver status {outcome.status!r}",
+                times,
+                iterations=outcome.iterations,
+                solver_status=outcome.status,
+                info=outcome.info,
+            )
+        self.keep_plan(t, outcome.plan.states, outcome.plan.controls)
+        return self._solved(outcome, outcome.plan, times)
 
     def solve_linearised(
         self,
@@ -396,17 +409,38 @@ class LTVController(PlanningController):
         nominal_states: FloatArray,
         nominal_controls: FloatArray,
     ) -> StepResult:
-        """Solve the QP linearised about ``(nominal_states (T+1,3), nominal_controls (T,2))``.
-
-        On a non-optimal status (or a solver error) the previous plan shifted to step ``t``
-        is applied (FALLBACK); with no previous plan, the problem's safe control (FAILED).
-        """
+        """Solve the QP linearised about ``(nominal_states (T+1,3), nominal_controls (T,2))``
+        from state ``x``. A non-optimal status (or a solver error) returns the nominal
+        controls (FALLBACK). The controller's plan is left untouched."""
         x, nominal = self.given_nominal(x, nominal_states, nominal_controls)
-        return self._solve_linearisation(int(t), x, nominal, StepTimes())
+        times = StepTimes()
+        outcome = self._solve_about(int(t), x, nominal, times)
+        if outcome.plan is None:
+            reason = outcome.message or f"solver status {outcome.status!r}"
+            return self.nominal_returned(
+                nominal, reason, times, iterations=outcome.iterations, solver_status=outcome.status
+            )
+        return self._solved(outcome, outcome.plan, times)
 
-    def _solve_linearisation(
+    def _solved(self, outcome: _SolveOutcome, plan: Nominal, times: StepTimes) -> StepResult:
+        return times.apply(
+            StepResult(
+                control=plan.controls[0].copy(),
+                status=Status.OK,
+                iterations=outcome.iterations,
+                plan_states=plan.states,
+                plan_controls=plan.controls,
+                solver_status=outcome.status,
+                message=outcome.message,
+                info=outcome.info,
+            )
+        )
+
+    def _solve_about(
         self, t: int, x: FloatArray, nominal: Nominal, times: StepTimes
-    ) -> StepResult:
+    ) -> _SolveOutcome:
+        """Fill the QP linearised about ``nominal`` and solve it; the outcome's plan is
+        None unless the solver reached an optimal, finite solution."""
         with times.building():
             # Dynamics and cost are 2*pi-periodic in the heading, which grows without bound
             # over an episode: solving with the heading recentred near zero keeps the QP
@@ -424,30 +458,12 @@ class LTVController(PlanningController):
             and np.all(np.isfinite(X_all))
             and np.all(np.isfinite(U))
         ):
-            plan_states = np.vstack([x, X_all[1:] + shift])
-            plan_controls = np.clip(U, self.problem.u_lower, self.problem.u_upper)
-            self.keep_plan(t, plan_states, plan_controls)
-            return times.apply(
-                StepResult(
-                    control=plan_controls[0].copy(),
-                    status=Status.OK,
-                    iterations=outcome.iterations,
-                    plan_states=plan_states,
-                    plan_controls=plan_controls,
-                    solver_status=outcome.status,
-                    message=outcome.message,
-                    info=outcome.info,
-                )
+            outcome.plan = Nominal(
+                np.vstack([x, X_all[1:] + shift]),
+                np.clip(U, self.problem.u_lower, self.problem.u_upper),
+                "given",
             )
-        return self.fall_back(
-            t,
-            x,
-            outcome.message or f"solver status {outcome.status!r}",
-            times,
-            iterations=outcome.iterations,
-            solver_status=outcome.status,
-            info=outcome.info,
-        )
+        return outcome
 
     def _solve(self, times: StepTimes) -> _SolveOutcome:
         """``problem.solve`` on the filled parameters, timed: the first call's compile

@@ -212,5 +212,28 @@ class PlanningController(Controller):
         self.on_fallback(result)
         return times.apply(result)
 
+    def nominal_returned(
+        self,
+        nominal: Nominal,
+        reason: str,
+        times: StepTimes,
+        *,
+        iterations: int = -1,
+        solver_status: str = "",
+    ) -> StepResult:
+        """What a failed solve about a caller's nominal (``solve_linearised``) returns: the
+        nominal's own controls, status FALLBACK; the kept plan is left alone."""
+        return times.apply(
+            StepResult(
+                control=nominal.controls[0].copy(),
+                status=Status.FALLBACK,
+                iterations=iterations,
+                plan_controls=nominal.controls.copy(),
+                plan_states=nominal.states.copy(),
+                solver_status=solver_status,
+                message=f"{reason}; nominal controls returned",
+            )
+        )
+
     def on_fallback(self, result: StepResult) -> None:
         """Adjust solver state (warm starts) after :meth:`fall_back` chose ``result``."""

@@ -413,28 +413,30 @@ class SQPController(PlanningController):
         x, nominal = self.given_nominal(x, nominal_states, nominal_controls)
         times = StepTimes()
         res = self._solve_about(int(t), x, nominal, times)
-        result = StepResult(
-            control=nominal.controls[0].copy(),
-            status=Status.FALLBACK,
-            iterations=res.iterations,
-            plan_controls=nominal.controls.copy(),
-            plan_states=nominal.states.copy(),
-            solver_status=res.status,
+        if not res.ok or res.x is None:
+            return self.nominal_returned(
+                nominal,
+                f"QP failed ({res.status})",
+                times,
+                iterations=res.iterations,
+                solver_status=res.status,
+            )
+        z = res.x
+        plan = self._controls_of(z)
+        return times.apply(
+            StepResult(
+                control=plan[0].copy(),
+                status=Status.OK,
+                iterations=res.iterations,
+                plan_controls=plan,
+                plan_states=np.vstack([x, z[self._layout.X]]),
+                solver_status=res.status,
+                info={
+                    "qp_objective": self._qp.objective(z),
+                    "max_slack": float(np.max(z[self._layout.S], initial=0.0)),
+                },
+            )
         )
-        if res.ok and res.x is not None:
-            z = res.x
-            plan = self._controls_of(z)
-            result.control = plan[0].copy()
-            result.status = Status.OK
-            result.plan_controls = plan
-            result.plan_states = np.vstack([x, z[self._layout.X]])
-            result.info = {
-                "qp_objective": self._qp.objective(z),
-                "max_slack": float(np.max(z[self._layout.S], initial=0.0)),
-            }
-        else:
-            result.message = f"QP failed ({res.status}); nominal controls returned"
-        return times.apply(result)
 
     # -- one control step --------------------------------------------------------------
     def compute(self, t: int, x: FloatArray) -> StepResult:
