@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import signal
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -125,7 +126,9 @@ class DenseQPController(PlanningController):
             T = self.settings.horizon
             qp = _dense_qp(self.cec, self.cec.linearise(t, x, self.nominal(t, x)))
         with times.solving():
-            z = qpsolvers.solve_qp(*qp, solver=self.solver)
+            z = qpsolvers.solve_qp(
+                qp.P, qp.q, qp.G, qp.h, qp.A, qp.b, qp.lb, qp.ub, solver=self.solver
+            )
         if z is None or not np.all(np.isfinite(z)):
             return self.fall_back(t, x, f"{self.solver} found no solution", times)
         controls = np.clip(z[: 2 * T].reshape(T, 2), self.problem.u_lower, self.problem.u_upper)
@@ -142,8 +145,22 @@ class DenseQPController(PlanningController):
         )
 
 
-def _dense_qp(problem: CECProblem, lin: LinearisedQP) -> tuple[FloatArray, ...]:
-    """``(P, q, G, h, A, b, lb, ub)`` of :class:`LinearisedQP`'s problem in ``z``."""
+@dataclass(frozen=True)
+class DenseQP:
+    """``min 1/2 z'Pz + q'z  s.t.  G z <= h,  A z = b,  lb <= z <= ub``."""
+
+    P: FloatArray
+    q: FloatArray
+    G: FloatArray
+    h: FloatArray
+    A: FloatArray
+    b: FloatArray
+    lb: FloatArray
+    ub: FloatArray
+
+
+def _dense_qp(problem: CECProblem, lin: LinearisedQP) -> DenseQP:
+    """:class:`LinearisedQP`'s problem as a dense QP in ``z``."""
     T, m = problem.horizon, problem.n_obstacles
     U = np.arange(2 * T).reshape(T, 2)
     X = 2 * T + np.arange(3 * T).reshape(T, 3)
@@ -186,4 +203,4 @@ def _dense_qp(problem: CECProblem, lin: LinearisedQP) -> tuple[FloatArray, ...]:
     lb[U], ub[U] = problem.u_lower, problem.u_upper
     lb[X[:, :2]], ub[X[:, :2]] = lin.map_lower, lin.map_upper
     lb[S] = 0.0
-    return P, q, G, np.array(h), A, b, lb, ub
+    return DenseQP(P, q, G, np.array(h), A, b, lb, ub)

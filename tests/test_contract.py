@@ -120,7 +120,7 @@ def test_preset_rule_holds_for_every_controller_that_takes_presets(name: str) ->
     if parameter is None:
         assert not hasattr(factory, "preset_names") or not factory.preset_names
         return
-    names = factory.preset_names
+    names = getattr(factory, "preset_names", None)
     assert isinstance(names, tuple) and all(isinstance(n, str) for n in names)
     assert parameter.default == DEFAULT_PRESET
     assert DEFAULT_PRESET in names
