@@ -4,6 +4,7 @@ line and exit 130, and the exit status tells whether the runs failed (issue 12, 
 
 from __future__ import annotations
 
+import os
 import signal
 import socket
 import subprocess
@@ -236,8 +237,10 @@ sys.exit(main({argv!r}))
 """
 
 
-@pytest.mark.parametrize("executor", ["serial", "process"])
+@pytest.mark.parametrize("executor", ["serial", "process", "dask"])
 def test_ctrl_c_is_one_line_exit_130_and_resume_finishes(executor: str, tmp_path: Path) -> None:
+    if executor == "dask":
+        pytest.importorskip("distributed")
     release = tmp_path / "release"
     argv = ["--controllers", "test-blocked-on-seed", "--seeds", "0-2", "--steps", "10"]
     argv += ["--no-plots", "--out", str(tmp_path / "out"), "--executor", executor]
@@ -249,6 +252,7 @@ def test_ctrl_c_is_one_line_exit_130_and_resume_finishes(executor: str, tmp_path
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        start_new_session=True,  # its own process group, as a terminal's foreground job
     )
     runs_csv = tmp_path / "out" / "solver_shootout-course.partial" / "runs.csv"
     try:
@@ -257,7 +261,7 @@ def test_ctrl_c_is_one_line_exit_130_and_resume_finishes(executor: str, tmp_path
         while not (runs_csv.exists() and len(runs_csv.read_text().splitlines()) == 2):
             assert child.poll() is None and time.monotonic() < deadline
             time.sleep(0.05)
-        child.send_signal(signal.SIGINT)
+        os.killpg(child.pid, signal.SIGINT)  # Ctrl-C: to the whole group, workers too
         _, err = child.communicate(timeout=60)
     finally:
         if child.poll() is None:
