@@ -320,3 +320,19 @@ def test_bench_qp_says_met_or_missed_for_every_target() -> None:
     row = pd.Series({"step_median": 0.3, "step_p95": 0.9}, name="rti-osqp")
     assert _verdict(row) == "median 0.300 ms <= 0.4 ms: met; p95 0.900 ms > 0.8 ms: MISSED"
     assert _verdict(pd.Series({"step_median": 1.0}, name="no-target")) == ""
+
+
+def test_a_preset_goes_only_to_the_controllers_whose_family_knows_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["--controllers", "baseline-p", "rti-osqp", *TINY, "--out", str(tmp_path)]
+    assert solver_shootout.main([*argv, "--preset", "seed"]) == 0
+    err = capsys.readouterr().err
+    assert "preset 'seed' given to rti-osqp; the others keep their default" in err
+    runs = RunStore(tmp_path / "solver_shootout-course").load_runs().set_index("controller")
+    assert '"preset": "seed"' in runs.loc["rti-osqp", "settings"].iloc[0]
+    assert (runs.loc["baseline-p", "settings"] == "{}").all()
+    with pytest.raises(SystemExit) as excinfo:  # a GPI-only preset, and no GPI here
+        solver_shootout.main([*argv, "--preset", "tiny", "--name", "other"])
+    assert excinfo.value.code == 2
+    assert "--preset 'tiny': no controller of this study knows it" in capsys.readouterr().err
