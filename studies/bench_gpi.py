@@ -14,7 +14,10 @@ each figure is a cold build and solve (``gpi.load_or_solve(cache=False)``), and 
 process's peak resident memory belongs to that run alone. The baseline is the previous
 solver (:func:`mpc_zoo.gpi_reference.solve`) on the same tables, run alternately with
 the fast one so that the machine's slow spells hit both alike; the two policies are
-compared action by action.
+compared action by action. Times are wall-clock (the targets' measure); the process's
+CPU time is printed beside them, since on a shared machine the wall clock also counts
+the time other processes held the cores (BLAS threads make the CPU time the sum over
+threads).
 
 Per step: ``gpi-lookahead`` episodes (seed 10, crn noise, every step after the first),
 alternating with the same controller running the previous per-candidate lookahead
@@ -74,6 +77,7 @@ def run_preset(
     rss_before = _peak_rss_bytes()
     tracemalloc.start()
     start = time.perf_counter()
+    cpu_start = time.process_time()
     if solver == "fast":
         mdp = gpi.load_or_solve(problem, settings, cache=False, progress=progress)
         tables, solution, bound = mdp.tables, mdp.solution, mdp.settings
@@ -84,6 +88,7 @@ def run_preset(
         solution = gpi_reference.solve(tables, bound)
         build_s, solve_s = tables.build_time, solution.solve_time
     total = time.perf_counter() - start
+    cpu = time.process_time() - cpu_start
     _, traced_peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     s = bound
@@ -97,6 +102,7 @@ def run_preset(
         "build_s": build_s,
         "solve_s": solve_s,
         "total_s": total,
+        "cpu_s": cpu,
         "iterations": solution.iterations,
         "value_sweeps": solution.value_sweeps,
         "eval_sweeps": solution.eval_sweeps,
@@ -139,13 +145,14 @@ def _verdict(ok: bool) -> str:
 def _describe(preset: str, solver: str, mine: list[dict[str, Any]]) -> str:
     """One line per preset and solver: medians over the repeats, counts of the last run."""
     total = np.array([r["total_s"] for r in mine])
+    cpu = np.median([r["cpu_s"] for r in mine])
     build = np.median([r["build_s"] for r in mine])
     solve = np.median([r["solve_s"] for r in mine])
     last = mine[-1]
     return (
         f"  {preset:>6} {solver:>8}: {last['states']} states x {last['controls']} controls, "
         f"{last['algorithm']}: build {build:.2f} s, solve {solve:.2f} s, total "
-        f"{np.median(total):.2f} s [{total.min():.2f}, {total.max():.2f}]; "
+        f"{np.median(total):.2f} s [{total.min():.2f}, {total.max():.2f}] ({cpu:.2f} s CPU); "
         f"{last['value_sweeps']} value sweeps, {last['iterations']} iterations, "
         f"{last['eval_sweeps']} evaluation sweeps, residual {last['residual']:.1e}; "
         f"tables {last['tables_MiB']:.1f} MiB, traced peak {last['traced_peak_MiB']:.0f} MiB, "

@@ -61,6 +61,26 @@ def test_q_operator_is_the_bellman_backup(problem: Problem, rule: str, kernel: s
         np.testing.assert_allclose(fast, _brute_force_q(tables, t, v_next), rtol=rtol, atol=1e-9)
 
 
+@pytest.mark.parametrize("rule", gpi.COLLISION_RULES)
+def test_backups_by_heading_chunks_equal_the_whole(problem, monkeypatch, rule: str) -> None:
+    bound, tables = _tables(problem, collision_rule=rule, collision_margin=0.3)
+    whole = gpi.solve(tables, bound, progress=False)
+    op = gpi._QOperator(tables)
+    assert op._chunks == [slice(0, op.n_theta)]  # the tiny grid fits in one chunk
+    # Two headings per chunk: three chunks on the tiny grid.
+    monkeypatch.setattr(gpi, "_CHUNK_VALUES", 2 * op.n_controls * op.n_y * op.n_x)
+    op = gpi._QOperator(tables)
+    if rule == "cost":  # "forbid" computes its Q-values whole
+        assert len(op._chunks) == 3
+    v_next = np.random.default_rng(5).uniform(0.0, 50.0, op.state_shape[1:])
+    chunks = [q for _, q in op.q_chunks(17, v_next)]
+    np.testing.assert_allclose(np.concatenate(chunks), op.q_values(17, v_next), rtol=1e-14)
+    chunked = gpi.solve(tables, bound, progress=False)
+    np.testing.assert_array_equal(chunked.policy_v, whole.policy_v)
+    np.testing.assert_array_equal(chunked.policy_w, whole.policy_w)
+    np.testing.assert_allclose(chunked.value, whole.value, rtol=1e-12)
+
+
 @pytest.mark.parametrize(
     "settings",
     [
