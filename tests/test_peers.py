@@ -195,3 +195,32 @@ def test_rti_iterated_at_one_state_converges_to_the_project_optimum(
 def test_a_peer_refuses_a_heading_aware_margin_it_cannot_write() -> None:
     with pytest.raises(ControllerError, match="heading-aware"):
         controllers.make("peer-rockit-fatrop", heading_room=True)
+
+
+@pytest.mark.slow
+@needs("peer-dompc")
+def test_dompc_started_at_the_project_optimum_stays_there(reference: ReferencePlans) -> None:
+    """do-mpc's lower share above comes from its warm start (its last solution, not
+    shifted), not its formulation: started from the project NLP's plan, its IPOPT ends at
+    the same objective (measured: 77 of 80 states; at the other 3 it moves to a nearby
+    local minimum, two of them lower)."""
+    from mpc_zoo.controllers.peers.dompc_peer import DoMPCController
+
+    ctrl = controllers.make("peer-dompc")
+    assert isinstance(ctrl, DoMPCController)
+    agree = compared = 0
+    for t in range(0, 240, 3):
+        optimum = reference.objectives[t]
+        if not np.isfinite(optimum):
+            continue
+        controls = reference.plan_controls[t]
+        ctrl.start_from(rollout_nominal(ctrl.problem, reference.states[t], controls), controls)
+        result = ctrl.step(t, reference.states[t])
+        assert result.plan_controls is not None
+        value = cec.objective(
+            ctrl.problem, ctrl.settings, t, reference.states[t], result.plan_controls
+        )
+        compared += 1
+        agree += abs(value - optimum) <= 1e-3 * max(1.0, abs(optimum))
+    assert compared == 80
+    assert agree >= 0.9 * compared, f"{agree}/{compared}"

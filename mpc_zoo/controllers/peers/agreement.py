@@ -40,6 +40,8 @@ class ReferencePlans:
     objectives: FloatArray
     """The shared objective of the reference's plan at each state, (n,) (NaN where the
     reference had no plan of its own: a fallback or failure)."""
+    plan_controls: FloatArray
+    """The reference's planned controls at each state, (n, T, 2) (NaN as above)."""
 
 
 @dataclass(frozen=True)
@@ -88,12 +90,14 @@ def reference_plans(
     settings = _settings_of(ctrl)
     n = len(rollout.results)
     objectives = np.full(n, np.nan)
+    plans = np.full((n, settings.horizon, 2), np.nan)
     for t, result in enumerate(rollout.results):
         if result.status == "ok" and result.plan_controls is not None:
+            plans[t] = result.plan_controls
             objectives[t] = cec.objective(
                 ctrl.problem, settings, t, rollout.states[t], result.plan_controls
             )
-    return ReferencePlans(controller, seed, np.asarray(rollout.states[:n]), objectives)
+    return ReferencePlans(controller, seed, np.asarray(rollout.states[:n]), objectives, plans)
 
 
 def agreement(

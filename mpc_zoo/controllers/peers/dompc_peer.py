@@ -170,6 +170,26 @@ class DoMPCController(PeerController):
         self._mpc.x0 = self.problem.x0_array
         self._mpc.set_initial_guess()
 
+    def start_from(self, states: FloatArray, controls: FloatArray) -> None:
+        """Make a plan (states (T+1, 3), controls (T, 2)) do-mpc's next initial guess, with
+        zero multipliers and the slacks the plan needs: do-mpc's ``opt_x_num`` as its
+        documentation describes it ("the initial guess"), written instead of left as the
+        last solution. For checks that the formulation is the shared one."""
+        mpc, T = self._mpc, self.settings.horizon
+        guess = mpc.opt_x_num
+        for k in range(T + 1):
+            guess["_x", k, 0, 0] = states[k]
+        for k in range(T):
+            guess["_u", k, 0] = controls[k]
+        violation = self.cec.constraint_violation(states)  # of x_1 .. x_T, (T, n_obs)
+        for k in range(T):
+            for j in range(self.cec.n_obstacles):
+                guess["_eps", k, 0, f"obstacle_{j}"] = self.cec.discounts[k] * violation[k, j]
+        # do-mpc passes its last multipliers once it has solved (none before).
+        for name in ("lam_x_num", "lam_g_num"):
+            if hasattr(mpc, name):
+                setattr(mpc, name, getattr(mpc, name) * 0.0)
+
     def solve(self, t: int, x: FloatArray, nominal: Nominal, times: StepTimes) -> PeerSolution:
         T = self.settings.horizon
         mpc = self._mpc
