@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -143,7 +144,7 @@ def test_cyclic_windows_are_the_smallest_covering_ones() -> None:
     ],
 )
 def test_separable_lookahead_equals_the_per_candidate_one(
-    problem: Problem, settings: dict[str, object]
+    problem: Problem, settings: dict[str, Any]
 ) -> None:
     ctrl = GPIController(
         problem, preset="tiny", lookahead=True, cache=False, progress=False, **settings
