@@ -11,6 +11,7 @@ belong to ``x_{i+1}``, the terminal term folded into the last state weight.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -101,8 +102,6 @@ class PeerController(PlanningController):
 
     # -- the shared machinery ----------------------------------------------------------
     def _timed_build(self) -> None:
-        import time
-
         start = time.perf_counter()
         extra = self.build()
         self.setup_info["setup_time"] = time.perf_counter() - start

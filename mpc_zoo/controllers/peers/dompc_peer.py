@@ -37,6 +37,7 @@ import numpy as np
 
 from mpc_zoo import cec
 from mpc_zoo.cec_problem import Nominal
+from mpc_zoo.controllers.base import StepResult
 from mpc_zoo.controllers.peers.common import (
     PEER_TOLERANCE,
     PeerController,
@@ -169,6 +170,15 @@ class DoMPCController(PeerController):
         self._mpc.reset_history()
         self._mpc.x0 = self.problem.x0_array
         self._mpc.set_initial_guess()
+
+    def on_fallback(self, result: StepResult) -> None:
+        """After a failed solve, do-mpc would start again from its failed iterate; it
+        starts from the plan the shared fallback policy applied instead (the previous
+        plan shifted), or from its own initial guess when there is none."""
+        if result.plan_states is not None and result.plan_controls is not None:
+            self.start_from(result.plan_states, result.plan_controls)
+        else:
+            self.forget_warm_start()
 
     def start_from(self, states: FloatArray, controls: FloatArray) -> None:
         """Make a plan (states (T+1, 3), controls (T, 2)) do-mpc's next initial guess, with
