@@ -25,7 +25,8 @@ discount its slack penalty; the problem is still the shared one, because
 What differs: the map box is the fixed ``bounds`` of do-mpc, not widened to contain a
 robot that noise has pushed outside the map (such a step is infeasible and falls back;
 inside the map the bounds are the same), and the warm start is do-mpc's own: the
-previous solution and multipliers as they are, not shifted by a stage.
+previous solution and multipliers as they are, not shifted by a stage (after a fallback,
+the plan the fallback applied).
 """
 
 from __future__ import annotations
