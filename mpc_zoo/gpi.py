@@ -1172,9 +1172,12 @@ def _read_entry(path: Path, key: str, convert: Callable[[dict[str, NDArray[Any]]
         return None  # an entry without the fields this version writes is rebuilt
 
 
-class _MemoryTrace:
-    """Peak traced memory (tracemalloc, bytes) above the level when tracing began, per
-    phase: :meth:`phase_peak` returns the peak since the previous call and restarts."""
+class MemoryTrace:
+    """Peak traced memory (tracemalloc, bytes) above the level at creation, per phase:
+    :meth:`phase_peak` returns the peak since the previous call and restarts. Starts
+    tracing if it is off (and :meth:`close` stops it then); if it is on, the peaks of an
+    enclosing measurement restart too, so measure enclosing blocks with a phase of their
+    own (as ``studies.bench_gpi`` does)."""
 
     def __init__(self) -> None:
         self._own = not tracemalloc.is_tracing()
@@ -1260,7 +1263,7 @@ def _load_or_solve(
     solution_key = cache_key(problem, bound, "solution")
     tables_path = directory / f"gpi-tables-{tables_key}.npz"
     solution_path = directory / f"gpi-solution-{solution_key}.npz"
-    trace = _MemoryTrace()
+    trace = MemoryTrace()
     try:
         load_start = time.perf_counter()
         tables = solution = None

@@ -35,7 +35,6 @@ import multiprocessing
 import resource
 import sys
 import time
-import tracemalloc
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
@@ -75,22 +74,23 @@ def run_preset(
     problem = Problem()
     settings = gpi.resolve_settings(preset, **overrides)
     rss_before = _peak_rss_bytes()
-    tracemalloc.start()
+    trace = gpi.MemoryTrace()  # the fast path measures its phases with one of its own
     start = time.perf_counter()
     cpu_start = time.process_time()
     if solver == "fast":
         mdp = gpi.load_or_solve(problem, settings, cache=False, progress=progress)
         tables, solution, bound = mdp.tables, mdp.solution, mdp.settings
-        build_s, solve_s = mdp.build_time, mdp.solve_time
+        build_s, solve_s, traced_peak = mdp.build_time, mdp.solve_time, mdp.peak_memory
     else:
         cost_problem, bound = gpi.bind(problem, settings)
         tables = gpi.build_tables(cost_problem, bound, progress=progress)
+        build_peak = trace.phase_peak()
         solution = gpi_reference.solve(tables, bound)
+        traced_peak = max(build_peak, trace.phase_peak())
         build_s, solve_s = tables.build_time, solution.solve_time
     total = time.perf_counter() - start
     cpu = time.process_time() - cpu_start
-    _, traced_peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
+    trace.close()
     s = bound
     return {
         "preset": preset,
