@@ -590,14 +590,12 @@ def build_tables(
     bar = tqdm(total=4, desc="GPI tables", disable=_disable(progress), leave=False)
 
     # The x-mean depends on (t, e_x, e_theta, v) only: evaluate the shared error_step there.
-    e = _stack(g.x[:, None, None], zeros, g.theta[None, :, None])  # (n_x, n_th, 1, 3)
     u = _stack(g.v[None, None, :], zeros, None)  # (1, 1, n_v, 2)
-    mean_x = error_step(problem, t[:, None, None, None], e[None], u[None])[..., 0]
-    x_index, x_weight = axis_weights(g.x, mean_x, sigma[0], kx, False, s.kernel)
+    e = _stack(g.x[:, None, None], zeros, g.theta[None, :, None])  # (n_x, n_th, 1, 3)
+    x_index, x_weight = _position_kernel(problem, s.kernel, settings.n_t, g.x, e, u, 0, kx)
     bar.update()
     e = _stack(zeros, g.y[:, None, None], g.theta[None, :, None])
-    mean_y = error_step(problem, t[:, None, None, None], e[None], u[None])[..., 1]
-    y_index, y_weight = axis_weights(g.y, mean_y, sigma[1], ky, False, s.kernel)
+    y_index, y_weight = _position_kernel(problem, s.kernel, settings.n_t, g.y, e, u, 1, ky)
     bar.update()
     e = _stack(zeros, zeros, g.theta[:, None])  # (n_th, 1, 3)
     u = _stack(zeros, g.omega[None, :], None)  # (1, n_w, 2)
@@ -619,10 +617,10 @@ def build_tables(
     bar.close()
     return MDPTables(
         grids=g,
-        x_index=x_index.astype(np.uint16),
-        x_weight=x_weight.astype(np.float32),
-        y_index=y_index.astype(np.uint16),
-        y_weight=y_weight.astype(np.float32),
+        x_index=x_index,
+        x_weight=x_weight,
+        y_index=y_index,
+        y_weight=y_weight,
         theta_index=th_index.astype(np.uint16),
         theta_weight=th_weight.astype(np.float32),
         state_cost=scost.astype(np.float32),
@@ -633,6 +631,37 @@ def build_tables(
         forbid=s.collision_rule == "forbid",
         build_time=time.perf_counter() - start,
     )
+
+
+_TABLE_CHUNK_MEANS = 2**14
+"""Transition means per chunk of :func:`_position_kernel`: the kernel's temporaries then
+stay in cache (and the build's peak memory small) instead of spanning every step."""
+
+
+def _position_kernel(
+    problem: Problem,
+    kernel: str,
+    n_t: int,
+    nodes: FloatArray,
+    e: FloatArray,
+    u: FloatArray,
+    axis: int,
+    k: int,
+) -> tuple[IndexArray, WeightArray]:
+    """The x (``axis`` 0) or y (1) kernel for every time step, error grid point ``e``
+    and speed ``u``, a few time steps at a time."""
+    shape = np.broadcast_shapes(e.shape[:-1], u.shape[:-1])
+    index = np.empty((n_t, *shape, k), dtype=np.uint16)
+    weight = np.empty((n_t, *shape, k), dtype=np.float32)
+    steps = max(1, _TABLE_CHUNK_MEANS // int(np.prod(shape)))
+    for first in range(0, n_t, steps):
+        t = np.arange(first, min(first + steps, n_t))
+        means = error_step(problem, t[:, None, None, None], e[None], u[None])[..., axis]
+        chunk = slice(first, first + len(t))
+        index[chunk], weight[chunk] = axis_weights(
+            nodes, means, problem.sigma[axis], k, False, kernel
+        )
+    return index, weight
 
 
 def _stack(a: Any, b: Any, c: Any) -> FloatArray:
