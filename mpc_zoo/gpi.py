@@ -761,14 +761,19 @@ class _Stencils:
         stored with its axes permuted by ``order``."""
         n_t = index.shape[0]
         block = (*index.shape[1:-1], n)
-        rows = np.arange(int(np.prod(block[:-1]))).reshape(*block[:-1], 1)
-        entries = (rows * n + index.astype(np.intp)).reshape(n_t, -1)
-        coords = np.unravel_index(entries, block)
         self.buffer = np.zeros(tuple(block[axis] for axis in order))
-        self.flat_index = np.ravel_multi_index(
-            tuple(coords[axis] for axis in order), self.buffer.shape
-        )
-        self.weight = weight.reshape(n_t, -1).astype(float)
+        # Element strides of the permuted buffer, per axis of the unpermuted block.
+        strides = [0] * len(block)
+        for position, axis in enumerate(order):
+            strides[axis] = self.buffer.strides[position] // self.buffer.itemsize
+        flat = index.astype(np.int64) * strides[-1]  # the column: the stencil's node
+        for axis, (size, stride) in enumerate(zip(block[:-1], strides[:-1], strict=True)):
+            shape = [1] * index.ndim
+            shape[axis + 1] = size
+            flat += (np.arange(size) * stride).reshape(shape)
+        dtype = np.int32 if self.buffer.size < 2**31 else np.int64
+        self.flat_index = flat.reshape(n_t, -1).astype(dtype)
+        self.weight = weight.reshape(n_t, -1)  # float32: exact in the float64 buffer
 
     def at(self, t: int) -> FloatArray:
         """The dense blocks of time step ``t`` (overwritten by the next call)."""
