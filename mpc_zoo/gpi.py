@@ -18,7 +18,7 @@ its y-component only on ``(t, e_y, e_theta, v)`` and its theta-component only on
 stored *separably*: per axis, the indices of ``k`` neighbouring grid points (a
 contiguous window around the mean, wrapped for theta) and their weights, in
 ``uint16``/``float32``. The joint probability of a next grid point is the product of
-the three 1-D weights, formed on the fly. For the seed grid this is about 3 MB instead
+the three 1-D weights, formed on the fly. For the seed grid this is about 8 MB instead
 of the hours-to-build dense table of the seed report. Two 1-D kernels are offered:
 
 ``"gaussian"``
@@ -63,7 +63,10 @@ heading stencil only reaches a few neighbouring headings, so the two position pr
 run over those (6 of 10 on the seed grid) rather than over all 11 turn rates, and the
 last product, over the heading, leaves the controls adjacent in memory so that the
 minimum over them is one contiguous reduction. The control cost rides along in that
-last product as extra columns.
+last product as an extra column. The products run a few headings at a time, so each
+chunk's Q-values are reduced while they are still in cache. On the seed grid this
+reaches the previous solver's policy (:mod:`mpc_zoo.gpi_reference`) to the last action,
+five to seven times faster (``studies.bench_gpi``).
 
 Tables and solutions are cached on disk (``MPC_ZOO_CACHE``, default
 ``~/.cache/mpc_zoo``), keyed by a hash of the settings that determine them and
