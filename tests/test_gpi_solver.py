@@ -210,3 +210,17 @@ def test_cold_figures_are_the_same_built_or_loaded(problem, tmp_path, monkeypatc
     assert loaded["build_time"] == 0.0 and loaded["solve_time"] == 0.0
     for key in ("cold_build_time", "cold_solve_time", "cold_setup_time", "cold_peak_memory"):
         assert built[key] > 0.0 and loaded[key] == built[key], key
+
+
+def test_cold_figures_combine_cached_tables_with_a_new_solve(problem, tmp_path, monkeypatch):
+    monkeypatch.setenv("MPC_ZOO_CACHE", str(tmp_path))
+    settings = gpi.resolve_settings("tiny")
+    first = gpi.load_or_solve(problem, settings, progress=False)
+    # A solver setting: the tables come from the cache, the solution is computed now.
+    again = gpi.load_or_solve(problem, replace(settings, tol=1e-9), progress=False)
+    assert again.tables_cached and not again.solution_cached
+    assert again.cold_build_time == first.cold_build_time and again.build_time == 0.0
+    assert again.cold_solve_time == again.solve_time > 0.0
+    assert again.cold_setup_time == again.cold_build_time + again.cold_solve_time
+    build_peak = first.tables.build_peak_memory
+    assert again.cold_peak_memory == max(build_peak, again.solution.solve_peak_memory)
