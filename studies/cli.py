@@ -40,7 +40,7 @@ from studies.runner import (
     preset_names,
     takes_preset,
 )
-from studies.runner.folder import PARTIAL_SUFFIX
+from studies.runner.folder import OLD_SUFFIX, PARTIAL_SUFFIX
 
 DEFAULT_RUN_TIMEOUT_S = 1800.0
 
@@ -229,10 +229,12 @@ def add_folder_arguments(parser: argparse.ArgumentParser, default_name: str) -> 
 
 
 def check_name(name: str) -> str:
-    if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", name) or name.endswith(
-        (PARTIAL_SUFFIX, ".old")
-    ):
+    """A study's folder name, checked: one path component, and not one of the names
+    the folder's own work-in-progress and swap siblings take."""
+    if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", name):
         raise UsageError(f"--name {name!r}: use letters, digits, '_', '.', '-' only")
+    if name.endswith((PARTIAL_SUFFIX, OLD_SUFFIX)):
+        raise UsageError(f"--name {name!r}: may not end in {PARTIAL_SUFFIX} or {OLD_SUFFIX}")
     return name
 
 

@@ -54,6 +54,7 @@ from studies.report import BREAKDOWN_FIGURE, course_reproduction, environment, w
 from studies.runner import (
     SCENARIOS,
     RunStore,
+    StoreIntegrityError,
     StudyConfig,
     StudyResult,
     default_study_name,
@@ -317,6 +318,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     except KeyboardInterrupt:
         return interrupted(store)
+    except StoreIntegrityError as exc:  # never published: the tables would disagree
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     published = folder.publish()
     failed = int((result.runs["status"] == "failed").sum())
     print(

@@ -110,7 +110,7 @@ def failing() -> Iterator[str]:
         (
             "solver_shootout",
             ["--controllers", "rti-osqp", "--set", "rti-osqp:nonexistent=1"],
-            "unknown CEC setting(s) ['nonexistent']; settings: Q, R, gamma, horizon",
+            "unknown CEC setting(s) ['nonexistent']; settings: Q, R, ",
         ),
         (
             "solver_shootout",

@@ -12,6 +12,7 @@ never raises, so any error from a future means the worker was lost.
 from __future__ import annotations
 
 import contextlib
+import logging
 import multiprocessing
 import signal
 import time
@@ -196,7 +197,9 @@ def dask_client(
             processes=True,
             host="127.0.0.1",
             dashboard_address=None,
-            silence_logs=40,
+            # Worker losses become failed rows with their reason; dask's own ERROR logs
+            # (for example a worker's shutdown on Ctrl-C) would only print tracebacks.
+            silence_logs=logging.CRITICAL,
         )
         client = distributed.Client(cluster, timeout=connect_timeout_s)
         try:
