@@ -156,6 +156,17 @@ def resolve_executor(executor: str, jobs: int) -> str:
     return executor
 
 
+def check_numbers(args: argparse.Namespace) -> None:
+    """The numeric options every study CLI shares, named as the user typed them (the
+    config would name its own fields)."""
+    steps = getattr(args, "steps", None)
+    if steps is not None and steps < 1:
+        raise UsageError(f"--steps must be a positive number of steps, got {steps}")
+    timeout = getattr(args, "run_timeout", None)
+    if timeout is not None and not timeout > 0:
+        raise UsageError(f"--run-timeout must be > 0 seconds, got {timeout:g}")
+
+
 def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
     """The options every study CLI shares: how many runs at once, and where."""
     parser.add_argument(

@@ -40,6 +40,7 @@ from studies.cli import (
     check_before_running,
     check_controllers,
     check_name,
+    check_numbers,
     configure_logging,
     failure_verdict,
     interrupted,
@@ -139,6 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace) -> StudyConfig:
+    check_numbers(args)
     names = split_names(args.controllers)
     if names is not None:
         check_controllers(names)

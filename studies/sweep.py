@@ -53,6 +53,7 @@ from studies.cli import (
     check_before_running,
     check_controllers,
     check_name,
+    check_numbers,
     configure_logging,
     failure_verdict,
     interrupted,
@@ -333,6 +334,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        check_numbers(args)
         names = split_names(args.controllers) or []
         check_controllers(names)
         grid = parse_grid(args.grid)

@@ -147,6 +147,16 @@ def failing() -> Iterator[str]:
             ["--controllers", "baseline-p", "--seeds", "5-2"],
             "the range 5-2 is reversed (did you mean 2-5?)",
         ),
+        (
+            "solver_shootout",
+            ["--controllers", "baseline-p", "--steps", "0"],
+            "--steps must be a positive number of steps, got 0",
+        ),
+        (
+            "sweep",
+            ["--controllers", "baseline-p", "--grid", "k_v=0.3", "--run-timeout", "-1"],
+            "--run-timeout must be > 0 seconds, got -1",
+        ),
         ("tracking", ["nosuch"], "unknown controller(s): nosuch"),
         ("tracking", ["baseline-p", "--seeds", "abc"], "'abc' is not a seed"),
         ("tracking", ["baseline-p", "--seeds", "5-2"], "reversed"),
