@@ -207,8 +207,8 @@ def test_a_state_outside_the_map_still_solves(problem, backend, mode):
 
 def _fail_qp_solves_at(monkeypatch, ctrl: SQPController, steps: set[int]) -> None:
     """Make the backend report a failed QP at the given control steps (counted by the
-    controller's step calls, t = 0, 1, ...)."""
-    solve = ctrl._backend.solve
+    controller's step calls, t = 0, 1, ...), on the numpy fill's path (``solve``) and on
+    the compiled fill's (``solve_bound``) alike."""
     step = ctrl.step
     current = {"t": -1}
 
@@ -216,13 +216,17 @@ def _fail_qp_solves_at(monkeypatch, ctrl: SQPController, steps: set[int]) -> Non
         current["t"] = int(t)
         return step(t, x)
 
-    def failing_solve(data):
-        if current["t"] in steps:
-            return QPResult(x=None, ok=False, status="injected failure")
-        return solve(data)
+    def failing(solve):
+        def wrapped(data):
+            if current["t"] in steps:
+                return QPResult(x=None, ok=False, status="injected failure")
+            return solve(data)
+
+        return wrapped
 
     monkeypatch.setattr(ctrl, "step", counting_step)
-    monkeypatch.setattr(ctrl._backend, "solve", failing_solve)
+    for method in ("solve", "solve_bound"):
+        monkeypatch.setattr(ctrl._backend, method, failing(getattr(ctrl._backend, method)))
 
 
 def test_injected_failure_falls_back_to_the_shifted_plan(problem, monkeypatch):

@@ -79,18 +79,32 @@ def compiled_library(solver: Any, compiler: str) -> tuple[Path, bool]:
 
     with tempfile.TemporaryDirectory(prefix="mpc_zoo_nlp_") as tmp:
         source = _generate_source(solver, Path(tmp))
-        digest = hashlib.sha256(source.read_bytes())
-        digest.update(_compiler_identity(compiler).encode())
-        digest.update(" ".join(COMPILE_FLAGS).encode())
-        digest.update(f"{ca.__version__} {platform.machine()} {platform.system()}".encode())
-        library = cache_dir() / "casadi" / f"{_SOURCE_NAME}-{digest.hexdigest()[:20]}.so"
-        if library.exists():
+        version = getattr(ca, "__version__", "")
+        return compile_source(source.read_text(), _SOURCE_NAME, compiler, f"casadi {version}")
+
+
+def compile_source(
+    source: str, stem: str, compiler: str, salt: str = "", libraries: tuple[str, ...] = ()
+) -> tuple[Path, bool]:
+    """The shared library compiled from the C ``source``, cached as
+    ``<cache>/casadi/<stem>-<hash>.so``: the hash covers the source, the compiler, its
+    flags, ``salt`` (e.g. a library version the code depends on), the linked
+    ``libraries`` and the platform. Returns the path and whether it was compiled now."""
+    digest = hashlib.sha256(source.encode())
+    digest.update(_compiler_identity(compiler).encode())
+    digest.update(" ".join((*COMPILE_FLAGS, *libraries)).encode())
+    digest.update(f"{salt} {platform.machine()} {platform.system()}".encode())
+    library = cache_dir() / "casadi" / f"{stem}-{digest.hexdigest()[:20]}.so"
+    if library.exists():
+        return library, False
+    with exclusive(library.with_suffix(".lock")):
+        if library.exists():  # another process compiled it while we waited
             return library, False
-        with exclusive(library.with_suffix(".lock")):
-            if library.exists():  # another process compiled it while we waited
-                return library, False
+        with tempfile.TemporaryDirectory(prefix="mpc_zoo_cc_") as tmp:
+            path = Path(tmp) / f"{stem}.c"
+            path.write_text(source)
             with replaced_atomically(library) as partial:
-                command = [compiler, *COMPILE_FLAGS, str(source), "-o", str(partial)]
+                command = [compiler, *COMPILE_FLAGS, str(path), "-o", str(partial), *libraries]
                 try:
                     done = subprocess.run(
                         command,

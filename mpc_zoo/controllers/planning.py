@@ -146,7 +146,13 @@ class PlanningController(Controller):
         controls = self.planned_controls(t)
         if controls is None:
             return self.cec.feasible_guess(t, x)
-        return Nominal(self.cec.rollout(x, controls), controls, "shifted-plan")
+        return Nominal(self.rollout(x, controls), controls, "shifted-plan")
+
+    def rollout(self, x: FloatArray, controls: FloatArray) -> FloatArray:
+        """Noise-free states x_0 .. x_T under ``controls``
+        (:meth:`~mpc_zoo.cec_problem.CECProblem.rollout`); a subclass may compute the same
+        numbers faster."""
+        return self.cec.rollout(x, controls)
 
     def given_nominal(
         self, x: Any, nominal_states: Any, nominal_controls: Any
@@ -199,7 +205,7 @@ class PlanningController(Controller):
                 **common,
             )
         else:
-            states = self.cec.rollout(x, controls)
+            states = self.rollout(x, controls)
             self.keep_plan(t, states, controls)
             result = StepResult(
                 control=controls[0].copy(),

@@ -137,6 +137,34 @@ class QPResult:
     """The solver's own account of its time, on its own clock; NaN where it gives none."""
 
 
+@dataclass(frozen=True)
+class Gather:
+    """One of a backend's data arrays as a gather from the QP's values: ``dest[k] =
+    clip(sign[k] * source[index[k]], lower, upper)``, ``source`` one of P's or A's
+    values (triplet order), q, or l and u side by side ("lu": l then u). A compiled fill
+    (:mod:`mpc_zoo.controllers.qp_fill`) writes the backend's arrays with these."""
+
+    source: str
+    index: IntArray
+    dest: FloatArray
+    sign: FloatArray | None = None
+    lower: float = -math.inf
+    upper: float = math.inf
+
+    def expected(self, data: QPData) -> FloatArray:
+        """The gather in numpy (what the backend's own conversion computes)."""
+        sources = {
+            "P": data.P_vals,
+            "A": data.A_vals,
+            "q": data.q,
+            "lu": np.concatenate([data.l, data.u]),
+        }
+        values = sources[self.source][self.index]
+        if self.sign is not None:
+            values = values * self.sign
+        return np.minimum(np.maximum(values, self.lower), self.upper)
+
+
 def csc_gather(
     n_rows: int, n_cols: int, rows: IntArray, cols: IntArray
 ) -> tuple[IntArray, IntArray, IntArray]:
@@ -222,6 +250,18 @@ class QPBackend(ABC):
     def solve(self, data: QPData) -> QPResult:
         """Solve the QP with these values."""
 
+    def bind(self) -> list[Gather] | None:
+        """The gathers that fill this backend's own data arrays from the QP's values, for a
+        compiled fill to run; None when the backend has no such arrays (then
+        :meth:`solve` converts the values itself). After binding, :meth:`solve_bound`
+        solves with whatever those arrays hold."""
+        return None
+
+    def solve_bound(self, q: FloatArray) -> QPResult:
+        """Solve with the bound arrays as the compiled fill left them and the linear term
+        ``q`` (the QP's own, in variable order)."""
+        raise NotImplementedError(f"the {self.name} backend has no bound data arrays")
+
 
 class OSQPBackend(QPBackend):
     """OSQP 1.x: one ``setup``, then ``update`` of the numeric arrays and a warm start."""
@@ -289,6 +329,24 @@ class OSQPBackend(QPBackend):
         )
         self._solver = solver
 
+    def bind(self) -> list[Gather]:
+        structure = self.structure
+        self._bound = (
+            np.zeros(structure.nnz_P),
+            np.zeros(structure.nnz_A),
+            np.zeros(structure.m),
+            np.zeros(structure.m),
+        )
+        Px, Ax, lower, upper = self._bound
+        rows = np.arange(structure.m)
+        inf = self._infinity
+        return [
+            Gather("P", self._P_order, Px),
+            Gather("A", self._A_order, Ax),
+            Gather("lu", rows, lower, lower=-inf),
+            Gather("lu", structure.m + rows, upper, upper=inf),
+        ]
+
     def solve(self, data: QPData) -> QPResult:
         start = time.perf_counter()
         if self._solver is None:
@@ -301,33 +359,53 @@ class OSQPBackend(QPBackend):
                 l=np.maximum(data.l, -self._infinity),
                 u=np.minimum(data.u, self._infinity),
             )
-        if self.warm_x is not None:
-            if self.warm_y is not None:
-                self._solver.warm_start(x=self.warm_x, y=self.warm_y)
-            else:
-                self._solver.warm_start(x=self.warm_x)
-            # A warm start applies to the next solve only; later solves continue from
-            # OSQP's own last iterate unless given a new one.
-            self.warm_x = self.warm_y = None
+        self._apply_warm_start(self._solver)
         prep = time.perf_counter() - start
         start = time.perf_counter()
         result = self._solver.solve(raise_error=False)
         elapsed = time.perf_counter() - start
-        info = result.info
-        status = str(info.status)
+        return self._result(result.info, result.x, result.y, elapsed, prep)
+
+    def solve_bound(self, q: FloatArray) -> QPResult:
+        """The bound arrays handed to OSQP's extension object directly: the same calls,
+        in the same order, as ``OSQP.update`` and ``OSQP.solve`` make, without their
+        per-call copies (the bounds are clamped to OSQP's infinity already) and the
+        info namespace they build."""
+        start = time.perf_counter()
+        Px, Ax, lower, upper = self._bound
+        ext = self._solver._solver
+        ext.update_data_vec(q=q, l=lower, u=upper)
+        ext.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+        self._apply_warm_start(ext)
+        prep = time.perf_counter() - start
+        start = time.perf_counter()
+        ext.solve()
+        elapsed = time.perf_counter() - start
+        solution = ext.solution
+        return self._result(ext.info, solution.x, solution.y, elapsed, prep)
+
+    def _apply_warm_start(self, solver: Any) -> None:
+        if self.warm_x is not None:
+            # The extension object and the OSQP wrapper both take (x, y), y may be None.
+            solver.warm_start(self.warm_x, self.warm_y)
+            # A warm start applies to the next solve only; later solves continue from
+            # OSQP's own last iterate unless given a new one.
+            self.warm_x = self.warm_y = None
+
+    def _result(self, info: Any, x_raw: Any, y_raw: Any, elapsed: float, prep: float) -> QPResult:
         # "solved inaccurate" met the looser inaccurate-tolerances: still a usable step.
         ok = info.status_val in (
             self._osqp.SolverStatus.OSQP_SOLVED,
             self._osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
         )
-        x = np.array(result.x, dtype=float) if result.x is not None else None
-        y = np.array(result.y, dtype=float) if result.y is not None else None
-        if x is None or not np.all(np.isfinite(x)):
+        x = np.array(x_raw, dtype=float) if x_raw is not None else None
+        y = np.array(y_raw, dtype=float) if y_raw is not None else None
+        if x is None or not np.isfinite(x).all():
             ok = False
         return QPResult(
             x=x,
             ok=ok,
-            status=status,
+            status=str(info.status),
             iterations=int(info.iter),
             solve_time=elapsed,
             prep_time=prep,
@@ -390,6 +468,27 @@ class ClarabelBackend(QPBackend):
     def prepare(self, data: QPData) -> None:
         P_data, A_data, b = self._clarabel_data(data)
         self._create(P_data, data.q, A_data, b)
+
+    def bind(self) -> list[Gather]:
+        m = self.structure.m
+        self._bound = (np.zeros(self._P_order.size), np.zeros(self._A_src.size))
+        b_index = np.concatenate([m + self._eq_rows, m + self._ub_rows, self._lb_rows])
+        b_sign = np.concatenate(
+            [np.ones(self._eq_rows.size + self._ub_rows.size), -np.ones(self._lb_rows.size)]
+        )
+        self._bound_b = np.zeros(b_index.size)
+        return [
+            Gather("P", self._P_order, self._bound[0]),
+            Gather("A", self._A_src, self._bound[1], sign=self._A_sign),
+            Gather("lu", b_index, self._bound_b, sign=b_sign),
+        ]
+
+    def solve_bound(self, q: FloatArray) -> QPResult:
+        start = time.perf_counter()
+        P_data, A_data = self._bound
+        self._solver.update(P=P_data, q=q, A=A_data, b=self._bound_b)
+        prep = time.perf_counter() - start
+        return self._run(prep)
 
     def _create(self, P_data: FloatArray, q: FloatArray, A_data: FloatArray, b: FloatArray) -> None:
         settings = self._clarabel.DefaultSettings()

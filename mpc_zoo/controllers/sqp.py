@@ -53,7 +53,7 @@ from numpy.typing import NDArray
 
 from mpc_zoo.cec import DEFAULT_PRESET, CECSettings
 from mpc_zoo.cec_problem import CECProblem, LinearisedQP, Nominal
-from mpc_zoo.controllers.base import Status, StepResult, stage_shift_index
+from mpc_zoo.controllers.base import ControllerError, Status, StepResult, stage_shift_index
 from mpc_zoo.controllers.planning import PlanningController, StepTimes
 from mpc_zoo.controllers.qp_backends import (
     QPBackend,
@@ -63,9 +63,15 @@ from mpc_zoo.controllers.qp_backends import (
     installed_backends,
     make_backend,
 )
+from mpc_zoo.controllers.qp_fill import CompiledFill, compiled_fill
 from mpc_zoo.model import FloatArray, Problem
 
 MODES: tuple[str, ...] = ("rti", "sqp")
+FILLS: tuple[str, ...] = ("auto", "compiled", "numpy")
+"""How the QP's numbers are written at each step: ``numpy`` (:class:`_QPFill`, then the
+backend's own gathers), ``compiled`` (:mod:`mpc_zoo.controllers.qp_fill`: one C call
+into the backend's arrays, the same numbers bit for bit; an error where it is not
+available) or ``auto`` (compiled where available, else numpy)."""
 
 # Default QP tolerances: loose enough for real time in RTI, tight in SQP so that the step
 # norm can converge below ``tol``.
@@ -204,7 +210,11 @@ class _QPFill:
         P = _cost_triplets(problem, lay)
         A_rows, A_cols, self.A_vals = A.arrays()
         P_rows, P_cols, self.P_vals = P.arrays()
-        self.l, self.u = _row_bounds(problem, lay)
+        lower, upper = _row_bounds(problem, lay)
+        # l and u side by side in one buffer (a compiled fill's gathers read both).
+        self.lu = np.concatenate([lower, upper])
+        self.l, self.u = self.lu[: lay.m], self.lu[lay.m :]
+        self.slices = {**A.slices, **P.slices}
         equality = np.zeros(lay.m, dtype=bool)
         equality[lay.D.ravel()] = True
         self.q = np.zeros(lay.n)
@@ -315,6 +325,7 @@ class SQPController(PlanningController):
         max_sqp_iter: int = 30,
         qp_tol: float | None = None,
         qp_max_iter: int | None = None,
+        fill: str = "auto",
         **cec_overrides: Any,
     ) -> None:
         super().__init__(problem, preset, cec_overrides)
@@ -331,6 +342,9 @@ class SQPController(PlanningController):
             raise ValueError(f"max_sqp_iter must be a positive integer, got {max_sqp_iter!r}")
         if qp_tol is not None and (not math.isfinite(qp_tol) or qp_tol <= 0):
             raise ValueError(f"qp_tol must be > 0 or None, got {qp_tol!r}")
+        if fill not in FILLS:
+            raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
+        self.fill = fill
         self.mode = mode
         self.backend_name = backend
         self.tol = float(tol)
@@ -356,6 +370,8 @@ class SQPController(PlanningController):
         self._backend.prepare(
             self._qp.fill(self.cec.linearise(0, x0, self.cec.feasible_guess(0, x0)))
         )
+        self._compiled = self._compiled_fill()
+        self._u_lower, self._u_upper = self.problem.u_lower, self.problem.u_upper
         self._last_z: FloatArray | None = None
         self.setup_info = {
             "setup_time": time.perf_counter() - start,
@@ -363,10 +379,30 @@ class SQPController(PlanningController):
             "n_constraints": float(self.structure.m),
             "nnz_P": float(self.structure.nnz_P),
             "nnz_A": float(self.structure.nnz_A),
+            "compiled_fill": float(self._compiled is not None),
         }
+
+    def _compiled_fill(self) -> CompiledFill | None:
+        """The compiled fill bound to the backend's arrays, per :data:`FILLS`."""
+        if self.fill == "numpy":
+            return None
+        gathers = self._backend.bind()
+        compiled = None if gathers is None else compiled_fill(self._qp, self.cec, gathers)
+        if compiled is None and self.fill == "compiled":
+            raise ControllerError(
+                f"fill='compiled' is not available for backend {self.backend_name!r} here "
+                "(it needs the osqp or clarabel backend, a C compiler, a margin that does "
+                "not depend on the heading, and numbers equal to the numpy fill's)"
+            )
+        return compiled
 
     def on_rebind(self) -> None:
         self._build()
+
+    def rollout(self, x: FloatArray, controls: FloatArray) -> FloatArray:
+        if self._compiled is not None:
+            return self._compiled.rollout(x, controls)
+        return self.cec.rollout(x, controls)
 
     def on_reset(self) -> None:
         super().on_reset()
@@ -377,9 +413,14 @@ class SQPController(PlanningController):
     # -- one QP ------------------------------------------------------------------------
     def _solve_about(self, t: int, x: FloatArray, nominal: Nominal, times: StepTimes) -> QPResult:
         """Fill the QP linearised about ``nominal`` and solve it."""
-        with times.building():
-            data = self._qp.fill(self.cec.linearise(t, x, nominal))
-        result = self._backend.solve(data)
+        if self._compiled is not None:
+            with times.building():
+                self._compiled.fill(t, x, nominal.states, nominal.controls)
+            result = self._backend.solve_bound(self._qp.q)
+        else:
+            with times.building():
+                data = self._qp.fill(self.cec.linearise(t, x, nominal))
+            result = self._backend.solve(data)
         # The backend's own spans (perf_counter): converting the data, calling the solver.
         times.build += result.prep_time
         times.solve += result.solve_time
@@ -389,7 +430,8 @@ class SQPController(PlanningController):
 
     def _controls_of(self, z: FloatArray) -> FloatArray:
         # The QP meets the bounds to its tolerance only; the plan must lie inside U.
-        return np.clip(z[self._layout.U], self.problem.u_lower, self.problem.u_upper)
+        # np.clip's numbers (max, then min) without its Python-level dispatch.
+        return np.minimum(np.maximum(z[self._layout.U], self._u_lower), self._u_upper)
 
     def merit(self, t: int, x: FloatArray, controls: FloatArray) -> float:
         """The exact L1 merit, :func:`mpc_zoo.cec.objective`. The map bounds add nothing:
@@ -467,7 +509,7 @@ class SQPController(PlanningController):
         return self._step_result(t, x, start, it, times)
 
     def _accept(self, x: FloatArray, it: _Iterate, controls: FloatArray) -> None:
-        it.nominal = Nominal(self.cec.rollout(x, controls), controls, "given")
+        it.nominal = Nominal(self.rollout(x, controls), controls, "given")
         it.accepted += 1
 
     def _sqp_iteration(self, t: int, x: FloatArray, it: _Iterate, res: QPResult) -> bool:
@@ -520,8 +562,11 @@ class SQPController(PlanningController):
         }
         if it.last is not None and it.last.x is not None:
             slacks = it.last.x[self._layout.S]
-            info["max_slack"] = float(np.max(slacks, initial=0.0))
-            info["first_stage_slack"] = float(np.max(slacks[0], initial=0.0))
+            if slacks.size:
+                info["max_slack"] = max(float(slacks.max()), 0.0)
+                info["first_stage_slack"] = max(float(slacks[0].max()), 0.0)
+            else:
+                info["max_slack"] = info["first_stage_slack"] = 0.0
         if it.failed and it.accepted == 0:
             return self.fall_back(
                 t,

@@ -1,0 +1,84 @@
+"""The compiled QP fill (mpc_zoo.controllers.qp_fill): the numpy fill's numbers, bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mpc_zoo.controllers import nlp_codegen, qp_fill
+from mpc_zoo.controllers.base import ControllerError
+from mpc_zoo.controllers.qp_backends import installed_backends
+from mpc_zoo.controllers.sqp import SQPController
+from mpc_zoo.model import Problem
+from mpc_zoo.simulate import simulate
+
+needs_compiler = pytest.mark.skipif(
+    nlp_codegen.find_compiler() is None, reason="the compiled fill needs a C compiler"
+)
+NATIVE = [b for b in ("osqp", "clarabel") if b in installed_backends()]
+
+
+def _controls(controller: SQPController, seed: int, n_steps: int) -> np.ndarray:
+    rollout = simulate(controller, seed=seed, n_steps=n_steps)
+    return np.array([result.control for result in rollout.results])
+
+
+@needs_compiler
+@pytest.mark.parametrize("backend", NATIVE)
+@pytest.mark.parametrize("mode", ["rti", "sqp"])
+def test_compiled_and_numpy_fills_give_the_same_closed_loop_bit_for_bit(backend, mode):
+    n_steps = 60 if mode == "rti" else 25
+    compiled = SQPController(Problem(), mode=mode, backend=backend, fill="compiled")
+    plain = SQPController(Problem(), mode=mode, backend=backend, fill="numpy")
+    assert compiled.setup_info["compiled_fill"] == 1.0
+    assert plain.setup_info["compiled_fill"] == 0.0
+    for seed in (0, 7):
+        np.testing.assert_array_equal(
+            _controls(compiled, seed, n_steps), _controls(plain, seed, n_steps)
+        )
+
+
+@needs_compiler
+def test_the_compiled_rollout_is_the_problems_rollout():
+    ctrl = SQPController(Problem(), fill="compiled")
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        x = rng.normal(0.0, [1.0, 1.0, 3.0])
+        controls = rng.uniform([0.0, -1.0], [1.0, 1.0], (ctrl.settings.horizon, 2))
+        np.testing.assert_array_equal(ctrl.rollout(x, controls), ctrl.cec.rollout(x, controls))
+
+
+@needs_compiler
+def test_a_fill_whose_numbers_differ_by_an_ulp_is_refused(tmp_path, monkeypatch):
+    # Plain multiply-adds where numpy's matmul fuses them: the dynamics offsets move by an
+    # ulp now and then, which the bit-for-bit check must catch.
+    monkeypatch.setenv("MPC_ZOO_CACHE", str(tmp_path))
+    unfused = qp_fill.C_SOURCE.replace(
+        "ax = fma(Aj[3 * r + 2], xb[2], ax);", "ax += Aj[3 * r + 2] * xb[2];"
+    )
+    assert unfused != qp_fill.C_SOURCE
+    monkeypatch.setattr(qp_fill, "C_SOURCE", unfused)
+    assert SQPController(Problem(), fill="auto").setup_info["compiled_fill"] == 0.0
+    with pytest.raises(ControllerError, match="fill='compiled' is not available"):
+        SQPController(Problem(), fill="compiled")
+
+
+def test_where_the_compiled_fill_does_not_apply_auto_keeps_numpy():
+    # A heading-aware margin is not in the C code; neither are qpsolvers' backends.
+    risk = SQPController(Problem(), preset="tuned-risk", fill="auto")
+    assert risk.setup_info["compiled_fill"] == 0.0
+    others = [b for b in installed_backends() if b not in ("osqp", "clarabel")]
+    if others:
+        ctrl = SQPController(Problem(), backend=others[0], fill="auto")
+        assert ctrl.setup_info["compiled_fill"] == 0.0
+        with pytest.raises(ControllerError, match="not available"):
+            SQPController(Problem(), backend=others[0], fill="compiled")
+    with pytest.raises(ValueError, match="fill must be one of"):
+        SQPController(Problem(), fill="fortran")
+
+
+def test_without_a_compiler_auto_falls_back_to_numpy(monkeypatch):
+    monkeypatch.setattr(nlp_codegen, "find_compiler", lambda: None)
+    ctrl = SQPController(Problem(), fill="auto")
+    assert ctrl.setup_info["compiled_fill"] == 0.0
+    assert ctrl.step(0, ctrl.problem.x0_array).status == "ok"
