@@ -256,6 +256,8 @@ def _symbolic_nlp(problem: CECProblem, lay: _Layout) -> _SymbolicNLP:
         return w[int(lay.u_index[k, 0]) : int(lay.u_index[k, 0]) + CONTROL_DIM]
 
     def s(k: int) -> Any:  # slacks of x_k, k = 1..T
+        if lay.n_slack == 0:  # an obstacle-free problem has no slacks
+            return w[0:0]
         return w[int(lay.s_index[k - 1, 0]) : int(lay.s_index[k - 1, 0]) + lay.n_slack]
 
     cost: Any = 0
