@@ -39,6 +39,7 @@ from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from mpc_zoo.model import (
     FloatArray,
@@ -88,6 +89,11 @@ class CECSettings:
     heading_room: bool = False
     """Add the steps needed to turn side-on to the noise accumulation of a predicted state
     that faces an obstacle (:class:`mpc_zoo.risk.MarginModel`)."""
+    exact_first_stage: bool = False
+    """Linearisations only (the NLP's constraint is exact): take x_1's obstacle half-space
+    where the measured heading's ray enters the inflated circle (:func:`ray_halfspaces`),
+    which is exact because x_1 can only move along that ray, instead of at the nominal
+    x_1, whose tangent lets a fast step cut into the circle."""
     slack_penalty: float = 1000.0
     """Weight of the exact L1 penalty on constraint violation (per metre)."""
     map_margin: float = 0.0
@@ -127,6 +133,10 @@ class CECSettings:
             raise ValueError(f"heading_room must be True or False, got {self.heading_room!r}")
         if self.heading_room and self.margin is not None:
             raise ValueError("heading_room needs a noise-aware margin (margin=None)")
+        if not isinstance(self.exact_first_stage, bool):
+            raise ValueError(
+                f"exact_first_stage must be True or False, got {self.exact_first_stage!r}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -150,14 +160,16 @@ PRESETS: dict[str, CECSettings] = {
     "tuned-sigma": CECSettings(**COST_WEIGHTS["tuned"].all_fields(), margin_growth_steps=2),
     # The tuned weights with the margin from a risk level (mpc_zoo.risk; README, "Safety"):
     # per-stage risk 3.2e-5 (4.0 sigma) of the noise accumulated over two steps, plus
-    # heading room. Chosen with nlp-fatrop and rti-osqp on held-out seeds 1000-1199 in
-    # both noise modes against a larger uniform margin and other risk levels.
+    # heading room, and (for the linearising controllers) x_1's exact half-space. Chosen
+    # with nlp-fatrop and rti-osqp on held-out seeds 1000-1199 in both noise modes against
+    # a larger uniform margin and other risk levels.
     "tuned-risk": CECSettings(
         **COST_WEIGHTS["tuned"].all_fields(),
         margin_growth_steps=2,
         margin_rule="risk",
         collision_risk=3.2e-5,
         heading_room=True,
+        exact_first_stage=True,
     ),
 }
 DEFAULT_PRESET = SHARED_DEFAULT_PRESET
@@ -344,3 +356,32 @@ def obstacle_halfspaces(
             np.array([1.0, 0.0]),
         )
     return normals, np.einsum("tmi,mi->tm", normals, centers) + radii
+
+
+def ray_halfspaces(
+    x: FloatArray, centers: FloatArray, radii: FloatArray
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """Half-spaces ``n' p >= b`` for the next position ``p = p_0 + s h_0`` (``s >= 0``)
+    of a robot at ``x`` with heading ``h_0``, one per circle (``centers`` (m, 2), ``radii``
+    (m,)), exact along that ray: the tangent where the ray enters the circle, or, when it
+    never enters, one that holds along the whole ray (tangent at the ray's point nearest
+    the centre). Returns normals (m, 2), offsets (m,) and whether each is defined: not
+    where ``p_0`` is inside the circle already (the caller keeps its own there)."""
+    p0 = np.asarray(x, dtype=float)[:2]
+    heading = np.array([math.cos(float(x[2])), math.sin(float(x[2]))])
+    d = p0 - np.asarray(centers, dtype=float)
+    radii = np.asarray(radii, dtype=float)
+    along = d @ heading  # < 0 when the ray heads toward the centre
+    gap = np.einsum("mi,mi->m", d, d) - radii**2
+    discriminant = along**2 - gap
+    enters = (along < 0.0) & (discriminant > 0.0)
+    entry = -along - np.sqrt(np.maximum(discriminant, 0.0))
+    # the point of the ray where the half-space touches: the entry point, else the ray's
+    # point nearest the centre (its foot, or p_0 itself when the ray heads away)
+    reach = np.where(enters, entry, np.maximum(0.0, -along))
+    touch = d + reach[:, None] * heading
+    length = np.hypot(touch[:, 0], touch[:, 1])
+    defined = (gap > 0.0) & (length > 1e-12)
+    normals = touch / np.where(defined, length, 1.0)[:, None]
+    offsets = np.einsum("mi,mi->m", normals, centers) + radii
+    return normals, offsets, defined

@@ -270,6 +270,11 @@ class CECProblem:
                 states[1:], self.obstacle_centers
             )
         normals, bounds = cec.obstacle_halfspaces(self.obstacle_centers, inflated, states[1:, :2])
+        if self.settings.exact_first_stage and self.n_obstacles:
+            ray_normals, ray_bounds, defined = cec.ray_halfspaces(
+                x, self.obstacle_centers, inflated[0]
+            )
+            normals[0, defined], bounds[0, defined] = ray_normals[defined], ray_bounds[defined]
         lower, upper = self.map_bounds(x)
         return LinearisedQP(
             t=t,

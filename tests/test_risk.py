@@ -330,6 +330,7 @@ def test_cec_margin_rules() -> None:
         ({"collision_risk": 0.0}, "collision_risk"),
         ({"heading_room": "yes"}, "heading_room"),
         ({"heading_room": True, "margin": 0.2}, "heading_room"),
+        ({"exact_first_stage": 1}, "exact_first_stage"),
     ],
 )
 def test_bad_cec_margin_settings_name_the_field(changes: dict[str, object], field: str) -> None:
@@ -337,3 +338,28 @@ def test_bad_cec_margin_settings_name_the_field(changes: dict[str, object], fiel
 
     with pytest.raises(ValueError, match=rf"^{field}"):
         cec.resolve_settings("tuned", **changes)
+
+
+def test_ray_halfspaces_are_exact_along_the_ray() -> None:
+    """The next position of a robot moves only along its measured heading's ray: the
+    half-space must admit exactly the ray's points before it enters the circle."""
+    from mpc_zoo.cec import ray_halfspaces
+
+    rng = np.random.default_rng(1)
+    centers = np.array([[-2.0, -2.0], [1.0, 2.0]])
+    radii = np.array([0.66, 0.7])
+    s = np.linspace(0.0, 1.0, 201)
+    checked = 0
+    for _ in range(500):
+        x = np.r_[rng.uniform(-3, 3, 2), rng.uniform(-math.pi, math.pi)]
+        normals, offsets, defined = ray_halfspaces(x, centers, radii)
+        points = x[:2] + s[:, None] * np.array([math.cos(x[2]), math.sin(x[2])])
+        for j in np.flatnonzero(defined):
+            inside = np.hypot(*(points - centers[j]).T) < radii[j] - 1e-9
+            before_entry = np.arange(s.size) < (np.argmax(inside) if inside.any() else s.size)
+            admitted = points @ normals[j] >= offsets[j] - 1e-9
+            assert np.array_equal(admitted, before_entry)
+            checked += 1
+        outside = np.hypot(*(x[:2] - centers).T) > radii
+        assert np.array_equal(defined, outside)
+    assert checked > 800
