@@ -6,8 +6,10 @@ One full episode (default seed 10) per registered ``ltv-*`` backend. Printed per
   builds the parameter-to-problem-data map), also as the median over ``--compiles`` fresh
   controllers; ``first step``: the whole first control step (compile, solver setup, solve);
 - re-solve, steps 1..N-1: the controller's step time (median / p95 / max), the wall time of
-  ``problem.solve`` alone, and that split into the solver's own reported time and cvxpy's
-  overhead (parameter map, data hand-over, unpacking the solution);
+  the solve alone (cvxpy's fast path, or ``problem.solve`` in the ``ltv-osqp
+  problem.solve`` row, the same controller with ``fast_path=False``), and that split into
+  the solver's own reported time (``solver_reported_time``) and cvxpy's overhead
+  (parameter map, data hand-over, unpacking the solution);
 - tracking and status, as a check that the fast path still solves the problem.
 
 ``--tricks`` repeats the OSQP episode with cvxpy's canonicalisation backends and OSQP
@@ -36,7 +38,11 @@ from mpc_zoo.simulate import simulate
 from studies.cli import StudyArgumentParser
 
 TARGET_COMPILE_MS = 30.0
-TARGET_RESOLVE_MEDIAN_MS = 3.0
+TARGET_RESOLVE_MEDIAN_MS = 1.2
+"""Issue 17: the ltv-osqp step median, through cvxpy's fast path for a compiled DPP problem."""
+PLAIN_ROW = "ltv-osqp problem.solve"
+"""The same controller with ``fast_path=False`` (``problem.solve`` at every step): the
+same-run baseline of the fast path."""
 
 TRICKS: dict[str, dict[str, Any]] = {
     "default": {},
@@ -86,7 +92,8 @@ def bench_one(name: str, seed: int, settings: dict[str, Any], repeats: int) -> d
     later = results[1:]
     step = np.array([r.step_time for r in later])
     solve_wall = np.array([r.info["solve_wall"] for r in later])
-    solver = np.array([r.solve_time for r in later])
+    # The solver's own clock; solve_time is the wall span of the whole solve call.
+    solver = np.array([r.solver_reported_time for r in later])
     overhead = np.array([r.info["cvxpy_overhead"] for r in later])
     param_map = np.array([r.info["cvxpy_compile"] for r in later])
     fill = np.array([r.build_time for r in later])
@@ -126,11 +133,11 @@ def print_report(rows: list[dict[str, Any]], label: str) -> None:
             float_format="%.2f"
         )
     )
-    print("\n-- re-solve per step, steps 1..N-1 (ms): controller step / problem.solve wall")
+    print("\n-- re-solve per step, steps 1..N-1 (ms): controller step / solve call wall")
     cols = [f"step_{k}_ms" for k in ("median", "p95", "max")]
     cols += [f"solve_wall_{k}_ms" for k in ("median", "p95", "max")]
     print(frame[cols].to_string(float_format="%.3f"))
-    print("\n-- inside problem.solve (ms): solver's own time vs cvxpy overhead; our fill")
+    print("\n-- inside the solve call (ms): solver's own time vs cvxpy overhead; our fill")
     cols = [
         "solver_median_ms",
         "solver_p95_ms",
@@ -151,6 +158,28 @@ def print_report(rows: list[dict[str, Any]], label: str) -> None:
         "statuses",
     ]
     print(frame[cols].to_string(float_format="%.2f"))
+
+
+def target_lines(fast: dict[str, Any], plain: dict[str, Any]) -> list[str]:
+    """Each target with met or MISSED, and the same-run baseline beside it."""
+    compile_ms = fast["compile_median_ms"]
+    if not np.isfinite(compile_ms):
+        compile_ms = fast["compile_ms"]
+    median_ms = fast["step_median_ms"]
+    base_ms = plain["step_median_ms"]
+    return [
+        f"target ltv-osqp compile: {compile_ms:.1f} ms "
+        + ("<=" if compile_ms <= TARGET_COMPILE_MS else ">")
+        + f" {TARGET_COMPILE_MS:g} ms: "
+        + ("met" if compile_ms <= TARGET_COMPILE_MS else "MISSED"),
+        f"target ltv-osqp step median: {median_ms:.3f} ms "
+        + ("<=" if median_ms <= TARGET_RESOLVE_MEDIAN_MS else ">")
+        + f" {TARGET_RESOLVE_MEDIAN_MS:g} ms: "
+        + ("met" if median_ms <= TARGET_RESOLVE_MEDIAN_MS else "MISSED")
+        + f" (same-run problem.solve row {base_ms:.3f} ms, ratio {median_ms / base_ms:.2f};"
+        + f" p95 {fast['step_p95_ms']:.3f} vs {plain['step_p95_ms']:.3f} ms,"
+        + f" max {fast['step_max_ms']:.3f} vs {plain['step_max_ms']:.3f} ms)",
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -175,6 +204,10 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"cvxpy LTV-MPC benchmark, seed {args.seed}, {Problem().n_steps} steps")
     rows = [bench_one(name, args.seed, {}, args.compiles) for name in names]
+    if "ltv-osqp" in names:
+        plain = bench_one("ltv-osqp", args.seed, {"fast_path": False}, 0)
+        plain["backend"] = PLAIN_ROW
+        rows.append(plain)
     print_report(rows, "backend")
 
     if args.tricks:
@@ -188,18 +221,9 @@ def main(argv: list[str] | None = None) -> int:
 
     osqp = next((r for r in rows if r["backend"] == "ltv-osqp"), None)
     if osqp is not None:
-        compile_ms = osqp["compile_median_ms"]
-        if not np.isfinite(compile_ms):
-            compile_ms = osqp["compile_ms"]
-        compile_ok = "met" if compile_ms <= TARGET_COMPILE_MS else "MISSED"
-        median_ms = osqp["step_median_ms"]
-        median_ok = "met" if median_ms <= TARGET_RESOLVE_MEDIAN_MS else "MISSED"
-        print(
-            f"\ntargets (ltv-osqp): compile {compile_ms:.1f} ms "
-            f"(target <= {TARGET_COMPILE_MS:.0f}: {compile_ok}), "
-            f"re-solve step median {median_ms:.2f} ms "
-            f"(target <= {TARGET_RESOLVE_MEDIAN_MS:.0f}: {median_ok})"
-        )
+        print()
+        for line in target_lines(osqp, next(r for r in rows if r["backend"] == PLAIN_ROW)):
+            print(line)
     return 0
 
 

@@ -249,7 +249,7 @@ def test_failure_without_a_plan_applies_the_safe_control() -> None:
 def test_solver_errors_and_non_finite_solutions_fall_back(monkeypatch: pytest.MonkeyPatch) -> None:
     from cvxpy.error import SolverError
 
-    ctrl = LTVController()
+    ctrl = LTVController(fast_path=False)
     x = np.array(ctrl.problem.x0)
     first = ctrl.step(0, x)
 
@@ -269,6 +269,55 @@ def test_solver_errors_and_non_finite_solutions_fall_back(monkeypatch: pytest.Mo
     poisoned = ctrl.step(2, crashed.plan_states[1])
     assert poisoned.status == Status.FALLBACK
     assert np.all(np.isfinite(poisoned.control))
+
+
+def test_fast_path_solver_errors_and_non_finite_solutions_fall_back(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from cvxpy.error import SolverError
+
+    ctrl = LTVController()
+    first = ctrl.step(0, np.array(ctrl.problem.x0))
+    assert ctrl._fast is not None
+    T = ctrl.settings.horizon
+
+    def raise_error(_options: object) -> None:
+        raise SolverError("injected")
+
+    monkeypatch.setattr(ctrl._fast, "solve", raise_error)
+    crashed = ctrl.step(1, first.plan_states[1])
+    assert crashed.status == Status.FALLBACK and "injected" in crashed.message
+    np.testing.assert_allclose(crashed.control, first.plan_controls[1])
+
+    def nan_solution(_options: object) -> tuple[object, ...]:
+        return np.zeros((T + 1, 3)), np.full((T, 2), np.nan), "optimal", 3, 1e-4
+
+    monkeypatch.setattr(ctrl._fast, "solve", nan_solution)
+    poisoned = ctrl.step(2, crashed.plan_states[1])
+    assert poisoned.status == Status.FALLBACK
+    assert np.all(np.isfinite(poisoned.control))
+
+
+@pytest.mark.parametrize("name", ["ltv-osqp", "ltv-clarabel"])
+def test_fast_path_gives_problem_solves_closed_loop_bit_for_bit(name: str) -> None:
+    runs = {}
+    for fast in (True, False):
+        ctrl = controllers.make(name, fast_path=fast)
+        rollout = simulate(ctrl, seed=4, n_steps=50)
+        assert (ctrl._fast is not None) == fast
+        runs[fast] = rollout
+    for a, b in zip(runs[True].results, runs[False].results, strict=True):
+        np.testing.assert_array_equal(a.control, b.control)
+        np.testing.assert_array_equal(a.plan_states, b.plan_states)
+        assert a.iterations == b.iterations and a.solver_status == b.solver_status
+    later = runs[True].results[1:]
+    # The fast path reports the solver's own time, inside the solve span.
+    assert all(0 < r.solver_reported_time <= r.solve_time for r in later)
+
+
+def test_fast_path_must_be_a_bool() -> None:
+    with pytest.raises(ValueError, match="fast_path must be True or False"):
+        LTVController(fast_path="yes")  # type: ignore[arg-type]
 
 
 def test_first_nominal_is_the_feasible_guess_then_the_shifted_plan() -> None:
@@ -340,10 +389,12 @@ def test_solving_about_a_given_nominal_leaves_the_plan_alone(
     np.testing.assert_array_equal(again.controls, kept.controls)
 
     # a failed solve about a given nominal returns that nominal's controls
-    def raise_error(**_: object) -> None:
+    assert ctrl._fast is not None  # re-solves go through the fast path
+
+    def raise_fast_error(_options: object) -> None:
         raise SolverError("injected")
 
-    monkeypatch.setattr(ctrl.cvx_problem, "solve", raise_error)
+    monkeypatch.setattr(ctrl._fast, "solve", raise_fast_error)
     failed = ctrl.solve_linearised(1, first.plan_states[1], states, controls)
     assert failed.status == Status.FALLBACK and "nominal controls returned" in failed.message
     np.testing.assert_array_equal(failed.control, controls[0])

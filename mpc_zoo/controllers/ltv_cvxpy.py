@@ -318,6 +318,9 @@ class _SolveOutcome:
     message: str
     iterations: int
     info: dict[str, float]
+    states: FloatArray | None = None
+    """The solution's x_0 .. x_T (recentred heading), None without one."""
+    controls: FloatArray | None = None
     plan: Nominal | None = None
     """The QP's plan (its predicted states, its controls inside U) when it solved."""
 
@@ -339,6 +342,11 @@ class LTVController(PlanningController):
         cvxpy's canonicalisation backend ("COO", "CPP", "SCIPY", or ``None`` for cvxpy's
         choice); it only affects the one-off compile. "COO" compiled this QP fastest
         (median 48 ms against 67 ms for cvxpy's default on a loaded 2-core machine).
+    fast_path:
+        After the first solve (``problem.solve``, which compiles), re-solve through the
+        compiled problem (:class:`_FastPath`): the same solver calls on the same data,
+        without ``problem.solve``'s per-call checks and its full unpacking. False keeps
+        ``problem.solve`` at every step (the benchmark's comparison row).
     """
 
     name: ClassVar[str] = "ltv"
@@ -350,9 +358,13 @@ class LTVController(PlanningController):
         solver: str = "OSQP",
         solver_options: dict[str, Any] | None = None,
         canon_backend: str | None = "COO",
+        fast_path: bool = True,
         **cec_overrides: Any,
     ) -> None:
         super().__init__(problem, preset, cec_overrides)
+        if not isinstance(fast_path, bool):
+            raise ValueError(f"fast_path must be True or False, got {fast_path!r}")
+        self.fast_path = fast_path
         self.solver = check_solver(solver)
         if solver_options is not None and not isinstance(solver_options, dict):
             raise ValueError(f"solver_options must be a dict or None, got {solver_options!r}")
@@ -376,6 +388,7 @@ class LTVController(PlanningController):
         self._vars = self._qp.variables
         self._pack = self._qp.pack
         self._compiled = False
+        self._fast: _FastPath | None = None
         self.setup_info = {"construct_time": time.perf_counter() - start}
 
     def on_rebind(self) -> None:
@@ -450,7 +463,7 @@ class LTVController(PlanningController):
             centred = Nominal(nominal.states - shift, nominal.controls, nominal.source)
             self._qp.fill(self.cec.linearise(t, x - shift, centred))
         outcome = self._solve(times)
-        X_all, U = self._vars["x"].value, self._vars["u"].value
+        X_all, U = outcome.states, outcome.controls
         if (
             outcome.status == cp.OPTIMAL
             and X_all is not None
@@ -466,8 +479,11 @@ class LTVController(PlanningController):
         return outcome
 
     def _solve(self, times: StepTimes) -> _SolveOutcome:
-        """``problem.solve`` on the filled parameters, timed: the first call's compile
-        counts as building, the rest of the call as solving."""
+        """One solve on the filled parameters, timed: through the fast path once it is
+        set up, else ``problem.solve`` (the first call's compile counts as building, the
+        rest of the call as solving)."""
+        if self._fast is not None:
+            return self._solve_fast(self._fast, times)
         first_solve = not self._compiled
         solve_kwargs: dict[str, Any] = {
             "solver": self.solver,
@@ -495,15 +511,130 @@ class LTVController(PlanningController):
             self.setup_info["setup_time"] = compile_time
             times.build += compile_time
             times.solve += wall - compile_time
+            if self.fast_path:
+                self._fast = _FastPath.attach(self.cvx_problem, self._vars, solve_kwargs)
         else:
             times.solve += wall
         stats = self.cvx_problem.solver_stats
         reported = stats.solve_time if stats is not None else None
-        # cvxpy's overhead (parameter map, hand-over, unpacking): known only when the solver
-        # reports its own time.
-        info = {"cvxpy_compile": compile_time, "solve_wall": wall, "cvxpy_overhead": math.nan}
-        if reported is not None and math.isfinite(reported):
-            times.add_reported(float(reported))
-            info["cvxpy_overhead"] = max(0.0, wall - float(reported))
         iterations = int(stats.num_iters) if stats is not None and stats.num_iters else -1
-        return _SolveOutcome(status, message, iterations, info)
+        outcome = _outcome(status, message, iterations, wall, compile_time, reported, times)
+        outcome.states, outcome.controls = self._vars["x"].value, self._vars["u"].value
+        return outcome
+
+    def _solve_fast(self, fast: _FastPath, times: StepTimes) -> _SolveOutcome:
+        start = time.perf_counter()
+        message = ""
+        try:
+            states, controls, status, iterations, reported = fast.solve(self.solver_options)
+        except SolverError as exc:
+            states = controls = None
+            status, iterations, reported = "solver_error", -1, None
+            message = f"SolverError: {exc}"
+        wall = time.perf_counter() - start
+        times.solve += wall
+        outcome = _outcome(status, message, iterations, wall, 0.0, reported, times)
+        outcome.states, outcome.controls = states, controls
+        return outcome
+
+
+def _outcome(
+    status: str,
+    message: str,
+    iterations: int,
+    wall: float,
+    compile_time: float,
+    reported: float | None,
+    times: StepTimes,
+) -> _SolveOutcome:
+    # cvxpy's overhead (parameter map, hand-over, unpacking): known only when the solver
+    # reports its own time.
+    info = {"cvxpy_compile": compile_time, "solve_wall": wall, "cvxpy_overhead": math.nan}
+    if reported is not None and math.isfinite(reported):
+        times.add_reported(float(reported))
+        info["cvxpy_overhead"] = max(0.0, wall - float(reported))
+    return _SolveOutcome(status, message, iterations, info)
+
+
+class _FastPath:
+    """cvxpy's documented route for re-solving a compiled DPP problem, step by step.
+
+    ``problem.solve`` on a problem it has compiled already does: update the parameters of
+    the reductions, apply the cached parameter-to-data map (``ParamConicProg``: the
+    solver's ``apply`` calls ``apply_parameters``), hand the data to the solver
+    (``SolvingChain.solve_via_data``, which warm-starts from the solver it cached), invert
+    the whole reduction chain and write every variable's value and the objective's.
+    This does the same first three with the same objects, so the solver receives the same
+    numbers in the same calls, and then inverts only the solver's reduction and reads the
+    two variables the controller needs out of the stacked solution vector
+    (``ParamConicProg.split_solution``'s columns), skipping the rest of the unpacking and
+    ``problem.solve``'s per-call checks (parameter values, cache keys, DPP).
+    """
+
+    def __init__(
+        self,
+        problem: cp.Problem,
+        chain: Any,
+        param_prog: Any,
+        columns: dict[str, tuple[int, tuple[int, ...]]],
+        warm_start: bool,
+    ) -> None:
+        self.problem = problem
+        self.chain = chain
+        self.param_prog = param_prog
+        self.columns = columns
+        self.warm_start = warm_start
+
+    @classmethod
+    def attach(
+        cls, problem: cp.Problem, variables: dict[str, cp.Variable], solve_kwargs: dict[str, Any]
+    ) -> _FastPath | None:
+        """The fast path of a problem ``problem.solve(**solve_kwargs)`` has compiled (None
+        when cvxpy has no cached parameter map for it or reduced one of the variables)."""
+        solver = solve_kwargs["solver"]
+        warm_start = bool(solve_kwargs["warm_start"])
+        canon_backend = solve_kwargs.get("canon_backend")
+        data, chain, _ = problem.get_problem_data(solver, canon_backend=canon_backend)
+        param_prog = data.get(cp.settings.PARAM_PROB) if isinstance(data, dict) else None
+        if param_prog is None:
+            return None
+        columns = {}
+        for key in ("x", "u"):
+            var = variables[key]
+            col = param_prog.var_id_to_col.get(var.id)
+            if col is None:
+                return None
+            columns[key] = (int(col), var.shape)
+        return cls(problem, chain, param_prog, columns, warm_start)
+
+    def solve(
+        self, solver_options: dict[str, Any]
+    ) -> tuple[FloatArray | None, FloatArray | None, str, int, float | None]:
+        """Solve with the parameters' current values and these solver options (a copy
+        is handed over, as ``problem.solve`` hands its keyword arguments): the states and
+        controls (None without a solution), cvxpy's status, the iterations and the
+        solver's own time."""
+        chain = self.chain
+        for reduction in chain.reductions:
+            reduction.update_parameters(self.problem)
+        data, solver_inverse = chain.solver.apply(self.param_prog)
+        raw = chain.solve_via_data(self.problem, data, self.warm_start, False, dict(solver_options))
+        solution = chain.solver.invert(raw, solver_inverse)
+        status = str(solution.status)
+        if status in cp.settings.ERROR:
+            raise SolverError(f"Solver '{chain.solver.name()}' failed.")
+        attr = solution.attr
+        reported = attr.get(cp.settings.SOLVE_TIME)
+        iterations = int(attr[cp.settings.NUM_ITERS]) if attr.get(cp.settings.NUM_ITERS) else -1
+        # The stacked variable of the compiled program, keyed by its id (conic solvers) or
+        # by the solver's VAR_ID (cvxpy's QP solvers).
+        primal = solution.primal_vars or {}
+        stacked = primal.get(self.param_prog.x.id, primal.get(chain.solver.VAR_ID))
+        if stacked is None:
+            return None, None, status, iterations, reported
+        vector = np.asarray(stacked).ravel()
+        values = []
+        for col, shape in self.columns.values():
+            size = int(np.prod(shape))
+            values.append(np.reshape(vector[col : col + size], shape, order="F"))
+        return values[0], values[1], status, iterations, reported
