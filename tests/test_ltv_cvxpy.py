@@ -279,6 +279,7 @@ def test_fast_path_solver_errors_and_non_finite_solutions_fall_back(
     ctrl = LTVController()
     first = ctrl.step(0, np.array(ctrl.problem.x0))
     assert ctrl._fast is not None
+    assert first.plan_states is not None and first.plan_controls is not None
     T = ctrl.settings.horizon
 
     def raise_error(_options: object) -> None:
@@ -287,6 +288,7 @@ def test_fast_path_solver_errors_and_non_finite_solutions_fall_back(
     monkeypatch.setattr(ctrl._fast, "solve", raise_error)
     crashed = ctrl.step(1, first.plan_states[1])
     assert crashed.status == Status.FALLBACK and "injected" in crashed.message
+    assert crashed.plan_states is not None
     np.testing.assert_allclose(crashed.control, first.plan_controls[1])
 
     def nan_solution(_options: object) -> tuple[object, ...]:
@@ -304,7 +306,7 @@ def test_fast_path_gives_problem_solves_closed_loop_bit_for_bit(name: str) -> No
     for fast in (True, False):
         ctrl = controllers.make(name, fast_path=fast)
         rollout = simulate(ctrl, seed=4, n_steps=50)
-        assert (ctrl._fast is not None) == fast
+        assert isinstance(ctrl, LTVController) and (ctrl._fast is not None) == fast
         runs[fast] = rollout
     for a, b in zip(runs[True].results, runs[False].results, strict=True):
         np.testing.assert_array_equal(a.control, b.control)
