@@ -307,6 +307,10 @@ def test_fast_path_gives_problem_solves_closed_loop_bit_for_bit(name: str) -> No
         ctrl = controllers.make(name, fast_path=fast)
         rollout = simulate(ctrl, seed=4, n_steps=50)
         assert isinstance(ctrl, LTVController) and (ctrl._fast is not None) == fast
+        if fast:
+            # OSQP's data come from the gathered parameter map, other solvers' from cvxpy.
+            assert ctrl._fast is not None
+            assert (ctrl._fast.direct is not None) == (name == "ltv-osqp")
         runs[fast] = rollout
     for a, b in zip(runs[True].results, runs[False].results, strict=True):
         np.testing.assert_array_equal(a.control, b.control)
@@ -315,6 +319,27 @@ def test_fast_path_gives_problem_solves_closed_loop_bit_for_bit(name: str) -> No
     later = runs[True].results[1:]
     # The fast path reports the solver's own time, inside the solve span.
     assert all(0 < r.solver_reported_time <= r.solve_time for r in later)
+
+
+def test_a_gathered_parameter_map_that_differs_from_cvxpys_is_refused(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from mpc_zoo.controllers import ltv_cvxpy
+
+    arrays = ltv_cvxpy._DirectOSQP.arrays
+
+    def off_by_an_ulp(self: object, pvec: np.ndarray) -> dict[str, np.ndarray]:
+        out = dict(arrays(self, pvec))  # type: ignore[arg-type]
+        out["A"] = out["A"].copy()
+        out["A"][-1] = np.nextafter(out["A"][-1], np.inf)
+        return out
+
+    monkeypatch.setattr(ltv_cvxpy._DirectOSQP, "arrays", off_by_an_ulp)
+    ctrl = LTVController()
+    assert ctrl.step(0, np.array(ctrl.problem.x0)).status == Status.OK
+    assert ctrl._fast is not None and ctrl._fast.direct is None  # cvxpy's own apply stays
+    first = ctrl.step(1, np.array(ctrl.problem.x0))
+    assert first.status == Status.OK
 
 
 def test_fast_path_must_be_a_bool() -> None:

@@ -513,6 +513,8 @@ class LTVController(PlanningController):
             times.solve += wall - compile_time
             if self.fast_path:
                 self._fast = _FastPath.attach(self.cvx_problem, self._vars, solve_kwargs)
+                if self._fast is not None and status == cp.OPTIMAL:
+                    self._fast.direct = _DirectOSQP.attach(self._fast, self.solver_options)
         else:
             times.solve += wall
         stats = self.cvx_problem.solver_stats
@@ -607,6 +609,10 @@ class _FastPath:
             columns[key] = (int(col), var.shape)
         return cls(problem, chain, param_prog, columns, warm_start)
 
+    direct: _DirectOSQP | None = None
+    """For cvxpy's OSQP interface: the parameter map applied by a fixed gather
+    (:class:`_DirectOSQP`), set by the controller after the first solve."""
+
     def solve(
         self, solver_options: dict[str, Any]
     ) -> tuple[FloatArray | None, FloatArray | None, str, int, float | None]:
@@ -617,6 +623,9 @@ class _FastPath:
         chain = self.chain
         for reduction in chain.reductions:
             reduction.update_parameters(self.problem)
+        if self.direct is not None:
+            status, iterations, reported, stacked = self.direct.solve(solver_options)
+            return (*self.split(stacked), status, iterations, reported)
         data, solver_inverse = chain.solver.apply(self.param_prog)
         raw = chain.solve_via_data(self.problem, data, self.warm_start, False, dict(solver_options))
         solution = chain.solver.invert(raw, solver_inverse)
@@ -630,11 +639,194 @@ class _FastPath:
         # by the solver's VAR_ID (cvxpy's QP solvers).
         primal = solution.primal_vars or {}
         stacked = primal.get(self.param_prog.x.id, primal.get(chain.solver.VAR_ID))
+        return (*self.split(stacked), status, iterations, reported)
+
+    def split(self, stacked: Any) -> tuple[FloatArray | None, FloatArray | None]:
+        """The states and controls out of the stacked solution vector (None, None
+        without one): ``ParamConicProg.split_solution``'s columns and Fortran order."""
         if stacked is None:
-            return None, None, status, iterations, reported
+            return None, None
         vector = np.asarray(stacked).ravel()
         values = []
         for col, shape in self.columns.values():
             size = int(np.prod(shape))
             values.append(np.reshape(vector[col : col + size], shape, order="F"))
-        return values[0], values[1], status, iterations, reported
+        return values[0], values[1]
+
+
+def _parameter_vector(param_prog: Any) -> FloatArray:
+    """The compiled program's parameter vector (its last entry the constant 1), as
+    ``ParamConicProg.apply_parameters`` forms it."""
+    from cvxpy.cvxcore.python import canonInterface
+
+    return np.asarray(
+        canonInterface.get_parameter_vector(
+            param_prog.total_param_size,
+            param_prog.param_id_to_col,
+            param_prog.param_id_to_size,
+            lambda idx: np.array(param_prog.id_to_param[idx].value),
+        )
+    )
+
+
+class _DirectOSQP:
+    """cvxpy's OSQP re-solve with the parameter map applied as one fixed gather.
+
+    cvxpy's ``apply`` multiplies the compiled (reduced) tensors by the parameter vector,
+    wraps the values in sparse matrices, splits them into equality and inequality rows
+    (negating the latter) and its OSQP interface stacks them again, takes P's upper
+    triangle and compares every array with the last solve's: about 1 ms of scipy
+    bookkeeping here, for a pattern that never changes. This does the same two products
+    (``reduced_mat @ parameter_vector``, the same calls, so the same numbers) and then a
+    gather with signs that it derived once by passing codes (1, 2, 3, ...) instead of
+    values through cvxpy's own ``apply`` and the same stacking, so every entry lands where
+    cvxpy puts it. The OSQP object is cvxpy's (from its solver cache) and is driven by the
+    same calls in the same order as ``OSQP.solve_via_data`` on a warm start: update
+    what changed, warm start from the last solution when it was optimal, the same
+    settings, solve. :meth:`attach` checks the gathered arrays against cvxpy's own, bit for
+    bit, and returns None (cvxpy's path stays) when they differ or the problem is not
+    one it knows (another solver, parametric bounds or linear term).
+    """
+
+    def __init__(self, fast: _FastPath, maps: dict[str, tuple[Any, Any]], q: FloatArray) -> None:
+        self.fast = fast
+        self.maps = maps
+        self.q = q
+        solver, old_data, results = fast.problem._solver_cache["OSQP"]
+        self.solver = solver
+        self.results = results
+        self.old = {
+            "q": np.asarray(old_data["q"]),
+            "l": np.asarray(old_data["l"]),
+            "u": np.asarray(old_data["u"]),
+            "P": np.asarray(old_data[cp.settings.P].data),
+            "A": np.asarray(old_data["Ax"].data),
+        }
+        from cvxpy.reductions.solvers.qp_solvers.osqp_qpif import OSQP as CvxpyOSQP
+
+        self.status_map = CvxpyOSQP.STATUS_MAP
+
+    @classmethod
+    def attach(cls, fast: _FastPath, solver_options: dict[str, Any]) -> _DirectOSQP | None:
+        from cvxpy.reductions.solvers.qp_solvers.osqp_qpif import OSQP as CvxpyOSQP
+
+        prog = fast.param_prog
+        if (
+            type(fast.chain.solver) is not CvxpyOSQP
+            or "OSQP" not in fast.problem._solver_cache
+            or getattr(prog, "lb_tensor", None) is not None
+            or getattr(prog, "ub_tensor", None) is not None
+            or prog.q[:, :-1].nnz != 0
+            or prog.reduced_A.reduced_mat is None
+            or prog.reduced_P.reduced_mat is None
+        ):
+            return None
+        pvec = _parameter_vector(prog)
+        if pvec[-1] != 1.0:
+            return None
+        actual = _osqp_arrays(fast)
+        coded = _osqp_arrays(fast, coded=True)
+        maps: dict[str, tuple[Any, Any]] = {}
+        for key, values in coded.items():
+            source = "P" if key in ("P", "P_triu") else "A"
+            code = np.asarray(values)
+            finite = np.isfinite(code)
+            index = np.where(finite, np.abs(code) - 1, 0).astype(np.intp)
+            sign = np.where(finite, np.sign(code), code)  # -inf rows stay -inf
+            maps[key] = (source, (index, sign, finite))
+        direct = cls(fast, maps, np.asarray(actual["q"]))
+        gathered = direct.arrays(pvec)
+        for key, want in actual.items():
+            if not np.array_equal(np.asarray(want), gathered[key]):
+                return None
+        return direct
+
+    def arrays(self, pvec: FloatArray) -> dict[str, FloatArray]:
+        """OSQP's data for this parameter vector: P (all of it and its upper triangle),
+        A, q, l, u."""
+        prog = self.fast.param_prog
+        values = {"A": prog.reduced_A.reduced_mat @ pvec, "P": prog.reduced_P.reduced_mat @ pvec}
+        out = {"q": self.q}
+        for key, (source, (index, sign, finite)) in self.maps.items():
+            if key == "q":
+                continue
+            gathered = values[source][index] * sign
+            out[key] = np.where(finite, gathered, sign) if not finite.all() else gathered
+        return out
+
+    def solve(self, solver_options: dict[str, Any]) -> tuple[str, int, float | None, Any]:
+        """``OSQP.solve_via_data``'s warm branch and ``OSQP.invert``'s status, on the
+        gathered arrays: cvxpy's status, iterations, the solver's time, the stacked x."""
+        data = self.arrays(_parameter_vector(self.fast.param_prog))
+        old = self.old
+        new_args: dict[str, FloatArray] = {}
+        for key in ("q", "l", "u"):
+            if np.any(data[key] != old[key]):
+                new_args[key] = data[key]
+        factorizing = False
+        if data["P"].shape != old["P"].shape or np.any(data["P"] != old["P"]):
+            new_args["Px"] = data["P_triu"]
+            factorizing = True
+        if data["A"].shape != old["A"].shape or np.any(data["A"] != old["A"]):
+            new_args["Ax"] = data["A"]
+            factorizing = True
+        solver = self.solver
+        if new_args:
+            solver.update(**new_args)
+        if self.status_map.get(self.results.info.status_val, cp.settings.SOLVER_ERROR) == (
+            cp.settings.OPTIMAL
+        ):
+            solver.warm_start(self.results.x, self.results.y)
+        opts = dict(solver_options)
+        opts["eps_abs"] = opts.get("eps_abs", 1e-5)
+        opts["eps_rel"] = opts.get("eps_rel", 1e-5)
+        opts["max_iter"] = opts.get("max_iter", 10000)
+        opts["polishing"] = opts.get("polishing", factorizing)
+        solver.update_settings(verbose=False, **opts)
+        results = solver.solve(raise_error=False)
+        self.results = results
+        self.old = {key: data[key] for key in ("q", "l", "u", "P", "A")}
+        status = self.status_map.get(results.info.status_val, cp.settings.SOLVER_ERROR)
+        if status in cp.settings.ERROR:
+            raise SolverError("Solver 'OSQP' failed.")
+        reported = float(results.info.run_time)
+        if status not in cp.settings.SOLUTION_PRESENT:
+            return str(status), -1, reported, None
+        return str(status), int(results.info.iter), reported, np.array(results.x)
+
+
+def _osqp_arrays(fast: _FastPath, coded: bool = False) -> dict[str, Any]:
+    """The arrays cvxpy's OSQP interface hands to OSQP, built by cvxpy's own ``apply``
+    and its interface's stacking; with ``coded`` the compiled tensors are swapped, for
+    this one call, for ones that give each value's 1-based position instead of it."""
+    import scipy.sparse as sp
+
+    prog = fast.param_prog
+    swapped = []
+    if coded:
+        for reduced in (prog.reduced_A, prog.reduced_P):
+            rows = reduced.reduced_mat.shape[0]
+            cols = reduced.reduced_mat.shape[1]
+            codes = sp.csr_matrix(
+                (np.arange(1.0, rows + 1.0), (np.arange(rows), np.full(rows, cols - 1))),
+                shape=(rows, cols),
+            )
+            swapped.append((reduced, reduced.reduced_mat))
+            reduced.reduced_mat = codes
+    try:
+        data, _ = fast.chain.solver.apply(prog)
+    finally:
+        for reduced, original in swapped:
+            reduced.reduced_mat = original
+    P = data[cp.settings.P]
+    A = sp.vstack([data[cp.settings.A], data[cp.settings.F]]).tocsc()
+    b, g = data[cp.settings.B], data[cp.settings.G]
+    P_csc = sp.csc_matrix((P.data, P.indices, P.indptr), shape=P.shape)
+    return {
+        "q": data[cp.settings.Q],
+        "l": np.concatenate([b, -np.inf * np.ones(g.shape)]),
+        "u": np.concatenate((b, g)),
+        "P": P_csc.data,
+        "P_triu": sp.csc_array(sp.triu(P_csc, format="csc")).data,
+        "A": sp.csc_matrix((A.data, A.indices, A.indptr), shape=A.shape).data,
+    }
