@@ -5,8 +5,10 @@ One full episode (240 steps, seed 10, common random numbers) per controller of t
 Clarabel. Per step it reports the median / p95 / max of the whole step as the controller
 interface measured it (``step``), of the QP build (filling the numeric arrays and handing
 them to the solver: ``build``) and of the solver's own time (``solve``), in milliseconds,
-plus the episode total. The solver set-up is done when the controller is built and shown
-apart (``setup``)::
+plus the solver's own reported time, the rest of the step (Python) and the episode total.
+The solver set-up is done when the controller is built and shown apart (``setup``). For
+issue 17's targets, the same controllers also run with ``fill="numpy"`` (the QP filled by
+numpy and gathered by the backend, as before the compiled fill) as same-run baselines::
 
     python -m studies.bench_qp
     python -m studies.bench_qp rti-osqp rti-clarabel --seed 10
@@ -18,6 +20,7 @@ same invocation.
 from __future__ import annotations
 
 import sys
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -33,6 +36,13 @@ TARGETS: dict[str, dict[str, float]] = {
     "rti-osqp": {"median": 0.4, "p95": 0.8},
     "rti-clarabel": {"median": 1.2},
 }
+# Issue 17's targets (compiled fill), judged against the same-run baseline row of the
+# same controller with ``fill="numpy"`` (the numpy fill and the backend's own gathers).
+TARGETS_17: dict[str, dict[str, float]] = {
+    "rti-osqp": {"median": 0.15, "p95": 0.3},
+    "rti-clarabel": {"median": 0.5},
+}
+BASELINE_SUFFIX = " fill=numpy"
 
 
 def sqp_family() -> list[str]:
@@ -40,17 +50,27 @@ def sqp_family() -> list[str]:
     return [n for n in controllers.available(include_benchmark=True) if spec(n).family == "sqp"]
 
 
-def bench(name: str, seed: int = 10) -> dict[str, float | str]:
-    """One episode of ``name``; per-step timing percentiles in milliseconds."""
-    controller = controllers.make(name)
+def bench(name: str, seed: int = 10, **settings: Any) -> dict[str, float | str]:
+    """One episode of ``name`` (built with ``settings``); per-step timing percentiles in
+    milliseconds."""
+    controller = controllers.make(name, **settings)
     rollout = simulate(controller, seed=seed)
     frame = rollout.to_frame()
     metrics = rollout.metrics()
-    row: dict[str, float | str] = {"controller": name}
+    label = name + (BASELINE_SUFFIX if settings.get("fill") == "numpy" else "")
+    row: dict[str, float | str] = {"controller": label}
     for column, label in (("step_time", "step"), ("build_time", "build"), ("solve_time", "solve")):
         stats = percentiles(frame[column].to_numpy() * 1e3)
         for key in ("median", "p95", "max"):
             row[f"{label}_{key}"] = stats[key]
+    reported = frame["solver_reported_time"].to_numpy() * 1e3
+    row["solver_own_median"] = (
+        float(np.nanmedian(reported)) if np.isfinite(reported).any() else np.nan
+    )
+    row["rest_median"] = float(
+        np.median((frame["step_time"] - frame["build_time"] - frame["solve_time"]).to_numpy() * 1e3)
+    )
+    row["compiled_fill"] = float(controller.setup_info.get("compiled_fill", np.nan))
     row["total_s"] = float(frame["step_time"].sum())
     row["setup_ms"] = 1e3 * float(controller.setup_info.get("setup_time", np.nan))
     row["qp_iter_median"] = float(frame["iterations"].median())
@@ -80,12 +100,41 @@ def _verdict(row: pd.Series) -> str:
     return "; ".join(parts)
 
 
+def target_lines_17(table: pd.DataFrame) -> list[str]:
+    """Issue 17's targets, each with met or MISSED and the same-run baseline row."""
+    lines = []
+    for name, target in TARGETS_17.items():
+        if name not in table.index:
+            continue
+        row = table.loc[name]
+        base_name = name + BASELINE_SUFFIX
+        base = table.loc[base_name] if base_name in table.index else None
+        parts = []
+        for key, limit in target.items():
+            value = float(row[f"step_{key}"])
+            met = value <= limit
+            text = f"{key} {value:.3f} ms {'<=' if met else '>'} {limit:g} ms: " + (
+                "met" if met else "MISSED"
+            )
+            if base is not None:
+                before = float(base[f"step_{key}"])
+                text += f" (same-run{BASELINE_SUFFIX} {before:.3f} ms, ratio {value / before:.2f})"
+            parts.append(text)
+        lines.append(f"target (issue 17) {name}: " + "; ".join(parts))
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = StudyArgumentParser(
         prog="python -m studies.bench_qp", description=__doc__.splitlines()[0]
     )
     parser.add_argument("controllers", nargs="*", help="default: the whole sqp family")
     parser.add_argument("--seed", type=int, default=10)
+    parser.add_argument(
+        "--no-baseline",
+        action="store_true",
+        help=f"skip the same-run baseline rows ({BASELINE_SUFFIX.strip()}) of issue 17's targets",
+    )
     args = parser.parse_args(argv)
     names = args.controllers or sqp_family()
     try:
@@ -94,10 +143,15 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(exc))
     if args.seed < 0:
         parser.error(f"--seed must be >= 0, got {args.seed}")
+    runs: list[tuple[str, dict[str, Any]]] = [(name, {}) for name in names]
+    if not args.no_baseline:
+        runs += [(name, {"fill": "numpy"}) for name in names if name in TARGETS_17]
     rows = []
-    for index, name in enumerate(names, start=1):
-        rows.append(bench(name, args.seed))
-        print(f"  [{index}/{len(names)}] {name}: done", file=sys.stderr, flush=True)
+    for index, (name, settings) in enumerate(runs, start=1):
+        rows.append(bench(name, args.seed, **settings))
+        print(
+            f"  [{index}/{len(runs)}] {rows[-1]['controller']}: done", file=sys.stderr, flush=True
+        )
     table = pd.DataFrame(rows).set_index("controller")
     with pd.option_context("display.width", 250, "display.max_columns", 40):
         print(f"time per step in ms over one episode (seed {args.seed}); total_s = sum of steps")
@@ -106,6 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, text in verdicts.items():
         if text:
             print(f"target {name}: {text}")
+    for line in target_lines_17(table):
+        print(line)
     return 0
 
 
