@@ -34,6 +34,8 @@ from mpc_zoo.simulate import NOISE_MODES, simulate
 from studies.cli import StudyArgumentParser, UsageError, check_controllers
 
 DEFAULT_CONTROLLERS = ("nlp-ipopt", "nlp-fatrop", "nlp-ipopt-rebuild")
+TARGETS_17: dict[str, float] = {"nlp-fatrop": 0.35, "nlp-ipopt": 1.2}
+"""Issue 17's step medians (ms)."""
 REBUILD = "nlp-ipopt-rebuild"
 
 
@@ -163,6 +165,18 @@ def target_lines(table: pd.DataFrame) -> list[str]:
             f"target nlp-fatrop ({compiled}): median {fatrop['median_ms']:.3f} <= 0.6 "
             f"({_verdict(fatrop['median_ms'], 0.6)})"
         )
+    # Issue 17: the step down to the solver's floor; beside each, this run's SX row.
+    for name, limit in TARGETS_17.items():
+        if name not in table.index:
+            continue
+        median = float(table.loc[name, "median_ms"])
+        verdict = _verdict(median, limit)
+        line = f"target (issue 17) {name}: median {median:.3f} <= {limit:g} ({verdict})"
+        sx = f"{name} (sx)"
+        if sx in table.index:
+            base = float(table.loc[sx, "median_ms"])
+            line += f"; same-run {sx} {base:.3f} ms, ratio {median / base:.2f}"
+        lines.append(line)
     return lines
 
 
