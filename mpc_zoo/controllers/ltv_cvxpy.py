@@ -32,7 +32,12 @@ Parameter.
 The heading is recentred by a multiple of 2*pi before the QP is filled (dynamics and cost
 are periodic in it), so the QP data stay small however far the robot has turned.
 
-Timings: ``solve_time`` is the ``perf_counter`` span of ``problem.solve``, the solver's
+Re-solves after the first take cvxpy's route for a compiled DPP problem (``fast_path``,
+:class:`_FastPath`; for OSQP the parameter map as one gather, :class:`_DirectOSQP`): the
+solver gets the same numbers in the same calls as under ``problem.solve``, without its
+per-call checks and full unpacking. ``fast_path=False`` keeps ``problem.solve``.
+
+Timings: ``solve_time`` is the ``perf_counter`` span of the solve call, the solver's
 own reported time is ``solver_reported_time``, ``info["cvxpy_overhead"]`` the difference
 (parameter map, data hand-over, unpacking), ``info["cvxpy_compile"]`` cvxpy's compilation
 time of that call. The first call compiles the problem: that compile is

@@ -39,6 +39,10 @@ triplets of the QP. The sparsity pattern is fixed at construction (:class:`QPStr
 the Jacobians' pattern from :func:`mpc_zoo.cec_problem.jacobian_structure`); a step only
 writes numbers into preallocated triplet arrays and hands them to the backend
 (:mod:`mpc_zoo.controllers.qp_backends`), which gathers them into its own CSC data arrays.
+With ``fill="auto"`` (the default) and the OSQP or Clarabel backend, one compiled C call
+(:mod:`mpc_zoo.controllers.qp_fill`) does the linearisation, the fill and those gathers
+in place, with numbers equal to the numpy path's bit for bit (checked when it is built);
+the plans' rollouts run in it too.
 """
 
 from __future__ import annotations
