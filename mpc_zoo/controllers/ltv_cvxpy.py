@@ -59,6 +59,7 @@ from cvxpy.reductions.solvers import defines as cvxpy_solvers
 
 from mpc_zoo.cec import DEFAULT_PRESET, CECSettings
 from mpc_zoo.cec_problem import CECProblem, LinearisedQP, Nominal
+from mpc_zoo.controllers import qp_fill
 from mpc_zoo.controllers.base import Status, StepResult
 from mpc_zoo.controllers.planning import PlanningController, StepTimes
 from mpc_zoo.model import FloatArray, Problem
@@ -135,7 +136,11 @@ class _ParameterPack:
             start = stop
 
     def commit(self) -> None:
-        self.parameter.value = self._data
+        # cvxpy keeps the array it was given as the value (checked: the same object),
+        # so the buffers' in-place writes are the value already; the setter's
+        # validation pass runs only when that does not hold.
+        if self.parameter.value is not self._data:
+            self.parameter.value = self._data
 
 
 def _parameter_layout(
@@ -394,7 +399,13 @@ class LTVController(PlanningController):
         self._pack = self._qp.pack
         self._compiled = False
         self._fast: _FastPath | None = None
+        self._rollout = qp_fill.compiled_rollout(self.cec)
         self.setup_info = {"construct_time": time.perf_counter() - start}
+
+    def rollout(self, x: FloatArray, controls: FloatArray) -> FloatArray:
+        if self._rollout is not None:
+            return self._rollout(x, controls)
+        return self.cec.rollout(x, controls)
 
     def on_rebind(self) -> None:
         # Input bounds, weights, margins, dt and the obstacle count are constants of the QP.

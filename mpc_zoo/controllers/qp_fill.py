@@ -250,6 +250,47 @@ def _library() -> _Library | None:
         return None
 
 
+class CompiledRollout:
+    """:meth:`CECProblem.rollout` in C for one horizon and time step: the same numbers
+    (the same operations on the C library's ``cos``/``sin``), without a Python loop. The
+    buffers are bound once; :meth:`__call__` copies in, calls, and copies the states out."""
+
+    def __init__(self, library: _Library, horizon: int, dt: float) -> None:
+        self._lib = library
+        self.horizon = horizon
+        self._x = np.zeros(3)
+        self._u = np.zeros((horizon, 2))
+        self._out = np.zeros((horizon + 1, 3))
+        self._args = (
+            ctypes.c_int(horizon),
+            ctypes.c_double(dt),
+            *(ctypes.c_void_p(a.ctypes.data) for a in (self._x, self._u, self._out)),
+        )
+
+    def __call__(self, x: FloatArray, controls: FloatArray) -> FloatArray:
+        self._x[:] = x
+        self._u[:] = controls
+        self._lib.rollout(*self._args)
+        return self._out.copy()
+
+
+def compiled_rollout(problem: CECProblem) -> CompiledRollout | None:
+    """A :class:`CompiledRollout` for ``problem``'s horizon when a compiler is there and
+    it reproduces :meth:`CECProblem.rollout` bit for bit on a set of random controls and
+    states; else None."""
+    library = _library()
+    if library is None:
+        return None
+    rollout = CompiledRollout(library, problem.horizon, float(problem.problem.dt))
+    rng = np.random.default_rng(20260102)
+    for _ in range(32):
+        x = rng.normal(0.0, [2.0, 2.0, 20.0])
+        controls = rng.uniform([-0.2, -1.5], [1.2, 1.5], (problem.horizon, 2))
+        if not np.array_equal(rollout(x, controls), problem.rollout(x, controls)):
+            return None
+    return rollout
+
+
 def _int32(values: Any) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(values).ravel(), dtype=np.int32)
 
@@ -348,24 +389,11 @@ class CompiledFill:
         self.gather_destinations = [gather.dest for gather in gathers]
         self._struct = f
         self._ref = ctypes.byref(f)
-        self._rollout_x = np.zeros(3)
-        self._rollout_u = np.zeros((T, 2))
-        self._rollout_out = np.zeros((T + 1, 3))
-        self._rollout_args = (
-            ctypes.c_int(T),
-            ctypes.c_double(self.dt),
-            *(
-                ctypes.c_void_p(a.ctypes.data)
-                for a in (self._rollout_x, self._rollout_u, self._rollout_out)
-            ),
-        )
+        self._rollout = CompiledRollout(library, T, self.dt)
 
     def rollout(self, x: FloatArray, controls: FloatArray) -> FloatArray:
         """:meth:`CECProblem.rollout` in C (the same numbers) for ``controls`` (T, 2)."""
-        self._rollout_x[:] = x
-        self._rollout_u[:] = controls
-        self._lib.rollout(*self._rollout_args)
-        return self._rollout_out.copy()
+        return self._rollout(x, controls)
 
     def fill(self, t: int, x: FloatArray, states: FloatArray | None, controls: FloatArray) -> None:
         """Fill the QP linearised at step ``t`` from ``x`` about ``(states, controls)``;
