@@ -167,3 +167,21 @@ def test_every_scenario_admits_a_collision_free_tracking_path(scenario):
     assert metrics["collision_steps"] == 0
     assert metrics["n_failed"] == 0
     assert np.isfinite(metrics["aligned_error_trans"])
+
+
+def test_the_default_controllers_leave_the_peer_toolkits_out_unless_asked() -> None:
+    from studies.suite.cli import PEER_FAMILY, default_controllers
+
+    spec = controllers.ControllerSpec(
+        name="test-peer-in-suite",
+        factory="mpc_zoo.controllers.baseline:ProportionalController",
+        description="a stand-in peer",
+        family=PEER_FAMILY,
+    )
+    controllers.register(spec, overwrite=True)
+    try:
+        assert "test-peer-in-suite" not in default_controllers(with_peers=False)
+        assert "test-peer-in-suite" in default_controllers(with_peers=True)
+        assert "nlp-ipopt" in default_controllers(with_peers=False)
+    finally:
+        controllers.unregister("test-peer-in-suite", missing_ok=True)

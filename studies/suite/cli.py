@@ -48,6 +48,10 @@ QUICK_STEPS = 40
 COMMAND = ("python", "-m", "studies.suite")
 
 
+PEER_FAMILY = "peer"
+"""The registry family of the peer toolkits (mpc_zoo.controllers.peers)."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = StudyArgumentParser(
         prog="python -m studies.suite",
@@ -67,7 +71,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--controllers",
         nargs="+",
         metavar="NAME",
-        help="controllers (space or comma separated; default: every available one)",
+        help="controllers (space or comma separated; default: every available one but the "
+        "peer toolkits, see --with-peers)",
+    )
+    parser.add_argument(
+        "--with-peers",
+        action="store_true",
+        help="with the default controllers, also the installed peer toolkits (do-mpc, rockit, "
+        "acados)",
     )
     parser.add_argument("--seeds", default=None, help="seeds, e.g. 0-4 or 3,5,8 (default 0-4)")
     parser.add_argument("--noise", default="crn", choices=NOISE_MODES, help="noise mode")
@@ -106,6 +117,17 @@ def selected_scenarios(args: argparse.Namespace) -> list[Scenario]:
     return scenarios
 
 
+def default_controllers(with_peers: bool) -> list[str]:
+    """Every available controller; the peer toolkits only when asked for: each costs
+    seconds of code generation per scenario (do-mpc also about 17 ms a step), which would
+    triple the suite's time, and the shootout already sets them beside their counterparts."""
+    return [
+        name
+        for name in controllers.available()
+        if with_peers or controllers.spec(name).family != PEER_FAMILY
+    ]
+
+
 def plan_from_args(args: argparse.Namespace) -> SuitePlan:
     if args.suite not in suites():
         raise UsageError(f"--suite {args.suite!r}: suites: {', '.join(suites())}")
@@ -113,9 +135,11 @@ def plan_from_args(args: argparse.Namespace) -> SuitePlan:
     names = split_names(args.controllers)
     if names is not None:
         check_controllers(names)
-    elif not controllers.available():
-        raise UsageError("no controller is available here")
-    chosen = names if names is not None else controllers.available()
+    else:
+        names = default_controllers(with_peers=args.with_peers)
+        if not names:
+            raise UsageError("no controller is available here")
+    chosen = names
     preset_receivers(chosen, args.preset)
     settings = parse_controller_settings(args.set, allowed=chosen)
     seeds = seeds_from_arg(args.seeds) if args.seeds is not None else None
@@ -129,7 +153,7 @@ def plan_from_args(args: argparse.Namespace) -> SuitePlan:
         name += "-quick"
     try:
         config = StudyConfig(
-            controllers=tuple(names) if names is not None else None,
+            controllers=tuple(names),
             seeds=tuple(seeds),
             noise_mode=args.noise,
             n_steps=n_steps,
