@@ -12,6 +12,12 @@ numpy and gathered by the backend, as before the compiled fill) as same-run base
 
     python -m studies.bench_qp
     python -m studies.bench_qp rti-osqp rti-clarabel --seed 10
+    python -m studies.bench_qp rti-osqp --scenario obstacles-none   # or a TOML file
+
+``--scenario`` (a built-in name or a scenario file; default ``course``) sets the problem
+the controllers are built on and the plant noise (its scale and, where it sets one, its
+noise mode); the ``fill=numpy`` baseline rows run on the same scenario. The targets are
+the issue's, set on the course problem.
 
 Timings on a shared 2-core machine are noisy and inflated; compare backends run in the
 same invocation.
@@ -28,6 +34,7 @@ import pandas as pd
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.registry import spec
 from mpc_zoo.metrics import percentiles
+from mpc_zoo.scenarios import Scenario, builtin_names, load_scenario
 from mpc_zoo.simulate import simulate
 from studies.cli import StudyArgumentParser, UsageError, check_controllers
 
@@ -50,11 +57,20 @@ def sqp_family() -> list[str]:
     return [n for n in controllers.available(include_benchmark=True) if spec(n).family == "sqp"]
 
 
-def bench(name: str, seed: int = 10, **settings: Any) -> dict[str, float | str]:
-    """One episode of ``name`` (built with ``settings``); per-step timing percentiles in
-    milliseconds."""
-    controller = controllers.make(name, **settings)
-    rollout = simulate(controller, seed=seed)
+def bench(
+    name: str, seed: int = 10, scenario: Scenario | None = None, **settings: Any
+) -> dict[str, float | str]:
+    """One episode of ``name`` (built with ``settings``) on ``scenario`` (default: the
+    course); per-step timing percentiles in milliseconds."""
+    scen = scenario if scenario is not None else load_scenario("course")
+    controller = controllers.make(name, problem=scen.problem, **settings)
+    rollout = simulate(
+        controller,
+        problem=scen.problem,
+        seed=seed,
+        noise=scen.noise_mode or "crn",
+        noise_scale=scen.noise_scale,
+    )
     frame = rollout.to_frame()
     metrics = rollout.metrics()
     label = name + (BASELINE_SUFFIX if settings.get("fill") == "numpy" else "")
@@ -124,12 +140,31 @@ def target_lines_17(table: pd.DataFrame) -> list[str]:
     return lines
 
 
+def scenario_line(scen: Scenario) -> str:
+    """The header line naming the scenario the rows ran on."""
+    noise = scen.noise_mode or "crn"
+    line = (
+        f"scenario {scen.name}: {scen.problem.n_steps} steps, noise {noise}, "
+        f"plant noise scale {scen.noise_scale:g}"
+    )
+    if scen.name != "course":
+        line += "; the targets below are set on the course problem"
+    return line
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = StudyArgumentParser(
         prog="python -m studies.bench_qp", description=__doc__.splitlines()[0]
     )
     parser.add_argument("controllers", nargs="*", help="default: the whole sqp family")
     parser.add_argument("--seed", type=int, default=10)
+    parser.add_argument(
+        "--scenario",
+        default="course",
+        metavar="NAME_OR_PATH",
+        help="a built-in scenario name or a TOML file (default %(default)s); built-in: "
+        + ", ".join(builtin_names()),
+    )
     parser.add_argument(
         "--no-baseline",
         action="store_true",
@@ -143,17 +178,22 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(exc))
     if args.seed < 0:
         parser.error(f"--seed must be >= 0, got {args.seed}")
+    try:
+        scen = load_scenario(args.scenario)
+    except ValueError as exc:
+        parser.error(str(exc))
     runs: list[tuple[str, dict[str, Any]]] = [(name, {}) for name in names]
     if not args.no_baseline:
         runs += [(name, {"fill": "numpy"}) for name in names if name in TARGETS_17]
     rows = []
     for index, (name, settings) in enumerate(runs, start=1):
-        rows.append(bench(name, args.seed, **settings))
+        rows.append(bench(name, args.seed, scen, **settings))
         print(
             f"  [{index}/{len(runs)}] {rows[-1]['controller']}: done", file=sys.stderr, flush=True
         )
     table = pd.DataFrame(rows).set_index("controller")
     with pd.option_context("display.width", 250, "display.max_columns", 40):
+        print(scenario_line(scen))
         print(f"time per step in ms over one episode (seed {args.seed}); total_s = sum of steps")
         print(table.to_string(float_format=lambda v: f"{v:.3f}"))
     verdicts = {name: _verdict(row) for name, row in table.iterrows()}
