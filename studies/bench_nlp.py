@@ -7,6 +7,12 @@ round-robin across the controllers so that the machine's slow spells hit all ali
     python -m studies.bench_nlp
     python -m studies.bench_nlp --seed 10 --controllers nlp-ipopt nlp-fatrop nlp-ipopt-rebuild
     python -m studies.bench_nlp --no-sx      # without the rows in the SX virtual machine
+    python -m studies.bench_nlp --scenario obstacles-none   # or a scenario's TOML file
+
+``--scenario`` (a built-in name or a scenario file; default ``course``) sets the problem
+the controllers are built on and the plant noise scale; a scenario that sets a noise mode
+(``noise-off``) overrides ``--noise``. The targets are the issue's, set on the course
+problem.
 
 Per controller it prints the controller time per step (the interface's ``step_time``:
 solve, warm start and Python overhead) as median / p95 / max and the first step apart,
@@ -30,6 +36,7 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
+from mpc_zoo.scenarios import Scenario, builtin_names, load_scenario
 from mpc_zoo.simulate import NOISE_MODES, simulate
 from studies.cli import StudyArgumentParser, UsageError, check_controllers
 
@@ -39,11 +46,22 @@ TARGETS_17: dict[str, float] = {"nlp-fatrop": 0.35, "nlp-ipopt": 1.2}
 REBUILD = "nlp-ipopt-rebuild"
 
 
-def episode(name: str, seed: int, noise: str, sx: bool = False) -> tuple[pd.DataFrame, dict]:
-    """One episode of ``name`` (with ``jit=False`` if ``sx``), built fresh: the step table
-    and the controller's ``setup_info``."""
-    ctrl = controllers.make(name, jit=False) if sx else controllers.make(name)
-    rollout = simulate(ctrl, seed=seed, noise=noise)
+def episode(
+    name: str, seed: int, noise: str, sx: bool = False, scenario: Scenario | None = None
+) -> tuple[pd.DataFrame, dict]:
+    """One episode of ``name`` (with ``jit=False`` if ``sx``) on ``scenario`` (default:
+    the course; its noise mode, where it sets one, overrides ``noise``), built fresh: the
+    step table and the controller's ``setup_info``."""
+    scen = scenario if scenario is not None else load_scenario("course")
+    settings = {"jit": False} if sx else {}
+    ctrl = controllers.make(name, problem=scen.problem, **settings)
+    rollout = simulate(
+        ctrl,
+        problem=scen.problem,
+        seed=seed,
+        noise=scen.noise_mode or noise,
+        noise_scale=scen.noise_scale,
+    )
     frame = rollout.to_frame()
     metrics = rollout.metrics()
     info = {
@@ -95,6 +113,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=10)
     parser.add_argument("--noise", default="crn", choices=NOISE_MODES)
     parser.add_argument(
+        "--scenario",
+        default="course",
+        metavar="NAME_OR_PATH",
+        help="a built-in scenario name or a TOML file (default %(default)s); built-in: "
+        + ", ".join(builtin_names()),
+    )
+    parser.add_argument(
         "--repeats",
         type=int,
         default=3,
@@ -112,6 +137,11 @@ def main(argv: list[str] | None = None) -> int:
         check_controllers(args.controllers)
     except UsageError as exc:
         parser.error(str(exc))
+    try:
+        scen = load_scenario(args.scenario)
+    except ValueError as exc:
+        parser.error(str(exc))
+    noise = scen.noise_mode or args.noise
     variants = [(name, False) for name in args.controllers]
     if not args.no_sx:
         variants += [(name, True) for name in args.controllers if name != REBUILD]
@@ -119,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     # Round-robin, so that a slow spell of this shared machine hits every entry alike.
     for _ in range(args.repeats):
         for name, sx in variants:
-            episodes[(name, sx)].append(episode(name, args.seed, args.noise, sx))
+            episodes[(name, sx)].append(episode(name, args.seed, noise, sx, scen))
     rows = [
         summarise(name + (" (sx)" if sx else ""), runs) for (name, sx), runs in episodes.items()
     ]
@@ -128,8 +158,12 @@ def main(argv: list[str] | None = None) -> int:
         table["rebuild_over_this"] = table.loc[REBUILD, "median_ms"] / table["median_ms"]
     with pd.option_context("display.width", 200, "display.max_columns", 30):
         print(
-            f"seed {args.seed}, noise {args.noise}, 240 steps x {args.repeats} episodes per "
-            "controller, interleaved; times in ms (each episode's step 0 apart)"
+            f"scenario {scen.name}, plant noise scale {scen.noise_scale:g}"
+            + ("" if scen.name == "course" else "; the targets are set on the course problem")
+        )
+        print(
+            f"seed {args.seed}, noise {noise}, {scen.problem.n_steps} steps x {args.repeats} "
+            "episodes per controller, interleaved; times in ms (each episode's step 0 apart)"
         )
         print(table.T.to_string(float_format=lambda v: f"{v:.4g}"))
     for line in target_lines(table):
