@@ -18,6 +18,12 @@ options, to show what each costs or saves::
     python -m studies.bench_cvxpy
     python -m studies.bench_cvxpy --tricks
     python -m studies.bench_cvxpy --backends ltv-osqp --seed 3
+    python -m studies.bench_cvxpy --scenario obstacles-none   # or a scenario's TOML file
+
+``--scenario`` (a built-in name or a scenario file; default ``course``) sets the problem
+every row (the ``problem.solve`` baseline and the variants too) is built on and the plant
+noise (its scale and, where it sets one, its noise mode). The targets are the issue's,
+set on the course problem.
 
 Timings on a shared 2-core machine are noisy; compare rows of one run, not across runs.
 """
@@ -33,7 +39,7 @@ import pandas as pd
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.base import Controller
-from mpc_zoo.model import Problem
+from mpc_zoo.scenarios import Scenario, builtin_names, load_scenario
 from mpc_zoo.simulate import simulate
 from studies.cli import StudyArgumentParser
 
@@ -74,20 +80,39 @@ def _ms(values: np.ndarray) -> dict[str, float]:
     }
 
 
-def compile_times(name: str, settings: dict[str, Any], repeats: int) -> list[float]:
-    """cvxpy compile time of the first solve of ``repeats`` fresh controllers (s)."""
-    x0 = np.array(Problem().x0)
+def compile_times(
+    name: str, settings: dict[str, Any], repeats: int, scenario: Scenario | None = None
+) -> list[float]:
+    """cvxpy compile time of the first solve of ``repeats`` fresh controllers (s) on
+    ``scenario``'s problem (default: the course)."""
+    problem = (scenario if scenario is not None else load_scenario("course")).problem
+    x0 = problem.x0_array
     times = []
     for _ in range(repeats):
-        ctrl = controllers.make(name, **settings)
+        ctrl = controllers.make(name, problem=problem, **settings)
         ctrl.step(0, x0)
         times.append(ctrl.setup_info["setup_time"])
     return times
 
 
-def bench_one(name: str, seed: int, settings: dict[str, Any], repeats: int) -> dict[str, Any]:
-    ctrl: Controller = controllers.make(name, **settings)
-    rollout = simulate(ctrl, seed=seed)
+def bench_one(
+    name: str,
+    seed: int,
+    settings: dict[str, Any],
+    repeats: int,
+    scenario: Scenario | None = None,
+) -> dict[str, Any]:
+    """One episode of ``name`` built with ``settings`` on ``scenario`` (default: the
+    course), and ``repeats`` fresh compiles."""
+    scen = scenario if scenario is not None else load_scenario("course")
+    ctrl: Controller = controllers.make(name, problem=scen.problem, **settings)
+    rollout = simulate(
+        ctrl,
+        problem=scen.problem,
+        seed=seed,
+        noise=scen.noise_mode or "crn",
+        noise_scale=scen.noise_scale,
+    )
     results = rollout.results
     later = results[1:]
     step = np.array([r.step_time for r in later])
@@ -99,7 +124,7 @@ def bench_one(name: str, seed: int, settings: dict[str, Any], repeats: int) -> d
     fill = np.array([r.build_time for r in later])
     iterations = np.array([r.iterations for r in later])
     metrics = rollout.metrics()
-    compiles = compile_times(name, settings, repeats) if repeats else []
+    compiles = compile_times(name, settings, repeats, scen) if repeats else []
     return {
         "backend": name,
         "construct_ms": 1e3 * rollout.setup_info["construct_time"],
@@ -192,7 +217,18 @@ def main(argv: list[str] | None = None) -> int:
         "--compiles", type=int, default=5, help="fresh controllers timed for the compile median"
     )
     parser.add_argument("--tricks", action="store_true", help="also time cvxpy/OSQP variants")
+    parser.add_argument(
+        "--scenario",
+        default="course",
+        metavar="NAME_OR_PATH",
+        help="a built-in scenario name or a TOML file (default %(default)s); built-in: "
+        + ", ".join(builtin_names()),
+    )
     args = parser.parse_args(argv)
+    try:
+        scen = load_scenario(args.scenario)
+    except ValueError as exc:
+        parser.error(str(exc))
 
     names = args.backends or ltv_backends()
     unknown = [n for n in names if n not in ltv_backends()]
@@ -200,12 +236,17 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"not an available ltv backend: {unknown}; available: {ltv_backends()}")
     # One throw-away solve so that first-use costs of the process (imports, lazily built
     # tables inside cvxpy and the solvers) are not charged to the first backend's compile.
-    compile_times(names[0], {}, 1)
+    compile_times(names[0], {}, 1, scen)
 
-    print(f"cvxpy LTV-MPC benchmark, seed {args.seed}, {Problem().n_steps} steps")
-    rows = [bench_one(name, args.seed, {}, args.compiles) for name in names]
+    print(
+        f"cvxpy LTV-MPC benchmark, seed {args.seed}, {scen.problem.n_steps} steps, "
+        f"scenario {scen.name} (noise {scen.noise_mode or 'crn'}, plant noise scale "
+        f"{scen.noise_scale:g})"
+        + ("" if scen.name == "course" else "; the targets are set on the course problem")
+    )
+    rows = [bench_one(name, args.seed, {}, args.compiles, scen) for name in names]
     if "ltv-osqp" in names:
-        plain = bench_one("ltv-osqp", args.seed, {"fast_path": False}, 0)
+        plain = bench_one("ltv-osqp", args.seed, {"fast_path": False}, 0, scen)
         plain["backend"] = PLAIN_ROW
         rows.append(plain)
     print_report(rows, "backend")
@@ -213,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.tricks:
         trick_rows = []
         for label, settings in TRICKS.items():
-            row = bench_one("ltv-osqp", args.seed, settings, args.compiles)
+            row = bench_one("ltv-osqp", args.seed, settings, args.compiles, scen)
             row["variant"] = label
             trick_rows.append(row)
         print("\n== ltv-osqp variants")
