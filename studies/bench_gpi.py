@@ -8,6 +8,13 @@ same run.
     python -m studies.bench_gpi --presets seed tuned fine --repeats 1
     python -m studies.bench_gpi --presets seed --set algorithm=value_iteration
     python -m studies.bench_gpi --no-baseline            # the fast code only
+    python -m studies.bench_gpi --scenario ref-circle    # or a scenario's TOML file
+
+``--scenario`` (a built-in name or a scenario file; default ``course``) sets the problem
+the MDP is built for and the lookahead episodes' plant noise (its scale and, where it sets
+one, its noise mode); the previous solver and lookahead run on the same scenario. GPI
+needs a periodic reference: an aperiodic scenario is refused before anything runs. The
+targets are the issue's, set on the course problem.
 
 Build and solve: every preset and repeat runs in a fresh process without the cache, so
 each figure is a cold build and solve (``gpi.load_or_solve(cache=False)``), and the
@@ -43,6 +50,7 @@ import numpy as np
 from mpc_zoo import gpi, gpi_reference
 from mpc_zoo.controllers.gpi import GPIController
 from mpc_zoo.model import FloatArray, Problem
+from mpc_zoo.scenarios import Scenario, builtin_names, load_scenario
 from mpc_zoo.simulate import simulate
 from studies.cli import StudyArgumentParser, parse_settings
 
@@ -67,11 +75,15 @@ def _policy_digest(solution: gpi.Solution) -> str:
 
 
 def run_preset(
-    preset: str, overrides: dict[str, Any], solver: str, progress: bool
+    preset: str,
+    overrides: dict[str, Any],
+    solver: str,
+    progress: bool,
+    problem: Problem | None = None,
 ) -> dict[str, Any]:
-    """Build and solve one preset from scratch with ``solver`` ("fast" or "previous");
-    meant to run in a fresh process."""
-    problem = Problem()
+    """Build and solve one preset from scratch with ``solver`` ("fast" or "previous") for
+    ``problem`` (default: the course); meant to run in a fresh process."""
+    problem = problem if problem is not None else Problem()
     settings = gpi.resolve_settings(preset, **overrides)
     rss_before = _peak_rss_bytes()
     trace = gpi.MemoryTrace()  # the fast path measures its phases with one of its own
@@ -125,11 +137,21 @@ class PerCandidateLookahead(GPIController):
         return self._candidates[best].copy(), q
 
 
-def lookahead_episode(solver: str, seed: int) -> tuple[FloatArray, FloatArray]:
-    """One ``gpi-lookahead`` episode: the step times after the first (s) and the controls."""
+def lookahead_episode(
+    solver: str, seed: int, scenario: Scenario | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """One ``gpi-lookahead`` episode on ``scenario`` (default: the course): the step
+    times after the first (s) and the controls."""
+    scen = scenario if scenario is not None else load_scenario("course")
     kind = GPIController if solver == "fast" else PerCandidateLookahead
-    ctrl = kind(preset="tuned", lookahead=True, progress=False)
-    frame = simulate(ctrl, seed=seed, noise="crn").to_frame()
+    ctrl = kind(problem=scen.problem, preset="tuned", lookahead=True, progress=False)
+    frame = simulate(
+        ctrl,
+        problem=scen.problem,
+        seed=seed,
+        noise=scen.noise_mode or "crn",
+        noise_scale=scen.noise_scale,
+    ).to_frame()
     return frame["step_time"].to_numpy()[1:], frame[["v", "omega"]].to_numpy()
 
 
@@ -194,14 +216,17 @@ def report_builds(rows: list[dict[str, Any]], presets: list[str], repeats: int) 
     return targets
 
 
-def report_lookahead(solvers: tuple[str, ...], episodes: int, seed: int) -> list[str]:
-    """Run the lookahead episodes round-robin, print their step times; the target line."""
+def report_lookahead(
+    solvers: tuple[str, ...], episodes: int, seed: int, scenario: Scenario | None = None
+) -> list[str]:
+    """Run the lookahead episodes round-robin on ``scenario`` (default: the course), print
+    their step times; the target line."""
     print(f"\ngpi-lookahead per step, seed {seed}, {episodes} episode(s) each, in ms:")
     times: dict[str, list[FloatArray]] = {s: [] for s in solvers}
     controls: dict[str, list[FloatArray]] = {s: [] for s in solvers}
     for episode in range(episodes):
         for solver in solvers:
-            step_times, used = lookahead_episode(solver, seed)
+            step_times, used = lookahead_episode(solver, seed, scenario)
             times[solver].append(step_times)
             controls[solver].append(used)
         print(f"  episode {episode + 1}/{episodes} done", flush=True)
@@ -236,15 +261,38 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=10, help="seed of the lookahead episodes")
     parser.add_argument("--no-baseline", action="store_true", help="skip the previous code")
     parser.add_argument("--progress", action="store_true", help="show progress bars")
+    parser.add_argument(
+        "--scenario",
+        default="course",
+        metavar="NAME_OR_PATH",
+        help="a built-in scenario name or a TOML file with a periodic reference (default "
+        "%(default)s); built-in: " + ", ".join(builtin_names()),
+    )
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.episodes < 0:
         parser.error("--repeats must be >= 1 and --episodes >= 0")
     try:
+        scen = load_scenario(args.scenario)
+    except ValueError as exc:
+        parser.error(str(exc))
+    if not scen.periodic:
+        parser.error(
+            f"scenario {scen.name!r}: GPI needs a periodic reference (its MDP is "
+            "time-periodic), and this scenario's reference never repeats"
+        )
+    problem = scen.problem
+    try:
         overrides = parse_settings(args.set)
         for preset in args.presets:  # fail early on a bad name, before any long build
-            gpi.resolve_settings(preset, **overrides)
+            gpi.bind(problem, gpi.resolve_settings(preset, **overrides))
     except (TypeError, ValueError) as exc:
         parser.error(" ".join(str(exc).split()))
+    print(
+        f"scenario {scen.name}: reference period {problem.reference_period} steps, lookahead "
+        f"noise {scen.noise_mode or 'crn'}, plant noise scale {scen.noise_scale:g}"
+        + ("" if scen.name == "course" else "; the targets are set on the course problem"),
+        flush=True,
+    )
     solvers = SOLVERS[:1] if args.no_baseline else SOLVERS
     context = multiprocessing.get_context("spawn")
     # Alternating fast and previous runs, so that slow spells of the machine hit both.
@@ -253,12 +301,14 @@ def main(argv: list[str] | None = None) -> int:
     for i, (preset, solver) in enumerate(runs, start=1):
         print(f"[{i}/{len(runs)}] {preset}, {solver} solver ...", end=" ", flush=True)
         with ProcessPoolExecutor(1, mp_context=context) as pool:
-            row = pool.submit(run_preset, preset, overrides, solver, args.progress).result()
+            row = pool.submit(
+                run_preset, preset, overrides, solver, args.progress, problem
+            ).result()
         print(f"{row['total_s']:.2f} s", flush=True)
         rows.append(row)
     targets = report_builds(rows, args.presets, args.repeats)
     if args.episodes:
-        targets += report_lookahead(solvers, args.episodes, args.seed)
+        targets += report_lookahead(solvers, args.episodes, args.seed, scen)
     print("\nTargets:")
     for line in targets:
         print(f"  {line}")
