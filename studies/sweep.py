@@ -43,6 +43,7 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
+from mpc_zoo.scenarios import builtin_names
 from mpc_zoo.simulate import NOISE_MODES
 from studies import plots
 from studies.cli import (
@@ -67,7 +68,6 @@ from studies.cli import (
 )
 from studies.runner import (
     RUN_SCHEMA,
-    SCENARIOS,
     RunStore,
     RunTask,
     StudyConfig,
@@ -312,7 +312,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="a swept setting and its values (repeat for a cartesian product)",
     )
     parser.add_argument("--seeds", default="0-4", help="seeds, e.g. 0-4 or 3,5 (default 0-4)")
-    parser.add_argument("--scenario", default="course", help=f"one of {', '.join(SCENARIOS)}")
+    parser.add_argument(
+        "--scenario",
+        default="course",
+        metavar="NAME_OR_PATH",
+        help="a built-in scenario name or a TOML file (default %(default)s); built-in: "
+        + ", ".join(builtin_names()),
+    )
     parser.add_argument("--noise", default="crn", choices=NOISE_MODES, help="noise mode")
     parser.add_argument("--steps", type=int, default=None, help="episode length (default 240)")
     parser.add_argument(
