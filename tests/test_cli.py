@@ -346,3 +346,50 @@ def test_a_preset_goes_only_to_the_controllers_whose_family_knows_it(
         solver_shootout.main([*argv, "--preset", "tiny", "--name", "other"])
     assert excinfo.value.code == 2
     assert "--preset 'tiny': no controller of this study knows it" in capsys.readouterr().err
+
+
+BENCHMARKS = ("bench_qp", "bench_nlp", "bench_cvxpy", "bench_gpi")
+
+
+@pytest.mark.parametrize("module", BENCHMARKS)
+@pytest.mark.parametrize("fault", ["missing", "bad-key"])
+def test_a_benchmark_given_a_bad_scenario_says_so_in_one_line(
+    module: str, fault: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import importlib
+
+    main = importlib.import_module(f"studies.{module}").main
+    path = tmp_path / f"{fault}.toml"
+    if fault == "bad-key":
+        path.write_text('name = "loud"\nnoise_scale = "very"\n', encoding="utf-8")
+    with pytest.raises(SystemExit) as excinfo:
+        main(["--scenario", str(path)])
+    assert excinfo.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and str(path) in lines[0], lines
+    if fault == "bad-key":
+        assert "noise_scale" in lines[0]
+
+
+def test_bench_gpi_refuses_an_aperiodic_reference_in_one_line(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from studies import bench_gpi
+
+    with pytest.raises(SystemExit) as excinfo:
+        bench_gpi.main(["--presets", "tiny", "--scenario", "ref-zigzag-open"])
+    assert excinfo.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "GPI needs a periodic reference" in lines[0], lines
+
+
+def test_bench_qp_runs_on_the_scenario_it_is_given(capsys: pytest.CaptureFixture[str]) -> None:
+    from studies import bench_qp
+
+    if "rti-osqp" not in controllers.available(include_benchmark=True):
+        pytest.skip("rti-osqp is not installed here")
+    assert bench_qp.main(["rti-osqp", "--no-baseline", "--scenario", "obstacles-none"]) == 0
+    out = capsys.readouterr().out
+    assert "scenario obstacles-none:" in out
+    assert "the targets below are set on the course problem" in out
+    assert "target rti-osqp:" in out  # the pinned target lines still come out
