@@ -5,6 +5,7 @@ zero steps inside an obstacle") comes from here::
 
     python -m studies.tracking nlp-ipopt rti-osqp --seeds 0-19
     python -m studies.tracking gpi-lookahead --seeds 0-19 --set preset=fine
+    python -m studies.tracking rti-osqp --scenario my_scenario.toml
 
 It prints a table and keeps none: nothing is written, so there is nothing to resume.
 Exit codes: 0 done, 1 every run failed, 2 bad arguments, 130 interrupted.
@@ -17,6 +18,7 @@ from typing import Any
 
 import pandas as pd
 
+from mpc_zoo.scenarios import ScenarioError, builtin_names
 from mpc_zoo.simulate import NOISE_MODES
 from studies.cli import (
     StudyArgumentParser,
@@ -53,10 +55,11 @@ def evaluate(
     settings: dict[str, Any] | None = None,
     jobs: int = 1,
     progress: bool = False,
+    scenario: str = "course",
 ) -> pd.DataFrame:
     """One row per (controller, seed) with every metric of the core: the study runner's
     run table, so a run that fails is a failed row and the others still count."""
-    config = tracking_config(names, seeds, noise, settings, jobs)
+    config = tracking_config(names, seeds, noise, settings, jobs, scenario)
     runs = run_study(config, progress=progress).runs
     failed = runs[runs["status"] != "ok"]
     for row in failed.itertuples():
@@ -70,12 +73,14 @@ def tracking_config(
     noise: str = "crn",
     settings: dict[str, Any] | None = None,
     jobs: int = 1,
+    scenario: str = "course",
 ) -> StudyConfig:
     """The study a tracking check runs: every controller with the same ``settings``; it
     keeps no tables (``write_steps`` off, and no store)."""
     return StudyConfig(
         controllers=tuple(names),
         seeds=tuple(seeds),
+        scenario=scenario,
         noise_mode=noise,
         settings={name: dict(settings or {}) for name in names},
         executor="process" if jobs > 1 else "serial",
@@ -108,6 +113,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", default="0-19")
     parser.add_argument("--noise", default="crn", choices=NOISE_MODES)
     parser.add_argument(
+        "--scenario",
+        default="course",
+        metavar="NAME_OR_PATH",
+        help="a built-in scenario name or a TOML file (default %(default)s); built-in: "
+        + ", ".join(builtin_names()),
+    )
+    parser.add_argument(
         "--set", nargs="*", default=[], help="settings key=value, given to every controller"
     )
     parser.add_argument("--jobs", type=int, default=1)
@@ -122,8 +134,8 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(str(exc)) from None
         resolve_executor("auto", args.jobs)
         try:
-            config = tracking_config(names, seeds, args.noise, settings, args.jobs)
-        except ValueError as exc:
+            config = tracking_config(names, seeds, args.noise, settings, args.jobs, args.scenario)
+        except (ScenarioError, ValueError) as exc:
             raise UsageError(str(exc)) from None
         check_before_running(config, study_tasks(config), writes=False)
     except UsageError as exc:

@@ -25,3 +25,23 @@ def test_parsers():
     assert parse_settings(["horizon=10", "preset=seed"]) == {"horizon": 10, "preset": "seed"}
     with pytest.raises(ValueError, match="key=value"):
         parse_settings(["horizon"])
+
+
+def test_tracking_runs_on_a_scenario_file(tmp_path, capsys):
+    from studies.tracking import main
+
+    path = tmp_path / "triangle.toml"
+    path.write_text(
+        'name = "user-triangle"\n'
+        "[problem]\nn_steps = 12\n"
+        "obstacles = [ { center = [0.0, 0.0], radius = 0.3 } ]\n"
+        '[problem.reference]\nkind = "waypoints"\n'
+        "points = [[-2.0, -1.0], [2.0, -1.0], [0.0, 2.0]]\nspeed = 0.4\nclosed = true\n"
+    )
+    table = evaluate(["baseline-p"], [0], scenario=str(path))
+    assert list(table["scenario"]) == ["user-triangle"] and list(table["n_steps"]) == [12]
+    assert main(["baseline-p", "--seeds", "0", "--scenario", str(path)]) == 0
+    with pytest.raises(SystemExit) as exit_info:
+        main(["baseline-p", "--scenario", str(tmp_path / "missing.toml")])
+    assert exit_info.value.code == 2
+    assert "missing.toml" in capsys.readouterr().err
