@@ -18,7 +18,7 @@ def register_builtin() -> None:
         ControllerSpec(
             name="baseline-p",
             factory="mpc_zoo.controllers.baseline:ProportionalController",
-            description="the course's proportional controller (PROBLEM.md)",
+            description="the course's proportional controller (docs/problem.md)",
             family="baseline",
         ),
         # -- CEC as a full NLP (mpc_zoo.controllers.nlp) ---------------------------------
