@@ -1,0 +1,212 @@
+"""The safety study's report and figure: built from its tables only (``studies.safety``
+runs the episodes and calls these)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from mpc_zoo.fileio import replaced_atomically
+from studies.report import NOT_MEASURED, PROBLEM_DOC, noise_mode_sentence, provenance
+from studies.runner import RUN_OK, scenario
+from studies.safety import (
+    FIGURE_STEM,
+    REPORT_FILE,
+    SafetyStudy,
+    base_of,
+    part_title,
+    variant_of,
+)
+
+# -- the figure -----------------------------------------------------------------------------
+CLEARANCE_AXIS_M = (-0.06, 0.25)
+VARIANT_LINESTYLES = ("-", "--", ":", "-.")
+
+
+def plot_clearance(
+    tables: Mapping[str, pd.DataFrame], out_dir: Path, near_miss_m: float
+) -> list[Path]:
+    """Per part, the fraction of episodes whose smallest clearance lies below ``c``
+    against ``c`` (log scale): its value at 0 is the per-episode collision rate, and the
+    curve's slope near 0 says how much room separates a controller from it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from studies.plots.style import controller_style, save
+
+    names = [str(n) for runs in tables.values() for n in runs["controller"].unique()]
+    variant_labels = sorted({variant_of(n) for n in names}, key=lambda v: (v != "", v))
+    fig, axes = plt.subplots(
+        1, len(tables), figsize=(5.2 * len(tables), 4.0), squeeze=False, sharey=True
+    )
+    grid = np.linspace(*CLEARANCE_AXIS_M, 400)
+    floor = 1.0
+    for ax, (label, runs) in zip(axes[0], tables.items(), strict=True):
+        ok = runs[runs["status"] == RUN_OK]
+        for name, group in ok.groupby("controller", sort=False):
+            clearance = np.sort(group["min_clearance"].to_numpy(dtype=float))
+            below = np.searchsorted(clearance, grid, side="right") / len(clearance)
+            floor = min(floor, 0.5 / len(clearance))
+            # a variant takes its base's colour and a line style of its own, so that each
+            # pair reads as one controller under two rules
+            style = controller_style(base_of(str(name)))
+            variant_index = variant_labels.index(variant_of(str(name)))
+            ax.step(
+                grid,
+                np.where(below > 0, below, np.nan),
+                where="post",
+                color=style.color,
+                ls=VARIANT_LINESTYLES[variant_index % len(VARIANT_LINESTYLES)],
+                lw=1.4,
+                label=f"{name} (n={len(clearance)})",
+            )
+        ax.axvline(0.0, color="0.2", lw=1.0)
+        ax.axvline(near_miss_m, color="0.5", lw=0.8, ls=":")
+        ax.set_yscale("log")
+        ax.set_xlim(*CLEARANCE_AXIS_M)
+        ax.set_title(part_title(label))
+        ax.set_xlabel("smallest clearance of an episode, c [m]")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel("episodes with smallest clearance < c [fraction]")
+    axes[0][0].set_ylim(floor, 1.0)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(4, len(labels)), fontsize=8)
+    fig.tight_layout(rect=(0, 0.06 + 0.03 * ((len(labels) - 1) // 4), 1, 1))
+    return save(fig, out_dir, FIGURE_STEM, formats=("png",))
+
+
+# -- the report -----------------------------------------------------------------------------
+def _number(value: Any, digits: int = 3) -> str:
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return NOT_MEASURED
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    return f"{value:.{digits}g}"
+
+
+def percent_text(value: Any, digits: int = 2) -> str:
+    if value is None or not np.isfinite(value):
+        return NOT_MEASURED
+    return f"{100.0 * value:.{digits}f} %"
+
+
+def summary_markdown(table: pd.DataFrame, confidence: float) -> list[str]:
+    level = f"{100 * confidence:g} %"
+    lines = [
+        f"| controller | episodes | collision steps | episodes with a collision | "
+        f"per-episode risk (≤ {level}) | per-step risk (≤ {level}) | expected collision "
+        "steps / 1000 episodes | smallest clearance [m] | near misses | outside-map steps | "
+        "aligned error | vs base |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
+    ]
+    for row in table.itertuples(index=False):
+        if not row.episodes:
+            lines.append(f"| `{row.controller}` | 0 | {' | '.join([NOT_MEASURED] * 10)} |")
+            continue
+        error = f"{row.aligned_error_mean:.2f} ± {_number(row.aligned_error_std, 2)}"
+        versus = (
+            f"{row.aligned_error_vs_base_pct:+.1f} %"
+            if np.isfinite(row.aligned_error_vs_base_pct)
+            else NOT_MEASURED
+        )
+        failed = f" ({row.failed_runs} failed)" if row.failed_runs else ""
+        lines.append(
+            f"| `{row.controller}` | {row.episodes}{failed} | {row.collision_steps} | "
+            f"{row.collision_episodes} | {percent_text(row.episode_probability)} "
+            f"(≤ {percent_text(row.episode_upper, 3)}) | {row.step_probability:.2e} "
+            f"(≤ {row.step_upper:.2e}) | {_number(row.expected_collision_steps_per_1000)} | "
+            f"{row.min_clearance:.4f} | {row.near_miss_episodes} | {row.outside_map_steps} | "
+            f"{error} | {versus} |"
+        )
+    return lines
+
+
+def write_report(
+    study: SafetyStudy,
+    tables: Mapping[str, pd.DataFrame],
+    summaries: Mapping[str, pd.DataFrame],
+    out_dir: Path,
+    figure: Sequence[Path],
+    elapsed_s: float,
+    command_line: Sequence[str] | None = None,
+) -> Path:
+    made = provenance(command_line)
+    first = study.first
+    seeds = first.seeds
+    names = first.controller_names()
+    level = f"{100 * study.confidence:g} %"
+    lines = [
+        "# Safety study: collision risk over many episodes",
+        "",
+        f"mpc_zoo {made.version}, commit `{made.commit or 'unknown'}`"
+        + (" (with uncommitted changes)" if made.dirty else "")
+        + (f"; command `{made.command}`" if made.command else ""),
+        "",
+        f"{len(seeds)} episodes per controller and part (seeds {seeds[0]}-{seeds[-1]}, "
+        f"{first.steps()} steps each), {len(names)} controllers, "
+        f"{sum(len(t) for t in tables.values())} runs in {elapsed_s:.0f} s. The problem and "
+        f"its scoring: `{PROBLEM_DOC}`.",
+        "",
+        "## How to read it",
+        "",
+        f"- **per-episode risk**: the fraction of episodes with at least one step inside an "
+        f"obstacle, and in brackets its exact one-sided Clopper-Pearson upper bound at {level} "
+        "confidence. Episodes are independent, so this bound is the figure to quote; zero "
+        f"collisions in n episodes bounds the risk below 1 - {1 - study.confidence:g}^(1/n) "
+        "(about 3/n).",
+        "- **per-step risk**: collision steps over all steps, with the same bound computed "
+        "as if steps were independent trials. They are not (a collision often lasts two "
+        "steps, and risk concentrates where the reference passes an obstacle), so read it as "
+        "a rate, not a guarantee.",
+        "- **expected collision steps**: for every step, the exact probability that the "
+        "plant's noise puts the next state inside an obstacle given the state and control "
+        "applied (noncentral chi-square), summed. It estimates the same expectation as the "
+        "collision count with far less spread, so it tells rules apart where counts of 0-5 "
+        "cannot.",
+        f"- **near misses**: episodes whose smallest clearance is below {study.near_miss_m} m.",
+        "- **vs base**: a variant's mean aligned error against its base controller's on the "
+        "same seeds and noise.",
+        "",
+    ]
+    for part in study.parts:
+        label = part.name
+        lines += [
+            f"## {part_title(label)}",
+            "",
+            f"Scenario `{part.scenario}` ({scenario(part.scenario).description}); "
+            + noise_mode_sentence(scenario(part.scenario).noise_mode or part.noise_mode)
+            + ".",
+            "",
+            *summary_markdown(summaries[label], study.confidence),
+            "",
+        ]
+    if figure:
+        lines += [
+            "## Smallest clearance near zero",
+            "",
+            f"![smallest clearance per episode]({figure[0].name})",
+            "",
+            "Per part, the fraction of episodes whose smallest clearance lies below c (log "
+            "scale). At c = 0 it is the per-episode collision rate; the dotted line is the "
+            "near-miss distance.",
+            "",
+        ]
+    lines += ["## Settings", ""]
+    for name in names:
+        settings = first.controller_settings(name)
+        shown = ", ".join(f"`{k}={v!r}`" for k, v in settings.items()) or "defaults"
+        lines.append(f"- `{name}`: {shown}")
+    lines.append("")
+    path = out_dir / REPORT_FILE
+    with replaced_atomically(path) as tmp:
+        tmp.write_text("\n".join(lines), encoding="utf-8")
+    return path
+
+
+# -- the command line -----------------------------------------------------------------------
