@@ -1,7 +1,8 @@
 """The CEC problem written in acados: SQP_RTI or SQP, PARTIAL_CONDENSING_HPIPM, a
 Gauss-Newton (NONLINEAR_LS) cost, run in acados' own interpreter.
 
-acados' wheel brings a casadi of its own, so acados runs in a separate environment
+acados' wheel brings a casadi of its own (and its blasfeo and hpipm libraries have the
+file names of casadi's), so acados runs in a separate environment
 (:mod:`~mpc_zoo.controllers.peers.acados_env`) and this controller drives a worker
 process there (:mod:`~mpc_zoo.controllers.peers.acados_worker`): the setup (the shared
 problem's numbers) goes once as JSON, then each step is one fixed-size request of float64
