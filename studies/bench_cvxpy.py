@@ -39,9 +39,9 @@ import pandas as pd
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.base import Controller
-from mpc_zoo.scenarios import Scenario, builtin_names, load_scenario
+from mpc_zoo.scenarios import Scenario, load_scenario
 from mpc_zoo.simulate import simulate
-from studies.cli import StudyArgumentParser
+from studies.cli import StudyArgumentParser, add_scenario_argument
 
 TARGET_COMPILE_MS = 30.0
 TARGET_RESOLVE_MEDIAN_MS = 1.2
@@ -217,13 +217,7 @@ def main(argv: list[str] | None = None) -> int:
         "--compiles", type=int, default=5, help="fresh controllers timed for the compile median"
     )
     parser.add_argument("--tricks", action="store_true", help="also time cvxpy/OSQP variants")
-    parser.add_argument(
-        "--scenario",
-        default="course",
-        metavar="NAME_OR_PATH",
-        help="a built-in scenario name or a TOML file (default %(default)s); built-in: "
-        + ", ".join(builtin_names()),
-    )
+    add_scenario_argument(parser)
     args = parser.parse_args(argv)
     try:
         scen = load_scenario(args.scenario)

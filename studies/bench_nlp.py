@@ -36,9 +36,9 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.scenarios import Scenario, builtin_names, load_scenario
+from mpc_zoo.scenarios import Scenario, load_scenario
 from mpc_zoo.simulate import NOISE_MODES, simulate
-from studies.cli import StudyArgumentParser, UsageError, check_controllers
+from studies.cli import StudyArgumentParser, UsageError, add_scenario_argument, check_controllers
 
 DEFAULT_CONTROLLERS = ("nlp-ipopt", "nlp-fatrop", "nlp-ipopt-rebuild")
 TARGETS_17: dict[str, float] = {"nlp-fatrop": 0.35, "nlp-ipopt": 1.2}
@@ -112,13 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--controllers", nargs="+", default=list(DEFAULT_CONTROLLERS))
     parser.add_argument("--seed", type=int, default=10)
     parser.add_argument("--noise", default="crn", choices=NOISE_MODES)
-    parser.add_argument(
-        "--scenario",
-        default="course",
-        metavar="NAME_OR_PATH",
-        help="a built-in scenario name or a TOML file (default %(default)s); built-in: "
-        + ", ".join(builtin_names()),
-    )
+    add_scenario_argument(parser)
     parser.add_argument(
         "--repeats",
         type=int,

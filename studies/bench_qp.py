@@ -34,9 +34,9 @@ import pandas as pd
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.registry import spec
 from mpc_zoo.metrics import percentiles
-from mpc_zoo.scenarios import Scenario, builtin_names, load_scenario
+from mpc_zoo.scenarios import Scenario, load_scenario
 from mpc_zoo.simulate import simulate
-from studies.cli import StudyArgumentParser, UsageError, check_controllers
+from studies.cli import StudyArgumentParser, UsageError, add_scenario_argument, check_controllers
 
 # Targets of the issue (ms, whole step including the build), checked in the printout.
 TARGETS: dict[str, dict[str, float]] = {
@@ -158,13 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("controllers", nargs="*", help="default: the whole sqp family")
     parser.add_argument("--seed", type=int, default=10)
-    parser.add_argument(
-        "--scenario",
-        default="course",
-        metavar="NAME_OR_PATH",
-        help="a built-in scenario name or a TOML file (default %(default)s); built-in: "
-        + ", ".join(builtin_names()),
-    )
+    add_scenario_argument(parser)
     parser.add_argument(
         "--no-baseline",
         action="store_true",

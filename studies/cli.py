@@ -167,6 +167,19 @@ def check_numbers(args: argparse.Namespace) -> None:
         raise UsageError(f"--run-timeout must be > 0 seconds, got {timeout:g}")
 
 
+def add_scenario_argument(parser: argparse.ArgumentParser) -> None:
+    """``--scenario NAME_OR_PATH``, the same on every study and benchmark."""
+    from mpc_zoo.scenarios import builtin_names
+
+    parser.add_argument(
+        "--scenario",
+        default="course",
+        metavar="NAME_OR_PATH",
+        help="a built-in scenario name or a TOML file (default %(default)s); built-in: "
+        + ", ".join(builtin_names()),
+    )
+
+
 def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
     """The options every study CLI shares: how many runs at once, and where."""
     parser.add_argument(

@@ -30,7 +30,6 @@ from pathlib import Path
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.model import noise_floor
-from mpc_zoo.scenarios import builtin_names
 from mpc_zoo.simulate import NOISE_MODES
 from studies import plots
 from studies.cli import (
@@ -38,6 +37,7 @@ from studies.cli import (
     UsageError,
     add_execution_arguments,
     add_folder_arguments,
+    add_scenario_argument,
     check_before_running,
     check_controllers,
     check_name,
@@ -100,13 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="controllers to run (space or comma separated; default: every available one)",
     )
     parser.add_argument("--seeds", default=None, help="seeds, e.g. 0-9 or 3,5,8 (default 0-9)")
-    parser.add_argument(
-        "--scenario",
-        default="course",
-        metavar="NAME_OR_PATH",
-        help="a built-in scenario name or a TOML file (default %(default)s); built-in: "
-        + ", ".join(builtin_names()),
-    )
+    add_scenario_argument(parser)
     parser.add_argument("--noise", default="crn", choices=NOISE_MODES, help="noise mode")
     parser.add_argument("--steps", type=int, default=None, help="episode length (default 240)")
     add_folder_arguments(parser, default_name="solver_shootout-<scenario>")

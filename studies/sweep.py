@@ -43,7 +43,6 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.scenarios import builtin_names
 from mpc_zoo.simulate import NOISE_MODES
 from studies import plots
 from studies.cli import (
@@ -51,6 +50,7 @@ from studies.cli import (
     UsageError,
     add_execution_arguments,
     add_folder_arguments,
+    add_scenario_argument,
     check_before_running,
     check_controllers,
     check_name,
@@ -312,13 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a swept setting and its values (repeat for a cartesian product)",
     )
     parser.add_argument("--seeds", default="0-4", help="seeds, e.g. 0-4 or 3,5 (default 0-4)")
-    parser.add_argument(
-        "--scenario",
-        default="course",
-        metavar="NAME_OR_PATH",
-        help="a built-in scenario name or a TOML file (default %(default)s); built-in: "
-        + ", ".join(builtin_names()),
-    )
+    add_scenario_argument(parser)
     parser.add_argument("--noise", default="crn", choices=NOISE_MODES, help="noise mode")
     parser.add_argument("--steps", type=int, default=None, help="episode length (default 240)")
     parser.add_argument(

@@ -18,11 +18,12 @@ from typing import Any
 
 import pandas as pd
 
-from mpc_zoo.scenarios import ScenarioError, builtin_names
+from mpc_zoo.scenarios import ScenarioError
 from mpc_zoo.simulate import NOISE_MODES
 from studies.cli import (
     StudyArgumentParser,
     UsageError,
+    add_scenario_argument,
     check_before_running,
     check_controllers,
     failure_verdict,
@@ -112,13 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("controllers", nargs="+")
     parser.add_argument("--seeds", default="0-19")
     parser.add_argument("--noise", default="crn", choices=NOISE_MODES)
-    parser.add_argument(
-        "--scenario",
-        default="course",
-        metavar="NAME_OR_PATH",
-        help="a built-in scenario name or a TOML file (default %(default)s); built-in: "
-        + ", ".join(builtin_names()),
-    )
+    add_scenario_argument(parser)
     parser.add_argument(
         "--set", nargs="*", default=[], help="settings key=value, given to every controller"
     )
