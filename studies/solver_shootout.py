@@ -79,6 +79,10 @@ def listing() -> str:
         entry = controllers.spec(name)
         flag = ("*" if name not in installed else " ") + ("b" if entry.benchmark_only else " ")
         lines.append(f"  {flag} {name:<22} {entry.family:<10} {entry.description}")
+        if name not in installed and entry.install_hint:
+            lines.append(
+                f"  {'':<2} {'':<22} {'':<10} unavailable here; install: {entry.install_hint}"
+            )
     lines.append("scenarios:")
     for name, scen in SCENARIOS.items():
         lines.append(f"    {name:<22} {scen.description}")

@@ -346,3 +346,24 @@ def test_steps_fall_back_to_compressed_csv_without_pyarrow(
     check_schema(steps, STEP_SCHEMA)
     pd.testing.assert_frame_equal(steps, result.steps)
     assert len(steps) == 40
+
+
+def test_the_listing_gives_an_unavailable_controller_its_install_hint() -> None:
+    from studies.solver_shootout import listing
+
+    spec = controllers.ControllerSpec(
+        name="test-missing-toolkit",
+        factory="no_such_toolkit_module:Controller",
+        description="a toolkit that is not installed",
+        family="peer",
+        requires=("no_such_toolkit_module",),
+        install_hint='pip install -e ".[peers]"',
+    )
+    controllers.register(spec, overwrite=True)
+    try:
+        lines = listing().splitlines()
+        at = next(i for i, line in enumerate(lines) if "test-missing-toolkit" in line)
+        assert lines[at].lstrip().startswith("*")
+        assert 'install: pip install -e ".[peers]"' in lines[at + 1]
+    finally:
+        controllers.unregister("test-missing-toolkit", missing_ok=True)
