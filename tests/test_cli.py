@@ -18,7 +18,6 @@ import pandas as pd
 import pytest
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers import registry
 from mpc_zoo.controllers.base import Controller, ControllerError, Status, StepResult
 from mpc_zoo.controllers.baseline import ProportionalController
 from mpc_zoo.model import FloatArray, Problem
@@ -100,8 +99,7 @@ def failing() -> Iterator[str]:
     )
     controllers.register(spec, overwrite=True)
     yield spec.name
-    registry._REGISTRY.pop(spec.name, None)
-    registry._is_available.cache_clear()
+    controllers.unregister(spec.name, missing_ok=True)
 
 
 @pytest.mark.parametrize(

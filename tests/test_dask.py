@@ -12,7 +12,6 @@ import pandas as pd
 import pytest
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers import registry
 from mpc_zoo.controllers.base import StepResult
 from mpc_zoo.controllers.baseline import ProportionalController
 from mpc_zoo.model import FloatArray, Problem
@@ -70,8 +69,7 @@ def killers(tmp_path: Path) -> Iterator[None]:
         controllers.register(spec, overwrite=True)
     yield
     for spec in specs:
-        registry._REGISTRY.pop(spec.name, None)
-    registry._is_available.cache_clear()
+        controllers.unregister(spec.name, missing_ok=True)
 
 
 def _deterministic(runs: pd.DataFrame) -> pd.DataFrame:
@@ -173,8 +171,7 @@ def test_a_run_past_its_timeout_is_a_failed_row_not_a_hang(scheduler: str, tmp_p
         runs = run_study(config).runs.set_index("controller")
     finally:
         release.touch()  # frees the worker still running the cancelled task
-        registry._REGISTRY.pop(spec.name, None)
-        registry._is_available.cache_clear()
+        controllers.unregister(spec.name, missing_ok=True)
     assert runs.loc["test-blocked", "status"] == "failed"
     assert runs.loc["test-blocked", "error"].startswith("Timeout")
     assert runs.loc["baseline-p", "status"] == "ok"

@@ -16,7 +16,6 @@ from matplotlib.figure import Figure
 from PIL import Image
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers import registry
 from mpc_zoo.model import Problem, reference, signed_distance
 from studies import plots
 from studies.plots import compute, errors, paths, style
@@ -92,11 +91,7 @@ def test_styles_do_not_move_when_a_controller_is_registered() -> None:
         newcomer = plots.controller_style("test-plot-newcomer")
         assert newcomer.color not in {s.color for s in before.values()}
     finally:
-        unregister = getattr(controllers, "unregister", None)
-        if unregister is not None:
-            unregister("test-plot-newcomer")
-        else:  # the registry before it gained unregister
-            registry._REGISTRY.pop("test-plot-newcomer", None)
+        controllers.unregister("test-plot-newcomer")
 
 
 def test_unregistered_names_get_a_style_from_the_name_alone() -> None:

@@ -13,7 +13,6 @@ import pandas as pd
 import pytest
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers import registry
 from mpc_zoo.metrics import METRIC_COLUMNS
 from studies import solver_shootout
 from studies.runner import (
@@ -58,8 +57,7 @@ def test_controllers() -> Iterator[list[str]]:
         controllers.register(spec, overwrite=True)
     yield [s.name for s in TEST_SPECS]
     for spec in TEST_SPECS:  # leave the registry as the other test modules expect it
-        registry._REGISTRY.pop(spec.name, None)
-    registry._is_available.cache_clear()
+        controllers.unregister(spec.name, missing_ok=True)
 
 
 def test_tables_follow_the_declared_schema(tmp_path: Path) -> None:
