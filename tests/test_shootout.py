@@ -365,3 +365,29 @@ def test_the_listing_gives_an_unavailable_controller_its_install_hint() -> None:
         assert 'install: pip install -e ".[peers]"' in lines[at + 1]
     finally:
         controllers.unregister("test-missing-toolkit", missing_ok=True)
+
+
+def test_a_users_scenario_file_runs_through_the_shootout_unchanged(tmp_path: Path) -> None:
+    """A layout none of the built-ins has: a pentagon at 0.35 m/s past three obstacles of
+    different sizes, on a 7 m map, started facing away from the path."""
+    path = tmp_path / "pentagon.toml"
+    path.write_text(
+        'name = "user-pentagon-3obs"\n'
+        'description = "a user\'s pentagon past three obstacles"\n'
+        "noise_scale = 1.5\n"
+        "[problem]\nn_steps = 12\nx0 = [0.0, -2.5, 3.14]\n"
+        "map_min = [-3.5, -3.5]\nmap_max = [3.5, 3.5]\n"
+        "obstacles = [ { center = [0.0, 0.0], radius = 0.6 },"
+        " { center = [1.8, 1.2], radius = 0.3 }, { center = [-1.9, 0.9], radius = 0.4 } ]\n"
+        '[problem.reference]\nkind = "waypoints"\n'
+        "points = [[0.0, -2.5], [2.4, -0.8], [1.5, 2.1], [-1.5, 2.1], [-2.4, -0.8]]\n"
+        "speed = 0.35\nclosed = true\n"
+    )
+    code = solver_shootout.main(
+        ["--controllers", "baseline-p", "rti-osqp", "nlp-fatrop", "--seeds", "0"]
+        + ["--scenario", str(path), "--out", str(tmp_path / "out"), "--jobs", "1", "--no-plots"]
+    )
+    assert code == 0
+    runs = pd.read_csv(tmp_path / "out" / "solver_shootout-user-pentagon-3obs" / "runs.csv")
+    assert set(runs["status"]) == {"ok"} and set(runs["scenario"]) == {"user-pentagon-3obs"}
+    assert set(runs["noise_scale"]) == {1.5} and set(runs["n_steps"]) == {12}
