@@ -383,10 +383,9 @@ def test_a_users_scenario_file_runs_through_the_shootout_unchanged(tmp_path: Pat
         "points = [[0.0, -2.5], [2.4, -0.8], [1.5, 2.1], [-1.5, 2.1], [-2.4, -0.8]]\n"
         "speed = 0.35\nclosed = true\n"
     )
-    code = solver_shootout.main(
-        ["--controllers", "baseline-p", "rti-osqp", "nlp-fatrop", "--seeds", "0"]
-        + ["--scenario", str(path), "--out", str(tmp_path / "out"), "--jobs", "1", "--no-plots"]
-    )
+    arguments = ["--controllers", "baseline-p", "rti-osqp", "nlp-fatrop", "--seeds", "0"]
+    arguments += ["--scenario", str(path), "--out", str(tmp_path / "out"), "--jobs", "1"]
+    code = solver_shootout.main([*arguments, "--no-plots"])
     assert code == 0
     runs = pd.read_csv(tmp_path / "out" / "solver_shootout-user-pentagon-3obs" / "runs.csv")
     assert set(runs["status"]) == {"ok"} and set(runs["scenario"]) == {"user-pentagon-3obs"}
