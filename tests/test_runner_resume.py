@@ -77,9 +77,8 @@ def test_a_truncated_steps_table_redoes_its_runs(
     assert finished.steps_path.with_name(finished.steps_path.name + DAMAGED_SUFFIX).exists()
 
 
-def test_a_garbage_steps_part_redoes_only_its_run(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
-) -> None:
+def _interrupted_after_two_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> RunStore:
+    """A study stopped by Ctrl-C while storing its third run: two runs stored, one not."""
     store = RunStore(tmp_path / "study")
     original = RunStore.append
     appended = {"n": 0}
@@ -94,6 +93,13 @@ def test_a_garbage_steps_part_redoes_only_its_run(
         patch.setattr(RunStore, "append", append)
         with pytest.raises(KeyboardInterrupt):
             run_study(CONFIG, store=store)
+    return store
+
+
+def test_a_garbage_steps_part_redoes_only_its_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    store = _interrupted_after_two_runs(tmp_path, monkeypatch)
     parts = sorted(store.parts_dir.iterdir())
     assert len(parts) == 2
     parts[1].write_bytes(b"PAR1 this is not a parquet file")
@@ -105,20 +111,7 @@ def test_a_garbage_steps_part_redoes_only_its_run(
 def test_steps_missing_without_a_damaged_file_are_found_too(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
-    store = RunStore(tmp_path / "study")
-    original = RunStore.append
-    appended = {"n": 0}
-
-    def append(self: RunStore, outcome: object) -> None:
-        if appended["n"] == 2:
-            raise KeyboardInterrupt
-        appended["n"] += 1
-        original(self, outcome)  # type: ignore[arg-type]
-
-    with monkeypatch.context() as patch:
-        patch.setattr(RunStore, "append", append)
-        with pytest.raises(KeyboardInterrupt):
-            run_study(CONFIG, store=store)
+    store = _interrupted_after_two_runs(tmp_path, monkeypatch)
     sorted(store.parts_dir.iterdir())[0].unlink()  # seed 0's steps are gone
     new, warnings = _resume(store, caplog)
     assert new == 2
