@@ -14,7 +14,9 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing
+import os
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -159,6 +161,24 @@ def dask_available() -> bool:
 
 
 @contextlib.contextmanager
+def _workers_ignore_interrupts() -> Iterator[None]:
+    """Processes started inside ignore SIGINT, as the process pool's workers do.
+
+    An ignored SIGINT survives exec, and neither Python nor asyncio installs a handler
+    over it, so dask's worker processes never raise KeyboardInterrupt and print no
+    traceback when Ctrl-C reaches the whole process group. The parent ignores Ctrl-C
+    only while the cluster starts; outside the main thread there is nothing to change."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@contextlib.contextmanager
 def dask_client(
     scheduler: str | None, jobs: int, connect_timeout_s: float = SCHEDULER_CONNECT_TIMEOUT_S
 ) -> Iterator[Any]:
@@ -191,22 +211,41 @@ def dask_client(
         "distributed.scheduler.worker-saturation": 1.0,
     }
     with dask.config.set(local_config):
-        cluster = distributed.LocalCluster(
-            n_workers=jobs,
-            threads_per_worker=1,
-            processes=True,
-            host="127.0.0.1",
-            dashboard_address=None,
-            # Worker losses become failed rows with their reason; dask's own ERROR logs
-            # (for example a worker's shutdown on Ctrl-C) would only print tracebacks.
-            silence_logs=logging.CRITICAL,
-        )
+        with _workers_ignore_interrupts():
+            cluster = distributed.LocalCluster(
+                n_workers=jobs,
+                threads_per_worker=1,
+                processes=True,
+                host="127.0.0.1",
+                dashboard_address=None,
+                # Worker losses become failed rows with their reason; dask's own ERROR
+                # logs (a worker's shutdown, for example) would only print tracebacks.
+                silence_logs=logging.CRITICAL,
+            )
         client = distributed.Client(cluster, timeout=connect_timeout_s)
         try:
             yield client
+        except BaseException:  # KeyboardInterrupt: no run in flight is waited for
+            _kill_local_workers(cluster)
+            raise
         finally:
             client.close()
             cluster.close()
+
+
+def _kill_local_workers(cluster: Any) -> None:
+    """Kill a LocalCluster's worker processes now, as ``_stop`` does the pool's.
+
+    Its workers ignore SIGINT, so without this ``cluster.close`` would wait for the runs
+    in flight to finish. The nanny is told first not to start a replacement."""
+    for nanny in list(getattr(cluster, "workers", {}).values()):
+        if hasattr(nanny, "auto_restart"):
+            nanny.auto_restart = False
+        process = getattr(getattr(nanny, "process", None), "process", None)  # no public handle
+        pid = getattr(process, "pid", None)
+        if pid:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
 
 
 def execute_dask(
