@@ -1,15 +1,16 @@
 """Each peer toolkit next to the project's controller of the same method, in one run.
 
 Pairs (peer, project): do-mpc and rockit with IPOPT against ``nlp-ipopt``, rockit with
-FATROP against ``nlp-fatrop``, acados SQP_RTI against ``rti-osqp`` and acados SQP against
-``sqp-osqp``. Timing: full episodes at one seed (10 by default), ``repeats`` per
-controller, run round-robin over all the controllers so that the machine's slow spells
-hit all alike; the median step time pools every step but each episode's first (cold)
-one. Accuracy: the aligned tracking error over ``accuracy_seeds`` (one episode each).
-Ratios are project / peer (below 1: the project is faster). Targets from the issue that
-asked for this comparison: ``nlp-ipopt`` at most 0.4x ``peer-dompc`` and
-``peer-rockit-ipopt``, ``nlp-fatrop`` at most 0.5x ``peer-rockit-fatrop``, ``rti-osqp``
-at most 0.8x ``peer-acados-rti``, each at equal or lower aligned error.
+FATROP against ``nlp-fatrop``, acados SQP_RTI against ``rti-osqp`` (at its real-time QP
+tolerance and at 1e-7) and acados SQP against ``sqp-osqp``. Timing: full episodes at one
+seed (10 by default), ``repeats`` per controller, run round-robin over all the
+controllers so that the machine's slow spells hit all alike; the median step time pools
+every step but each episode's first (cold) one. Accuracy: the aligned tracking error
+over ``accuracy_seeds`` (one episode each). Ratios are project / peer (below 1: the
+project is faster). Targets from the issue that asked for this comparison: ``nlp-ipopt``
+at most 0.4x ``peer-dompc`` and ``peer-rockit-ipopt``, ``nlp-fatrop`` at most 0.5x
+``peer-rockit-fatrop``, ``rti-osqp`` at most 0.8x ``peer-acados-rti``, each at equal or
+lower aligned error.
 
     python -m mpc_zoo.controllers.peers.versus                       # seed 10, seeds 0-9
     python -m mpc_zoo.controllers.peers.versus --repeats 1 --accuracy-seeds 0-2
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -33,9 +35,34 @@ PAIRS: tuple[tuple[str, str, float | None], ...] = (
     ("peer-rockit-ipopt", "nlp-ipopt", 0.4),
     ("peer-rockit-fatrop", "nlp-fatrop", 0.5),
     ("peer-acados-rti", "rti-osqp", 0.8),
+    # The same RTI with OSQP solving each QP to 1e-7 rather than its real-time 1e-4:
+    # acados' HPIPM is an interior-point method whose 1e-4 is far more accurate than
+    # ADMM's, so this row compares the two RTIs at matched QP accuracy.
+    ("peer-acados-rti", "rti-osqp qp_tol=1e-7", 0.8),
     ("peer-acados-sqp", "sqp-osqp", None),
 )
-"""(peer, project counterpart, the most the counterpart's median may be of the peer's)."""
+"""(peer, project counterpart, the most the counterpart's median may be of the peer's).
+
+A counterpart may carry settings after its registered name, ``"name key=value ..."``."""
+
+
+def make_labelled(label: str) -> controllers.Controller:
+    """The controller a row label names: a registered name, then ``key=value`` settings."""
+    name, *assignments = label.split()
+    settings: dict[str, Any] = {}
+    for assignment in assignments:
+        key, _, text = assignment.partition("=")
+        settings[key] = _parse_value(text)
+    return controllers.make(name, **settings)
+
+
+def _parse_value(text: str) -> float | int | str:
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            continue
+    return text
 
 
 @dataclass(frozen=True)
@@ -69,7 +96,7 @@ def measure_timing(names: list[str], seed: int, repeats: int) -> dict[str, Timin
     setups: dict[str, list[float]] = {n: [] for n in names}
     for _ in range(repeats):
         for name in names:
-            ctrl = controllers.make(name)
+            ctrl = make_labelled(name)
             frames[name].append(simulate(ctrl, seed=seed).to_frame())
             setups[name].append(float(ctrl.setup_info.get("setup_time", math.nan)))
             close = getattr(ctrl, "close", None)
@@ -83,7 +110,7 @@ def measure_accuracy(names: list[str], seeds: list[int]) -> dict[str, FloatArray
     every controller meets the same noise at a seed, so errors compare seed by seed)."""
     out: dict[str, FloatArray] = {}
     for name in names:
-        ctrl = controllers.make(name)
+        ctrl = make_labelled(name)
         out[name] = np.array(
             [simulate(ctrl, seed=s).metrics()["aligned_error_trans"] for s in seeds]
         )
@@ -115,10 +142,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--accuracy-seeds", default="0-9", help="seeds of the aligned error")
     args = parser.parse_args(argv)
     installed = set(controllers.available())
-    pairs = [p for p in PAIRS if p[0] in installed and p[1] in installed]
+    pairs = [p for p in PAIRS if p[0] in installed and p[1].split()[0] in installed]
     for peer, project, _ in PAIRS:
         if (peer, project) not in {(p, q) for p, q, _ in pairs}:
-            missing = [n for n in (peer, project) if n not in installed]
+            missing = [n for n in (peer, project.split()[0]) if n not in installed]
             hints = "; ".join(f"{n}: {controllers.spec(n).install_hint}" for n in missing)
             print(f"skipped {peer} vs {project}: not installed ({hints})")
     names = sorted({n for p in pairs for n in p[:2]})
