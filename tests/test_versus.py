@@ -1,0 +1,27 @@
+"""The peers' comparison script names its rows' controllers and settings correctly."""
+
+from __future__ import annotations
+
+import pytest
+
+from mpc_zoo.controllers.peers.versus import PAIRS, make_labelled
+
+
+def test_a_label_with_settings_builds_that_controller_with_them() -> None:
+    controller = make_labelled("rti-osqp qp_tol=1e-7")
+    assert controller.qp_tol == pytest.approx(1e-7)
+    assert make_labelled("rti-osqp").qp_tol == pytest.approx(1e-4)
+
+
+def test_a_bad_setting_in_a_label_is_the_controllers_own_error() -> None:
+    with pytest.raises(ValueError, match="qp_tol"):
+        make_labelled("rti-osqp qp_tol=-1")
+
+
+def test_every_pair_names_a_registered_counterpart() -> None:
+    import mpc_zoo.controllers as controllers
+
+    names = set(controllers.registered())
+    for peer, project, _ in PAIRS:
+        assert peer in names
+        assert project.split()[0] in names
