@@ -5,12 +5,16 @@ from __future__ import annotations
 import pytest
 
 from mpc_zoo.controllers.peers.versus import PAIRS, make_labelled
+from mpc_zoo.controllers.sqp import SQPController
 
 
 def test_a_label_with_settings_builds_that_controller_with_them() -> None:
     controller = make_labelled("rti-osqp qp_tol=1e-7")
+    assert isinstance(controller, SQPController)
     assert controller.qp_tol == pytest.approx(1e-7)
-    assert make_labelled("rti-osqp").qp_tol == pytest.approx(1e-4)
+    default = make_labelled("rti-osqp")
+    assert isinstance(default, SQPController)
+    assert default.qp_tol == pytest.approx(1e-4)
 
 
 def test_a_bad_setting_in_a_label_is_the_controllers_own_error() -> None:
