@@ -94,6 +94,12 @@ class CECSettings:
     where the measured heading's ray enters the inflated circle (:func:`ray_halfspaces`),
     which is exact because x_1 can only move along that ray, instead of at the nominal
     x_1, whose tangent lets a fast step cut into the circle."""
+    hard_obstacles: bool = False
+    """Keep every predicted position out of the obstacles themselves as a hard constraint
+    (the margin beyond them stays soft): a plan may then use its slack only inside the
+    margin, never to cut into an obstacle, however far the reference has run ahead. The
+    constraint is relaxed by how deep the robot already is, so stopping stays feasible
+    (:meth:`mpc_zoo.cec_problem.CECProblem.core_allowance`)."""
     slack_penalty: float = 1000.0
     """Weight of the exact L1 penalty on constraint violation (per metre)."""
     map_margin: float = 0.0
@@ -133,6 +139,8 @@ class CECSettings:
             raise ValueError(f"heading_room must be True or False, got {self.heading_room!r}")
         if self.heading_room and self.margin is not None:
             raise ValueError("heading_room needs a noise-aware margin (margin=None)")
+        if not isinstance(self.hard_obstacles, bool):
+            raise ValueError(f"hard_obstacles must be True or False, got {self.hard_obstacles!r}")
         if not isinstance(self.exact_first_stage, bool):
             raise ValueError(
                 f"exact_first_stage must be True or False, got {self.exact_first_stage!r}"

@@ -148,6 +148,11 @@ class LinearisedQP:
     map_lower: FloatArray
     """Lower bound on every predicted position, (2,) (:func:`mpc_zoo.cec.map_bounds`)."""
     map_upper: FloatArray
+    slack_caps: FloatArray | None = None
+    """With ``hard_obstacles``: the most each slack may be, (T, n_obs), so that the
+    half-space, moved back by its margin, is hard (:meth:`CECProblem.slack_caps`)."""
+    first_speed_limit: float = math.inf
+    """With ``hard_obstacles``: the most v_0 may be (:meth:`CECProblem.first_speed_limit`)."""
 
 
 class CECProblem:
@@ -276,6 +281,10 @@ class CECProblem:
             )
             normals[0, defined], bounds[0, defined] = ray_normals[defined], ray_bounds[defined]
         lower, upper = self.map_bounds(x)
+        caps, speed_limit = None, math.inf
+        if self.settings.hard_obstacles:
+            caps = self.slack_caps(x, normals, bounds, inflated)
+            speed_limit = self.first_speed_limit(x)
         return LinearisedQP(
             t=t,
             x0=x,
@@ -291,7 +300,58 @@ class CECProblem:
             bounds=bounds,
             map_lower=lower,
             map_upper=upper,
+            slack_caps=caps,
+            first_speed_limit=speed_limit,
         )
+
+    def first_speed_limit(self, x: FloatArray) -> float:
+        """The largest v_0 that keeps x_1 out of every obstacle, exactly (the linearising
+        controllers' bound under ``hard_obstacles``; the NLP's obstacle rows are exact).
+
+        x_1 lies on the ray from ``x``'s position along its heading (the measured heading
+        is no linearisation), at distance ``v_0 dt``; the limit is where that ray enters
+        the nearest obstacle ahead, or ``inf``. The linearised half-spaces cannot say
+        this: a tangent taken at a nominal point beside the robot lets a fast first step
+        cut into the circle. A robot already inside an obstacle is not limited here (its
+        slack caps keep it from going deeper). Stopping to turn away whenever the robot
+        faces an obstacle from inside its margin was tried and measured worse (held-out
+        seeds: the noise walks a standing robot in, and tracking suffers)."""
+        p0 = np.asarray(x, dtype=float)[:2]
+        heading = np.array([math.cos(float(x[2])), math.sin(float(x[2]))])
+        d = p0 - self.obstacle_centers
+        along = d @ heading  # < 0: the ray heads toward the centre
+        gap = np.einsum("mi,mi->m", d, d) - self.obstacle_radii**2
+        discriminant = along**2 - gap
+        ahead = (along < 0.0) & (discriminant > 0.0) & (gap > 0.0)
+        if not np.any(ahead):
+            return math.inf
+        entry = -along[ahead] - np.sqrt(discriminant[ahead])
+        return float(np.min(entry)) / self.problem.dt
+
+    def core_allowance(self, x: FloatArray) -> FloatArray:
+        """How deep inside each obstacle the robot at ``x`` already is (0 outside), (n_obs,).
+
+        With ``hard_obstacles`` every predicted position keeps ``||p - c_j|| >= r_j -
+        allowance_j``: out of the obstacle, or no deeper than now. Standing still (v = 0)
+        keeps every predicted position at ``x``'s, so the constraint can always be met."""
+        diff = np.asarray(x, dtype=float)[:2] - self.obstacle_centers
+        return np.maximum(0.0, self.obstacle_radii - np.hypot(diff[:, 0], diff[:, 1]))
+
+    def slack_caps(
+        self, x: FloatArray, normals: FloatArray, bounds: FloatArray, inflated: FloatArray
+    ) -> FloatArray:
+        """The linearised :meth:`core_allowance`: the largest slack of each half-space
+        ``n' p + s >= b``, (T, n_obs).
+
+        ``b - (n' c + r)`` is the half-space's margin (``inflated - r``), so a slack up to
+        it keeps ``n' p >= n' c + r``, the tangent of the obstacle itself. Where the
+        measured position is already past that tangent the cap grows to reach it: the
+        predicted positions of a standing robot stay at ``x``'s, in the linearised
+        dynamics too (zero speed at the nominal turn rates keeps the nominal headings), so
+        the QP stays feasible."""
+        margins = inflated - self.obstacle_radii[None, :]
+        here = normals @ np.asarray(x, dtype=float)[:2]
+        return np.maximum(margins, bounds - here)
 
     # -- the symbolic problem (CasADi) -------------------------------------------------
     def state_cost_symbolic(self, x: Any, r: Any) -> Any:
@@ -328,6 +388,17 @@ class CECProblem:
     def dynamics_gap_symbolic(self, x: Any, u: Any, x_next: Any) -> Any:
         """``x_{i+1} - f(x_i, u_i)``, zero on a feasible trajectory."""
         return x_next - step_casadi(self.problem, x, u)
+
+    def obstacle_core_symbolic(self, x: Any) -> list[Any]:
+        """``||p - c_j|| - r_j`` per obstacle: with ``hard_obstacles``, kept at least
+        ``-core_allowance(x_now)_j`` without any slack."""
+        import casadi as ca
+
+        centers, radii = self.obstacle_centers, self.obstacle_radii
+        return [
+            ca.sqrt((x[0] - centers[j, 0]) ** 2 + (x[1] - centers[j, 1]) ** 2) - radii[j]
+            for j in range(self.n_obstacles)
+        ]
 
     def obstacle_constraints_symbolic(self, i: int, x: Any, slacks: Any) -> list[Any]:
         """One expression per obstacle, ``>= 0`` where x_{i+1} (softened by its slack)

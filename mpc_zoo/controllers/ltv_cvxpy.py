@@ -162,6 +162,9 @@ def _parameter_layout(
     }
     if n_obs:
         layout["bounds"] = (T, n_obs)
+    if n_obs and problem.settings.hard_obstacles:
+        layout["slack_caps"] = (T, n_obs)
+        layout["first_speed_limit"] = (1,)
     return layout
 
 
@@ -180,6 +183,7 @@ class _CvxpyQP:
     a_entries: list[tuple[int, int]]
     b_entries: list[tuple[int, int]]
     heading_scale: FloatArray  # sqrt(w_i q): the heading residual's weight
+    v_upper: float  # the speed bound, which caps the first-step speed limit
 
     @classmethod
     def build(cls, problem: CECProblem) -> _CvxpyQP:
@@ -203,6 +207,9 @@ class _CvxpyQP:
             slack = cp.Variable((T, n_obs), nonneg=True, name="obstacle_slack")
             variables["obstacle_slack"] = slack
             constraints += _obstacles(problem, par, x_all, slack)
+            if "slack_caps" in par:
+                constraints.append(slack <= par["slack_caps"])
+                constraints.append(u[0, 0] <= par["first_speed_limit"][0])
             penalty = penalty + problem.slack_weights @ cp.sum(slack, axis=1)
         cost = _tracking_cost(problem, par, x_all, u) + penalty
         return cls(
@@ -212,6 +219,7 @@ class _CvxpyQP:
             a_entries=a_entries,
             b_entries=b_entries,
             heading_scale=np.sqrt(problem.state_weights) * problem.sqrt_q,
+            v_upper=float(problem.u_upper[0]),
         )
 
     def fill(self, lin: LinearisedQP) -> None:
@@ -243,6 +251,10 @@ class _CvxpyQP:
         )
         if "bounds" in buf:
             buf["bounds"][:] = lin.bounds
+            if "slack_caps" in buf and lin.slack_caps is not None:
+                buf["slack_caps"][:] = lin.slack_caps
+                # a finite number for the solver: no faster than the control bound allows
+                buf["first_speed_limit"][0] = min(lin.first_speed_limit, self.v_upper)
             for j in range(lin.normals.shape[1]):
                 buf[f"normal{j}"][:] = lin.normals[:, j]
         self.pack.commit()

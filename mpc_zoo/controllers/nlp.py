@@ -114,6 +114,7 @@ class _Layout:
     n_g: int
     dyn_g_index: np.ndarray  # (T+1, 3) rows of g: x_0 = x (row 0), x_{k+1} = f(x_k, u_k)
     path_g_index: np.ndarray  # (T, n_path) rows of the path constraints of x_1 .. x_T
+    core_g_index: np.ndarray  # (T, n_obs) rows ||p - c_j|| - r_j (hard_obstacles), else (T, 0)
     w_shift: np.ndarray  # (n_w,) w[w_shift] is w moved one stage earlier, the last repeated
     g_shift: np.ndarray  # (n_g,) the same for the constraint rows (their multipliers)
 
@@ -176,9 +177,11 @@ class _BuiltNLP:
     compile_time: float = 0.0  # seconds spent in the C compiler in this build (0 if cached)
 
 
-def _layout(horizon: int, n_obs: int) -> _Layout:
+def _layout(horizon: int, n_obs: int, hard_obstacles: bool = False) -> _Layout:
     n_slack = n_obs  # one slack per obstacle constraint
-    n_path = n_obs  # one row per obstacle; the map bounds are variable bounds
+    # One row per obstacle (the map bounds are variable bounds), and with hard_obstacles
+    # a second, unslackened one per obstacle after them: ||p - c_j|| - r_j.
+    n_path = 2 * n_obs if hard_obstacles else n_obs
     x_index = np.zeros((horizon + 1, STATE_DIM), dtype=np.int64)
     u_index = np.zeros((horizon, CONTROL_DIM), dtype=np.int64)
     s_index = np.zeros((horizon, n_slack), dtype=np.int64)
@@ -221,6 +224,7 @@ def _layout(horizon: int, n_obs: int) -> _Layout:
         g,
         dyn,
         path,
+        core_g_index=path[:, n_obs:].copy(),
         w_shift=stage_shift_index(w, [x_index, u_index, s_index]),
         g_shift=stage_shift_index(g, [dyn, path]),
     )
@@ -275,6 +279,8 @@ def _symbolic_nlp(problem: CECProblem, lay: _Layout) -> _SymbolicNLP:
         if terminal is not None:
             cost += terminal
         path = problem.obstacle_constraints_symbolic(k - 1, x(k), s(k))
+        if lay.core_g_index.shape[1]:
+            path += problem.obstacle_core_symbolic(x(k))
         if path:  # the map bounds of x_k are variable bounds, set per step
             g_parts.append(ca.vertcat(*path))
     g = ca.vertcat(*g_parts)
@@ -351,7 +357,7 @@ def build_nlp(
     :mod:`mpc_zoo.controllers.nlp_codegen` (compiled once, then loaded from the cache);
     without, in CasADi's SX virtual machine."""
     start = time.perf_counter()
-    lay = _layout(problem.horizon, problem.n_obstacles)
+    lay = _layout(problem.horizon, problem.n_obstacles, problem.settings.hard_obstacles)
     nlp = _symbolic_nlp(problem, lay)
     opts = _solver_options(solver, lay, plugin_options)
     function, compile_time = _nlpsol(nlp, solver, opts, compiler)
@@ -511,6 +517,8 @@ class NLPController(PlanningController):
         lower, upper = self.cec.map_bounds(x)
         call.lbx[built.layout.pos_index] = lower
         call.ubx[built.layout.pos_index] = upper
+        if built.layout.core_g_index.size:
+            call.lbg[built.layout.core_g_index] = -self.cec.core_allowance(x)
         call.lam_x0[:] = 0.0
         call.lam_g0[:] = 0.0
 
@@ -581,24 +589,45 @@ class NLPController(PlanningController):
         return built
 
     # -- one step ----------------------------------------------------------------------
+    def _solve_once(self, call: _BufferedSolver, times: StepTimes) -> tuple[bool, int, str]:
+        """One solve on the current inputs: (success, iterations, the solver's status)."""
+        try:
+            with times.solving():
+                stats = call.solve()
+        except RuntimeError as exc:  # an evaluation error inside the solver is a failure too
+            return False, -1, f"exception: {exc}"
+        iterations = int(stats.get("iter_count", -1))
+        solver_status = str(stats.get("return_status", ""))
+        if self.solver_name == "fatrop":  # FATROP's own status is a bare integer flag
+            solver_status = f"fatrop flag {solver_status} ({stats.get('unified_return_status')})"
+        success = bool(stats.get("success", False)) and bool(np.all(np.isfinite(call.x)))
+        return success, iterations, solver_status
+
+    def _standstill_guess(self, x: FloatArray) -> FloatArray:
+        """Standing at ``x`` for the whole horizon: with ``hard_obstacles`` a point that
+        meets every hard row (the soft margins take their slack)."""
+        assert self._built is not None
+        T = self._built.layout.horizon
+        states = np.repeat(np.asarray(x, dtype=float)[None, :], T + 1, axis=0)
+        return self._guess_from_plan(states, np.zeros((T, CONTROL_DIM)))
+
     def compute(self, t: int, x: FloatArray) -> StepResult:
         times = StepTimes()
         with times.building():
             built = self._prepare(t, x)
         call, lay = built.call, built.layout
-        try:
-            with times.solving():
-                stats = call.solve()
-        except RuntimeError as exc:  # an evaluation error inside the solver is a failure too
-            status = f"exception: {exc}"
-            reason = f"{self.solver_name} failed ({status})"
-            return self.fall_back(t, x, reason, times, solver_status=status)
-        iterations = int(stats.get("iter_count", -1))
-        solver_status = str(stats.get("return_status", ""))
-        if self.solver_name == "fatrop":  # FATROP's own status is a bare integer flag
-            solver_status = f"fatrop flag {solver_status} ({stats.get('unified_return_status')})"
+        success, iterations, solver_status = self._solve_once(call, times)
+        if not success and self.cec.settings.hard_obstacles and not self.rebuild_each_step:
+            # A warm start that cuts through an obstacle can leave the solver at a point of
+            # local infeasibility of the hard rows; standing still is always feasible, so
+            # one retry from there, without multipliers, before falling back.
+            with times.building():
+                self._fill_inputs(t, x, self._standstill_guess(x))
+            retried = self._solve_once(call, times)
+            success, iterations = retried[0], iterations + max(retried[1], 0)
+            solver_status = f"{solver_status}; retried standing still: {retried[2]}"
         w_opt = call.x.copy()  # the next solve overwrites call.x
-        if not (bool(stats.get("success", False)) and np.all(np.isfinite(w_opt))):
+        if not success:
             return self.fall_back(
                 t,
                 x,

@@ -411,10 +411,10 @@ class CompiledFill:
 
 def compiled_fill(qp: _QPFill, problem: CECProblem, gathers: list[Gather]) -> CompiledFill | None:
     """A :class:`CompiledFill` for ``qp`` when the problem's linearisation is the one the
-    C code implements (a margin that does not depend on the heading), a compiler is
-    there, and its numbers equal the numpy fill's bit for bit (:func:`agrees`); else
+    C code implements (a margin that does not depend on the heading, no slack caps), a
+    compiler is there, and its numbers equal the numpy fill's bit for bit (:func:`agrees`); else
     None."""
-    if problem.margin_model.heading_aware:
+    if problem.margin_model.heading_aware or problem.settings.hard_obstacles:
         return None
     library = _library()
     if library is None:

@@ -200,6 +200,10 @@ def _row_bounds(problem: CECProblem, lay: _Layout) -> tuple[FloatArray, FloatArr
     lower[lay.MB] = np.asarray(problem.problem.map_min, dtype=float)
     upper[lay.MB] = np.asarray(problem.problem.map_max, dtype=float)
     lower[lay.SP] = 0.0
+    if problem.settings.hard_obstacles:
+        # capped slacks (CECProblem.slack_caps), written at every step; finite from the
+        # start so that every backend is told these rows have an upper side
+        upper[lay.SP] = problem.margins[:, None]
     lower[lay.O] = 0.0  # obstacle rows: l is written at every step, u stays +inf
     return lower, upper
 
@@ -247,6 +251,9 @@ class _QPFill:
         self._dyn_flat = lay.D.ravel()
         self._dyn_first = lay.D[0]
         self._obs_flat = lay.O.ravel()
+        self._slack_flat = lay.SP.ravel()
+        self._first_speed_row = int(lay.UB[0, 0])
+        self._v_upper = float(problem.u_upper[0])
         self._pos_flat = lay.X[:, :2].ravel()
         self._theta_flat = lay.X[:, 2].copy()
 
@@ -264,6 +271,9 @@ class _QPFill:
         self.l[self.layout.MB], self.u[self.layout.MB] = lin.map_lower, lin.map_upper
         self.A_vals[self._A_obs] = lin.normals.ravel()
         self.l[self._obs_flat] = lin.bounds.ravel()
+        if lin.slack_caps is not None:
+            self.u[self._slack_flat] = lin.slack_caps.ravel()
+            self.u[self._first_speed_row] = min(self._v_upper, lin.first_speed_limit)
         self.q[self._pos_flat] = lin.reference.position_linear.ravel()
         # The heading residual rho + jac (theta - theta_bar), squared and weighted.
         theta = lin.nominal.states[1:, 2]

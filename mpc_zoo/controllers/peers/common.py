@@ -87,6 +87,11 @@ class PeerController(PlanningController):
             raise ControllerError(
                 f"{self.name} supports stage margins only, not a heading-aware margin"
             )
+        if self.cec.settings.hard_obstacles:
+            raise ControllerError(
+                f"{self.name} softens its obstacle constraints as the shared problem does, "
+                "but does not write the hard obstacle rows of hard_obstacles=True"
+            )
 
     # -- to implement ------------------------------------------------------------------
     def build(self) -> dict[str, float]:
