@@ -180,6 +180,11 @@ PRESETS: dict[str, CECSettings] = {
         exact_first_stage=True,
     ),
 }
+# tuned-risk with the obstacles themselves hard (README, "Safety"): the settings under which
+# nlp-ipopt and nlp-fatrop had no collision in 2000 fresh episodes per noise mode
+# (results/safety/*-hard-2000) at about 2 % more aligned error than "tuned"; the
+# linearising controllers pay about 4.5 % with it.
+PRESETS["tuned-safe"] = PRESETS["tuned-risk"].replace(hard_obstacles=True)
 DEFAULT_PRESET = SHARED_DEFAULT_PRESET
 
 

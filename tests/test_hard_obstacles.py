@@ -29,6 +29,11 @@ def hard_problem(**changes: object) -> CECProblem:
     return CECProblem(PROBLEM, resolve_settings("tuned-risk", hard_obstacles=True, **changes))
 
 
+def test_tuned_safe_is_tuned_risk_with_hard_obstacles() -> None:
+    assert resolve_settings("tuned-safe") == resolve_settings("tuned-risk", hard_obstacles=True)
+    assert "tuned-safe" in controllers.make("nlp-fatrop").preset_names  # type: ignore[attr-defined]
+
+
 def test_the_setting_is_validated() -> None:
     with pytest.raises(ValueError, match="hard_obstacles"):
         CECSettings(hard_obstacles="yes")  # type: ignore[arg-type]
