@@ -40,7 +40,6 @@ import pandas as pd
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.base import Controller
 from mpc_zoo.scenarios import Scenario, load_scenario
-from mpc_zoo.simulate import simulate
 from studies.cli import StudyArgumentParser, add_scenario_argument
 
 TARGET_COMPILE_MS = 30.0
@@ -106,13 +105,7 @@ def bench_one(
     course), and ``repeats`` fresh compiles."""
     scen = scenario if scenario is not None else load_scenario("course")
     ctrl: Controller = controllers.make(name, problem=scen.problem, **settings)
-    rollout = simulate(
-        ctrl,
-        problem=scen.problem,
-        seed=seed,
-        noise=scen.noise_mode or "crn",
-        noise_scale=scen.noise_scale,
-    )
+    rollout = scen.episode(ctrl, seed)
     results = rollout.results
     later = results[1:]
     step = np.array([r.step_time for r in later])
@@ -234,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
 
     print(
         f"cvxpy LTV-MPC benchmark, seed {args.seed}, {scen.problem.n_steps} steps, "
-        f"scenario {scen.name} (noise {scen.noise_mode or 'crn'}, plant noise scale "
+        f"scenario {scen.name} (noise {scen.noise_for('crn')}, plant noise scale "
         f"{scen.noise_scale:g})"
         + ("" if scen.name == "course" else "; the targets are set on the course problem")
     )

@@ -51,7 +51,6 @@ from mpc_zoo import gpi, gpi_reference
 from mpc_zoo.controllers.gpi import GPIController
 from mpc_zoo.model import FloatArray, Problem
 from mpc_zoo.scenarios import Scenario, builtin_names, load_scenario
-from mpc_zoo.simulate import simulate
 from studies.cli import StudyArgumentParser, parse_settings
 
 SOLVERS = ("fast", "previous")
@@ -145,13 +144,7 @@ def lookahead_episode(
     scen = scenario if scenario is not None else load_scenario("course")
     kind = GPIController if solver == "fast" else PerCandidateLookahead
     ctrl = kind(problem=scen.problem, preset="tuned", lookahead=True, progress=False)
-    frame = simulate(
-        ctrl,
-        problem=scen.problem,
-        seed=seed,
-        noise=scen.noise_mode or "crn",
-        noise_scale=scen.noise_scale,
-    ).to_frame()
+    frame = scen.episode(ctrl, seed).to_frame()
     return frame["step_time"].to_numpy()[1:], frame[["v", "omega"]].to_numpy()
 
 
@@ -289,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(" ".join(str(exc).split()))
     print(
         f"scenario {scen.name}: reference period {problem.reference_period} steps, lookahead "
-        f"noise {scen.noise_mode or 'crn'}, plant noise scale {scen.noise_scale:g}"
+        f"noise {scen.noise_for('crn')}, plant noise scale {scen.noise_scale:g}"
         + ("" if scen.name == "course" else "; the targets are set on the course problem"),
         flush=True,
     )

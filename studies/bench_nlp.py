@@ -37,7 +37,7 @@ import pandas as pd
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.scenarios import Scenario, load_scenario
-from mpc_zoo.simulate import NOISE_MODES, simulate
+from mpc_zoo.simulate import NOISE_MODES
 from studies.cli import StudyArgumentParser, UsageError, add_scenario_argument, check_controllers
 
 DEFAULT_CONTROLLERS = ("nlp-ipopt", "nlp-fatrop", "nlp-ipopt-rebuild")
@@ -55,13 +55,7 @@ def episode(
     scen = scenario if scenario is not None else load_scenario("course")
     settings = {"jit": False} if sx else {}
     ctrl = controllers.make(name, problem=scen.problem, **settings)
-    rollout = simulate(
-        ctrl,
-        problem=scen.problem,
-        seed=seed,
-        noise=scen.noise_mode or noise,
-        noise_scale=scen.noise_scale,
-    )
+    rollout = scen.episode(ctrl, seed, noise)
     frame = rollout.to_frame()
     metrics = rollout.metrics()
     info = {
@@ -135,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         scen = load_scenario(args.scenario)
     except ValueError as exc:
         parser.error(str(exc))
-    noise = scen.noise_mode or args.noise
+    noise = scen.noise_for(args.noise)
     variants = [(name, False) for name in args.controllers]
     if not args.no_sx:
         variants += [(name, True) for name in args.controllers if name != REBUILD]

@@ -35,7 +35,6 @@ import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.registry import spec
 from mpc_zoo.metrics import percentiles
 from mpc_zoo.scenarios import Scenario, load_scenario
-from mpc_zoo.simulate import simulate
 from studies.cli import StudyArgumentParser, UsageError, add_scenario_argument, check_controllers
 
 # Targets of the issue (ms, whole step including the build), checked in the printout.
@@ -64,13 +63,7 @@ def bench(
     course); per-step timing percentiles in milliseconds."""
     scen = scenario if scenario is not None else load_scenario("course")
     controller = controllers.make(name, problem=scen.problem, **settings)
-    rollout = simulate(
-        controller,
-        problem=scen.problem,
-        seed=seed,
-        noise=scen.noise_mode or "crn",
-        noise_scale=scen.noise_scale,
-    )
+    rollout = scen.episode(controller, seed)
     frame = rollout.to_frame()
     metrics = rollout.metrics()
     label = name + (BASELINE_SUFFIX if settings.get("fill") == "numpy" else "")
@@ -142,7 +135,7 @@ def target_lines_17(table: pd.DataFrame) -> list[str]:
 
 def scenario_line(scen: Scenario) -> str:
     """The header line naming the scenario the rows ran on."""
-    noise = scen.noise_mode or "crn"
+    noise = scen.noise_for("crn")
     line = (
         f"scenario {scen.name}: {scen.problem.n_steps} steps, noise {noise}, "
         f"plant noise scale {scen.noise_scale:g}"

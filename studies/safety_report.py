@@ -180,7 +180,7 @@ def write_report(
             f"## {part_title(label)}",
             "",
             f"Scenario `{part.scenario}` ({scenario(part.scenario).description}); "
-            + noise_mode_sentence(scenario(part.scenario).noise_mode or part.noise_mode)
+            + noise_mode_sentence(scenario(part.scenario).noise_for(part.noise_mode))
             + ".",
             "",
             *summary_markdown(summaries[label], study.confidence),

@@ -230,7 +230,7 @@ def write_outputs(
     config = result.config
     scen = scenario(config.scenario)
     problem = dataclasses.replace(scen.problem, n_steps=config.steps())
-    noise_off = (scen.noise_mode or config.noise_mode) == "off"
+    noise_off = scen.noise_for(config.noise_mode) == "off"
     summary = result.summary()
     out_dir.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
@@ -287,7 +287,7 @@ def write_outputs(
         reproduction=course_reproduction(),
         elapsed_s=result.elapsed_s,
         command_line=command_line,
-        noise_mode=scen.noise_mode or config.noise_mode,
+        noise_mode=scen.noise_for(config.noise_mode),
     )
     written["report"] = report_path
     return written

@@ -158,7 +158,7 @@ def sweep_tasks(
 ) -> tuple[list[RunTask], dict[str, str]]:
     """Every (controller, grid point, seed) run, and the tag columns' schema."""
     scen = scenario(config.scenario)
-    noise_mode = scen.noise_mode or config.noise_mode
+    noise_mode = scen.noise_for(config.noise_mode)
     dtypes = {k: column_dtype(v) for k, v in grid.items()}
     tag_schema = {"variant": "str", **{k: d for k, d in dtypes.items() if k not in SCENARIO_KEYS}}
     tasks: list[RunTask] = []

@@ -234,3 +234,15 @@ def test_every_family_runs_any_number_of_obstacles_and_other_references(name, la
         rollout.controls <= problem.u_upper
     )
     assert rollout.metrics()["collision_steps"] == 0
+
+
+def test_a_scenario_sets_its_runs_noise_mode_and_scale() -> None:
+    from mpc_zoo.controllers.baseline import ProportionalController
+
+    course, off = load_scenario("course"), load_scenario("noise-off")
+    assert course.noise_for("course") == "course"
+    assert off.noise_for("crn") == "off"
+    rollout = off.episode(ProportionalController(off.problem), seed=3, noise="crn")
+    assert rollout.noise_mode == "off"
+    assert not rollout.noise.any()
+    assert rollout.noise_scale == off.noise_scale

@@ -38,10 +38,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from functools import cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mpc_zoo.model import Problem
-from mpc_zoo.simulate import NOISE_MODES
+from mpc_zoo.simulate import NOISE_MODES, Rollout, simulate
+
+if TYPE_CHECKING:
+    from mpc_zoo.controllers.base import Controller
 
 SUITES_DIR = Path(__file__).resolve().parent
 """Each sub-folder holding TOML files is a suite named by the folder."""
@@ -95,6 +98,22 @@ class Scenario:
                 f"tags must be a list of words (letters, digits, '_', '.', '-'), got {tags!r}"
             )
         object.__setattr__(self, "tags", tuple(tags))
+
+    def noise_for(self, noise: str) -> str:
+        """The noise mode a run of this scenario uses: its own where it sets one, else
+        ``noise`` (the study's)."""
+        return self.noise_mode or noise
+
+    def episode(self, controller: Controller, seed: int, noise: str = "crn") -> Rollout:
+        """One episode of ``controller`` on this scenario's problem, with its noise mode
+        (:meth:`noise_for`) and plant noise scale."""
+        return simulate(
+            controller,
+            problem=self.problem,
+            seed=seed,
+            noise=self.noise_for(noise),
+            noise_scale=self.noise_scale,
+        )
 
     @property
     def periodic(self) -> bool:

@@ -159,7 +159,7 @@ class StudyConfig:
             "controllers": self.controller_names(),
             "seeds": list(self.seeds),
             "scenario": self.scenario,
-            "noise_mode": scenario(self.scenario).noise_mode or self.noise_mode,
+            "noise_mode": scenario(self.scenario).noise_for(self.noise_mode),
             "n_steps": self.steps(),
             "settings": {n: self.controller_settings(n) for n in self.controller_names()},
             "write_steps": self.write_steps,

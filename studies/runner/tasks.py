@@ -147,7 +147,7 @@ def run_one(task: RunTask) -> RunOutcome:
 def study_tasks(config: StudyConfig) -> list[RunTask]:
     """Every run of ``config``, controllers outermost (registration order), then seeds."""
     scen = scenario(config.scenario)
-    noise_mode = scen.noise_mode or config.noise_mode
+    noise_mode = scen.noise_for(config.noise_mode)
     return [
         RunTask(
             spec=controllers.spec(name),

@@ -77,7 +77,7 @@ def plan_suite(config: StudyConfig, scenarios: Sequence[Scenario], suite: str) -
                     settings=settings,
                     scenario=scen.name,
                     problem=scen.problem,
-                    noise_mode=scen.noise_mode or config.noise_mode,
+                    noise_mode=scen.noise_for(config.noise_mode),
                     noise_scale=scen.noise_scale,
                     seed=seed,
                     n_steps=config.n_steps,
