@@ -17,6 +17,11 @@ def test_a_label_with_settings_builds_that_controller_with_them() -> None:
     assert default.qp_tol == pytest.approx(1e-4)
 
 
+def test_a_label_reads_values_as_the_studies_set_does() -> None:
+    controller = make_labelled("nlp-ipopt preset=tuned-risk hard_obstacles=True")
+    assert controller.cec.settings.hard_obstacles is True  # type: ignore[attr-defined]
+
+
 def test_a_bad_setting_in_a_label_is_the_controllers_own_error() -> None:
     with pytest.raises(ValueError, match="qp_tol"):
         make_labelled("rti-osqp qp_tol=-1")

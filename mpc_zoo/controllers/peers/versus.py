@@ -19,6 +19,7 @@ lower aligned error.
 from __future__ import annotations
 
 import argparse
+import ast
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -56,13 +57,13 @@ def make_labelled(label: str) -> controllers.Controller:
     return controllers.make(name, **settings)
 
 
-def _parse_value(text: str) -> float | int | str:
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            continue
-    return text
+def _parse_value(text: str) -> Any:
+    # the studies' --set rule (studies.cli.parse_value), which a library module does not
+    # import: a Python literal where the text reads as one, else the text
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
 
 
 @dataclass(frozen=True)
