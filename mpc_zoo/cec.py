@@ -89,6 +89,11 @@ class CECSettings:
     heading_room: bool = False
     """Add the steps needed to turn side-on to the noise accumulation of a predicted state
     that faces an obstacle (:class:`mpc_zoo.risk.MarginModel`)."""
+    heading_room_gradient: bool = False
+    """Linearisations only (the NLP's margin is exact): linearise a heading-aware margin
+    in each obstacle row (its gradient in the predicted heading and position), so that
+    the QP sees that turning side-on shrinks it, instead of holding it at the nominal's
+    value. Needs ``heading_room``."""
     exact_first_stage: bool = False
     """Linearisations only (the NLP's constraint is exact): take x_1's obstacle half-space
     where the measured heading's ray enters the inflated circle (:func:`ray_halfspaces`),
@@ -141,6 +146,12 @@ class CECSettings:
             raise ValueError("heading_room needs a noise-aware margin (margin=None)")
         if not isinstance(self.hard_obstacles, bool):
             raise ValueError(f"hard_obstacles must be True or False, got {self.hard_obstacles!r}")
+        if not isinstance(self.heading_room_gradient, bool):
+            raise ValueError(
+                f"heading_room_gradient must be True or False, got {self.heading_room_gradient!r}"
+            )
+        if self.heading_room_gradient and not self.heading_room:
+            raise ValueError("heading_room_gradient needs heading_room=True")
         if not isinstance(self.exact_first_stage, bool):
             raise ValueError(
                 f"exact_first_stage must be True or False, got {self.exact_first_stage!r}"
@@ -156,15 +167,13 @@ class CECSettings:
 PRESETS: dict[str, CECSettings] = {
     # The seed report's values: Q = R = I, q = 1, gamma = 0.95, T = 15, no terminal cost.
     "seed": CECSettings(**COST_WEIGHTS["seed"].all_fields()),
-    # Tuned (see README, "Tuned weights"): the shared tuned weights (mpc_zoo.presets), and
-    # a margin that covers two steps of noise: the robot cannot back away (v >= 0), so a
-    # push toward an obstacle can be followed by a second one before it has turned.
-    # Chosen on held-out seeds 100-139 in both noise modes (nlp-fatrop: aligned 22.26
-    # crn / 22.11 course, no collision; the one-step margin gave 21.96 but 2 collision
-    # steps in course mode); the figures quoted elsewhere are on seeds 0-19.
-    "tuned": CECSettings(**COST_WEIGHTS["tuned"].all_fields(), margin_growth_steps=2),
-    # Today's tuned margin under its own name, so that its figures stay reproducible
-    # whatever "tuned" becomes.
+    # The tuned weights (see README, "Tuned weights") with a margin that covers two steps
+    # of noise: the robot cannot back away (v >= 0), so a push toward an obstacle can be
+    # followed by a second one before it has turned. Chosen on held-out seeds 100-139 in
+    # both noise modes (nlp-fatrop: aligned 22.26 crn / 22.11 course, no collision; the
+    # one-step margin gave 21.96 but 2 collision steps in course mode). It was "tuned",
+    # the default, until the safety study (README, "Safety") measured 2-9 collision
+    # episodes in 2000 with it; every figure made before then is reproduced with it.
     "tuned-sigma": CECSettings(**COST_WEIGHTS["tuned"].all_fields(), margin_growth_steps=2),
     # The tuned weights with the margin from a risk level (mpc_zoo.risk; README, "Safety"):
     # per-stage risk 3.2e-5 (4.0 sigma) of the noise accumulated over two steps, plus
@@ -182,9 +191,15 @@ PRESETS: dict[str, CECSettings] = {
 }
 # tuned-risk with the obstacles themselves hard (README, "Safety"): the settings under which
 # nlp-ipopt and nlp-fatrop had no collision in 2000 fresh episodes per noise mode
-# (results/safety/*-hard-2000) at about 2 % more aligned error than "tuned"; the
-# linearising controllers pay about 4.5 % with it.
+# (results/safety/*-hard-2000) at about 2 % more aligned error than "tuned-sigma"; the
+# linearising controllers pay about 4.5 % with it, because they hold the heading room at
+# the nominal heading.
 PRESETS["tuned-safe"] = PRESETS["tuned-risk"].replace(hard_obstacles=True)
+# The default: tuned-safe with the heading room linearised in the QPs' obstacle rows, which
+# brings the linearising controllers' price down to about 2.7 % (held-out seeds 1000-1199);
+# the NLP solves the exact margin, so for it "tuned" is "tuned-safe". Measured over 2000
+# fresh episodes per noise mode in results/safety/ (README, "Safety").
+PRESETS["tuned"] = PRESETS["tuned-safe"].replace(heading_room_gradient=True)
 DEFAULT_PRESET = SHARED_DEFAULT_PRESET
 
 

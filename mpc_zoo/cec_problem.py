@@ -153,6 +153,10 @@ class LinearisedQP:
     half-space, moved back by its margin, is hard (:meth:`CECProblem.slack_caps`)."""
     first_speed_limit: float = math.inf
     """With ``hard_obstacles``: the most v_0 may be (:meth:`CECProblem.first_speed_limit`)."""
+    heading_coefficients: FloatArray | None = None
+    """With ``heading_room_gradient``: the coefficient of th_{i+1} in each obstacle row,
+    (T, n_obs), which then reads ``normals' p + heading_coefficients th + s >= bounds``
+    (``normals`` no longer unit: they carry the margin's position gradient)."""
 
 
 class CECProblem:
@@ -270,20 +274,34 @@ class CECProblem:
         # circles (radius + margin of that step). A heading-aware margin is taken at the
         # nominal heading: a constant of this QP, re-evaluated at every linearisation.
         inflated = self.inflated_radii
+        heading_coefficients = None
         if self.margin_model.heading_aware:
-            inflated = self.obstacle_radii[None, :] + self.margin_model.state_margins(
+            margins, d_position, d_heading = self.margin_model.state_margin_gradients(
                 states[1:], self.obstacle_centers
             )
+            inflated = self.obstacle_radii[None, :] + margins
         normals, bounds = cec.obstacle_halfspaces(self.obstacle_centers, inflated, states[1:, :2])
+        if self.settings.heading_room_gradient and self.n_obstacles:
+            # ||p - c|| - r - M(p, theta) >= 0 with M linearised at the nominal: the row
+            # n' p - dM/dp' p - dM/dtheta theta >= n' c + r + M - dM/dp' pb - dM/dtheta thb.
+            normals = normals - d_position
+            heading_coefficients = -d_heading
+            bounds = bounds - (
+                np.einsum("tmi,ti->tm", d_position, states[1:, :2])
+                + d_heading * states[1:, 2, None]
+            )
         if self.settings.exact_first_stage and self.n_obstacles:
             ray_normals, ray_bounds, defined = cec.ray_halfspaces(
                 x, self.obstacle_centers, inflated[0]
             )
             normals[0, defined], bounds[0, defined] = ray_normals[defined], ray_bounds[defined]
+            if heading_coefficients is not None:
+                # x_1's position is exact on the ray; its margin still turns with th_1
+                bounds[0, defined] += heading_coefficients[0, defined] * states[1, 2]
         lower, upper = self.map_bounds(x)
         caps, speed_limit = None, math.inf
         if self.settings.hard_obstacles:
-            caps = self.slack_caps(x, normals, bounds, inflated)
+            caps = self.slack_caps(x, normals, bounds, inflated, heading_coefficients, states)
             speed_limit = self.first_speed_limit(x)
         return LinearisedQP(
             t=t,
@@ -302,6 +320,7 @@ class CECProblem:
             map_upper=upper,
             slack_caps=caps,
             first_speed_limit=speed_limit,
+            heading_coefficients=heading_coefficients,
         )
 
     def first_speed_limit(self, x: FloatArray) -> float:
@@ -338,7 +357,13 @@ class CECProblem:
         return np.maximum(0.0, self.obstacle_radii - np.hypot(diff[:, 0], diff[:, 1]))
 
     def slack_caps(
-        self, x: FloatArray, normals: FloatArray, bounds: FloatArray, inflated: FloatArray
+        self,
+        x: FloatArray,
+        normals: FloatArray,
+        bounds: FloatArray,
+        inflated: FloatArray,
+        heading_coefficients: FloatArray | None = None,
+        states: FloatArray | None = None,
     ) -> FloatArray:
         """The linearised :meth:`core_allowance`: the largest slack of each half-space
         ``n' p + s >= b``, (T, n_obs).
@@ -351,6 +376,9 @@ class CECProblem:
         the QP stays feasible."""
         margins = inflated - self.obstacle_radii[None, :]
         here = normals @ np.asarray(x, dtype=float)[:2]
+        if heading_coefficients is not None and states is not None:
+            # standing still keeps the nominal headings (see above)
+            here = here + heading_coefficients * states[1:, 2, None]
         return np.maximum(margins, bounds - here)
 
     # -- the symbolic problem (CasADi) -------------------------------------------------

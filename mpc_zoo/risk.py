@@ -242,6 +242,34 @@ class MarginModel:
         room = facing_room_steps(facing, self.turn_steps)
         return np.sqrt(base**2 + self.room_margin**2 * room)
 
+    def state_margin_gradients(
+        self, states: FloatArray, centers: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """:meth:`state_margins` and its derivatives in each state's position and heading:
+        ``(margins (T, m), d/dp (T, m, 2), d/dtheta (T, m))`` (zero without heading room).
+
+        With ``M = sqrt(m_k^2 + a^2 room(cos phi))``, ``dM = a^2 room'(cos phi) dcos / (2 M)``;
+        ``cos phi = h' w / |w|`` with ``h`` the heading and ``w = c - p``, so ``dcos/dtheta
+        = h_perp' w / |w|`` and ``dcos/dp = -(h - cos phi w / |w|) / |w|``."""
+        states = np.asarray(states, dtype=float)
+        margins = self.state_margins(states, centers)
+        d_position = np.zeros((*margins.shape, 2))
+        d_heading = np.zeros(margins.shape)
+        if not self.heading_aware:
+            return margins, d_position, d_heading
+        to_centre = np.asarray(centers, dtype=float)[None, :, :] - states[:, None, :2]
+        distance = np.maximum(np.hypot(to_centre[..., 0], to_centre[..., 1]), 1e-9)
+        unit = to_centre / distance[..., None]
+        heading = np.stack([np.cos(states[:, 2]), np.sin(states[:, 2])], axis=-1)[:, None, :]
+        normal = np.stack([-np.sin(states[:, 2]), np.cos(states[:, 2])], axis=-1)[:, None, :]
+        facing = np.sum(heading * unit, axis=-1)
+        # room = turn_steps * max(0, c)^2, so room' = 2 turn_steps max(0, c)
+        d_room = 2.0 * self.turn_steps * np.maximum(facing, 0.0)
+        scale = self.room_margin**2 * d_room / (2.0 * margins)
+        d_heading = scale * np.sum(normal * unit, axis=-1)
+        d_position = -scale[..., None] * (heading - facing[..., None] * unit) / distance[..., None]
+        return margins, d_position, d_heading
+
     def symbolic_margin(self, stage: int, x: Any, center: FloatArray, distance: Any) -> Any:
         """The margin of predicted state ``x`` (CasADi, stage 1 .. T) against one
         obstacle, ``distance`` being the expression of ``||p - center||``."""

@@ -330,7 +330,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--noise", nargs="+", default=["crn", "course"], choices=[m for m in NOISE_MODES]
     )
-    parser.add_argument("--scenarios", nargs="+", default=["course"], choices=list(SCENARIOS))
+    parser.add_argument(
+        "--scenarios",
+        nargs="+",
+        default=["course"],
+        metavar="NAME_OR_PATH",
+        help=f"built-in scenario names or scenario files (e.g. {', '.join(SCENARIOS)})",
+    )
     parser.add_argument(
         "--set", nargs="*", default=[], metavar="CONTROLLER:KEY=VALUE", help="settings"
     )

@@ -162,6 +162,8 @@ def _parameter_layout(
     }
     if n_obs:
         layout["bounds"] = (T, n_obs)
+    if n_obs and problem.settings.heading_room_gradient:
+        layout.update({f"heading{j}": (T,) for j in range(n_obs)})
     if n_obs and problem.settings.hard_obstacles:
         layout["slack_caps"] = (T, n_obs)
         layout["first_speed_limit"] = (1,)
@@ -257,6 +259,8 @@ class _CvxpyQP:
                 buf["first_speed_limit"][0] = min(lin.first_speed_limit, self.v_upper)
             for j in range(lin.normals.shape[1]):
                 buf[f"normal{j}"][:] = lin.normals[:, j]
+                if lin.heading_coefficients is not None:
+                    buf[f"heading{j}"][:] = lin.heading_coefficients[:, j]
         self.pack.commit()
 
 
@@ -307,13 +311,16 @@ def _bounds(
 def _obstacles(
     problem: CECProblem, par: dict[str, cp.Expression], x_all: cp.Variable, slack: cp.Variable
 ) -> list[cp.Constraint]:
-    """``n_ij' p_{i+1} + s_ij >= b_ij``, one stacked constraint per obstacle."""
+    """``n_ij' p_{i+1} + s_ij >= b_ij``, one stacked constraint per obstacle (plus
+    ``h_ij th_{i+1}`` on the left with ``heading_room_gradient``)."""
     x_pred = x_all[1:, :]
-    return [
-        cp.sum(cp.multiply(par[f"normal{j}"], x_pred[:, :2]), axis=1) + slack[:, j]
-        >= par["bounds"][:, j]
-        for j in range(problem.n_obstacles)
-    ]
+    rows = []
+    for j in range(problem.n_obstacles):
+        lhs = cp.sum(cp.multiply(par[f"normal{j}"], x_pred[:, :2]), axis=1) + slack[:, j]
+        if f"heading{j}" in par:
+            lhs = lhs + cp.multiply(par[f"heading{j}"], x_pred[:, 2])
+        rows.append(lhs >= par["bounds"][:, j])
+    return rows
 
 
 def _tracking_cost(

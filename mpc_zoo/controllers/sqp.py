@@ -159,11 +159,18 @@ def _constraint_triplets(problem: CECProblem, lay: _Layout) -> _Triplets:
     A.add("dyn_A", lay.D[1:, a_rows], lay.X[:-1, a_cols], 0.0)
     A.add("dyn_B", lay.D[:, b_rows], lay.U[:, b_cols], 0.0)
     A.add("u_bounds", lay.UB, lay.U, 1.0)
-    A.add("obs_p", lay.O[:, :, None], lay.X[:, None, :2], 0.0)
+    # with heading_room_gradient an obstacle row also holds th_{i+1}'s coefficient
+    width = _obstacle_row_width(problem)
+    A.add("obs_p", lay.O[:, :, None], lay.X[:, None, :width], 0.0)
     A.add("obs_s", lay.O, lay.S, 1.0)
     A.add("map_bounds", lay.MB, lay.X[:, :2], 1.0)
     A.add("slack_pos", lay.SP, lay.S, 1.0)
     return A
+
+
+def _obstacle_row_width(problem: CECProblem) -> int:
+    """The state entries of x_{i+1} in an obstacle row: p, and th with the gradient."""
+    return 3 if problem.settings.heading_room_gradient else 2
 
 
 def _cost_triplets(problem: CECProblem, lay: _Layout) -> _Triplets:
@@ -256,6 +263,8 @@ class _QPFill:
         self._v_upper = float(problem.u_upper[0])
         self._pos_flat = lay.X[:, :2].ravel()
         self._theta_flat = lay.X[:, 2].copy()
+        self._obs_width = _obstacle_row_width(problem)
+        self._obs_rows = np.zeros((T, n_obs, self._obs_width))
 
     def fill(self, lin: LinearisedQP) -> QPData:
         """Write the linearised problem into the value arrays (views, not copies)."""
@@ -269,7 +278,12 @@ class _QPFill:
         self.A_vals[self._B_dyn] = lin.B[self._b_take].ravel()
         self.A_vals[self._B_dyn] *= -1.0
         self.l[self.layout.MB], self.u[self.layout.MB] = lin.map_lower, lin.map_upper
-        self.A_vals[self._A_obs] = lin.normals.ravel()
+        if lin.heading_coefficients is None:
+            self.A_vals[self._A_obs] = lin.normals.ravel()
+        else:
+            self._obs_rows[..., :2] = lin.normals
+            self._obs_rows[..., 2] = lin.heading_coefficients
+            self.A_vals[self._A_obs] = self._obs_rows.ravel()
         self.l[self._obs_flat] = lin.bounds.ravel()
         if lin.slack_caps is not None:
             self.u[self._slack_flat] = lin.slack_caps.ravel()
@@ -300,10 +314,11 @@ class _QPFill:
         z = np.zeros(self.structure.n)
         z[lay.U] = nominal.controls
         z[lay.X] = nominal.states[1:]
-        normals = self.A_vals[self._A_obs].reshape(self.horizon, self.n_obs, 2)
+        width = self._obs_width
+        rows = self.A_vals[self._A_obs].reshape(self.horizon, self.n_obs, width)
         offsets = self.l[lay.O]
         z[lay.S] = np.maximum(
-            0.0, offsets - np.einsum("toi,ti->to", normals, nominal.states[1:, :2])
+            0.0, offsets - np.einsum("toi,ti->to", rows, nominal.states[1:, :width])
         )
         return z
 

@@ -45,6 +45,7 @@ from mpc_zoo.cec_problem import Nominal
 from mpc_zoo.controllers.base import ControllerError
 from mpc_zoo.controllers.peers import acados_env, acados_worker
 from mpc_zoo.controllers.peers.common import (
+    PEER_DEFAULT_PRESET,
     PEER_TOLERANCE,
     PeerController,
     PeerSolution,
@@ -160,7 +161,7 @@ class AcadosController(PeerController):
     def __init__(
         self,
         problem: Problem | None = None,
-        preset: str | cec.CECSettings = cec.DEFAULT_PRESET,
+        preset: str | cec.CECSettings = PEER_DEFAULT_PRESET,
         mode: str = "rti",
         max_iter: int = 50,
         globalization: str = "FIXED_STEP",

@@ -30,6 +30,13 @@ PEER_TOLERANCE = 1e-5
 """Convergence tolerance given to every peer's NLP solver: the project NLP's (1e-5 on the
 KKT error), so that the timings compare solves of equal accuracy."""
 
+PEER_DEFAULT_PRESET = "tuned-sigma"
+"""The peers' default CEC preset. The project's default ("tuned") has a heading-aware margin
+and hard obstacle rows, which no peer writes (:meth:`PeerController._check_supported`), so a
+peer row of a study solves the problem of "tuned-sigma": the same weights, horizon and
+slack, with the fixed two-step margin. Compare a peer with a project controller built with
+the same preset (``peers.versus`` does)."""
+
 
 @dataclass
 class PeerSolution:
@@ -71,7 +78,7 @@ class PeerController(PlanningController):
     def __init__(
         self,
         problem: Problem | None = None,
-        preset: str | cec.CECSettings = cec.DEFAULT_PRESET,
+        preset: str | cec.CECSettings = PEER_DEFAULT_PRESET,
         **cec_overrides: Any,
     ) -> None:
         super().__init__(problem, preset, cec_overrides)

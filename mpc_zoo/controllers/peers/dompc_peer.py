@@ -40,6 +40,7 @@ from mpc_zoo import cec
 from mpc_zoo.cec_problem import Nominal
 from mpc_zoo.controllers.base import StepResult
 from mpc_zoo.controllers.peers.common import (
+    PEER_DEFAULT_PRESET,
     PEER_TOLERANCE,
     PeerController,
     PeerSolution,
@@ -76,7 +77,7 @@ class DoMPCController(PeerController):
     def __init__(
         self,
         problem: Problem | None = None,
-        preset: str | cec.CECSettings = cec.DEFAULT_PRESET,
+        preset: str | cec.CECSettings = PEER_DEFAULT_PRESET,
         max_iter: int = 100,
         **cec_overrides: Any,
     ) -> None:

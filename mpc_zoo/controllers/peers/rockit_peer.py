@@ -31,6 +31,7 @@ import numpy as np
 from mpc_zoo import cec
 from mpc_zoo.cec_problem import Nominal
 from mpc_zoo.controllers.peers.common import (
+    PEER_DEFAULT_PRESET,
     PEER_TOLERANCE,
     PeerController,
     PeerSolution,
@@ -61,7 +62,7 @@ class RockitController(PeerController):
     def __init__(
         self,
         problem: Problem | None = None,
-        preset: str | cec.CECSettings = cec.DEFAULT_PRESET,
+        preset: str | cec.CECSettings = PEER_DEFAULT_PRESET,
         solver: str = "ipopt",
         max_iter: int = 100,
         **cec_overrides: Any,
