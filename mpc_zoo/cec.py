@@ -195,10 +195,11 @@ PRESETS: dict[str, CECSettings] = {
 # linearising controllers pay about 4.5 % with it, because they hold the heading room at
 # the nominal heading.
 PRESETS["tuned-safe"] = PRESETS["tuned-risk"].replace(hard_obstacles=True)
-# The default: tuned-safe with the heading room linearised in the QPs' obstacle rows, which
-# brings the linearising controllers' price down to about 2.7 % (held-out seeds 1000-1199);
-# the NLP solves the exact margin, so for it "tuned" is "tuned-safe". Measured over 2000
-# fresh episodes per noise mode in results/safety/ (README, "Safety").
+# The default: tuned-safe with the heading room linearised in the QPs' obstacle rows (and
+# the base margin kept as a second row), which brings the linearising controllers' price
+# down from about 4.5 % to 2.5-3.0 % (held-out seeds 1000-1199, both noise modes); the NLP
+# solves the exact margin, so for it "tuned" is "tuned-safe". Measured over 2000 fresh
+# episodes per noise mode in results/safety/ (README, "Safety").
 PRESETS["tuned"] = PRESETS["tuned-safe"].replace(heading_room_gradient=True)
 DEFAULT_PRESET = SHARED_DEFAULT_PRESET
 

@@ -157,6 +157,14 @@ class LinearisedQP:
     """With ``heading_room_gradient``: the coefficient of th_{i+1} in each obstacle row,
     (T, n_obs), which then reads ``normals' p + heading_coefficients th + s >= bounds``
     (``normals`` no longer unit: they carry the margin's position gradient)."""
+    base_normals: FloatArray | None = None
+    """With ``heading_room_gradient``: a second row per obstacle and stage, sharing its
+    slack, ``base_normals' p + s >= base_bounds``: the plain half-space of the margin that
+    faces no obstacle, (T, n_obs, 2). The heading room only ever adds to that margin, but
+    its linearisation, far from the nominal heading, can fall below it; this row keeps the
+    QP's margin at least the base one."""
+    base_bounds: FloatArray | None = None
+    """(T, n_obs), see :attr:`base_normals`."""
 
 
 class CECProblem:
@@ -281,7 +289,9 @@ class CECProblem:
             )
             inflated = self.obstacle_radii[None, :] + margins
         normals, bounds = cec.obstacle_halfspaces(self.obstacle_centers, inflated, states[1:, :2])
+        base_normals = base_bounds = None
         if self.settings.heading_room_gradient and self.n_obstacles:
+            base_normals, base_bounds = self._base_halfspaces(x, states)
             # ||p - c|| - r - M(p, theta) >= 0 with M linearised at the nominal: the row
             # n' p - dM/dp' p - dM/dtheta theta >= n' c + r + M - dM/dp' pb - dM/dtheta thb.
             normals = normals - d_position
@@ -301,7 +311,19 @@ class CECProblem:
         lower, upper = self.map_bounds(x)
         caps, speed_limit = None, math.inf
         if self.settings.hard_obstacles:
-            caps = self.slack_caps(x, normals, bounds, inflated, heading_coefficients, states)
+            if base_normals is None or base_bounds is None:
+                caps = self.slack_caps(x, normals, bounds, inflated)
+            else:
+                # The shared slack is capped at the base margin, so that the base row keeps
+                # the obstacle itself hard as the plain rows do (and the heading room's
+                # linearised excess over the base margin is hard too); the caps grow where
+                # standing still needs more, so standing still stays feasible.
+                caps = np.maximum(
+                    self.slack_caps(x, base_normals, base_bounds, self.inflated_radii),
+                    self.slack_caps(
+                        x, normals, bounds, self.inflated_radii, heading_coefficients, states
+                    ),
+                )
             speed_limit = self.first_speed_limit(x)
         return LinearisedQP(
             t=t,
@@ -321,7 +343,22 @@ class CECProblem:
             slack_caps=caps,
             first_speed_limit=speed_limit,
             heading_coefficients=heading_coefficients,
+            base_normals=base_normals,
+            base_bounds=base_bounds,
         )
+
+    def _base_halfspaces(self, x: FloatArray, states: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The plain half-spaces of the margin facing no obstacle (x_1's on its ray with
+        ``exact_first_stage``), (T, n_obs, 2) and (T, n_obs)."""
+        normals, bounds = cec.obstacle_halfspaces(
+            self.obstacle_centers, self.inflated_radii, states[1:, :2]
+        )
+        if self.settings.exact_first_stage:
+            ray_normals, ray_bounds, defined = cec.ray_halfspaces(
+                x, self.obstacle_centers, self.inflated_radii[0]
+            )
+            normals[0, defined], bounds[0, defined] = ray_normals[defined], ray_bounds[defined]
+        return normals, bounds
 
     def first_speed_limit(self, x: FloatArray) -> float:
         """The largest v_0 that keeps x_1 out of every obstacle, exactly (the linearising

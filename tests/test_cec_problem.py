@@ -19,7 +19,8 @@ TOWARD_C2 = (7, np.array([1.0, 1.1, np.pi / 2]))
 
 @pytest.fixture(scope="module")
 def problem() -> CECProblem:
-    return CECProblem(Problem(), cec.resolve_settings())
+    # the plain tangent half-spaces (the default's heading-aware rows: test_heading_gradient)
+    return CECProblem(Problem(), cec.resolve_settings("tuned-sigma"))
 
 
 def test_rollout_is_the_models_dynamics_to_the_last_bit(problem: CECProblem) -> None:
@@ -73,8 +74,11 @@ def test_linearisation_is_exact_at_the_nominal(problem: CECProblem) -> None:
 
 
 def _least_slacks(lin: LinearisedQP) -> np.ndarray:
-    points = lin.nominal.states[1:, :2]
-    return np.maximum(0.0, lin.bounds - np.einsum("tmi,ti->tm", lin.normals, points))
+    states = lin.nominal.states[1:]
+    rows = np.einsum("tmi,ti->tm", lin.normals, states[:, :2])
+    if lin.heading_coefficients is not None:
+        rows = rows + lin.heading_coefficients * states[:, 2, None]
+    return np.maximum(0.0, lin.bounds - rows)
 
 
 def _model_cost(problem: CECProblem, lin: LinearisedQP) -> float:
@@ -92,6 +96,17 @@ def _model_cost(problem: CECProblem, lin: LinearisedQP) -> float:
 
 def test_linearised_cost_at_the_nominal_is_the_exact_objective(problem: CECProblem) -> None:
     t, x, lin = _linearised(problem)
+    assert _least_slacks(lin).max() > 0, "the nominal should violate a margin somewhere"
+    exact = problem.objective(t, x, lin.nominal.controls)
+    assert _model_cost(problem, lin) == pytest.approx(exact, rel=1e-12)
+
+
+def test_the_defaults_linearised_cost_at_the_nominal_is_the_exact_objective() -> None:
+    # the heading-aware margin's rows are exact at the nominal too; x_1's ray half-space
+    # (exact_first_stage) is exact along the ray, not in value, so it is off here
+    problem = CECProblem(Problem(), cec.resolve_settings(exact_first_stage=False))
+    t, x, lin = _linearised(problem)
+    assert lin.heading_coefficients is not None
     assert _least_slacks(lin).max() > 0, "the nominal should violate a margin somewhere"
     exact = problem.objective(t, x, lin.nominal.controls)
     assert _model_cost(problem, lin) == pytest.approx(exact, rel=1e-12)

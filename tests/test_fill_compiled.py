@@ -15,6 +15,9 @@ from mpc_zoo.simulate import simulate
 needs_compiler = pytest.mark.skipif(
     nlp_codegen.find_compiler() is None, reason="the compiled fill needs a C compiler"
 )
+PLAIN = "tuned-sigma"
+"""The compiled fill implements the fixed stage margins only (not the default's heading-aware
+rows and slack caps)."""
 NATIVE = [b for b in ("osqp", "clarabel") if b in installed_backends()]
 
 
@@ -28,8 +31,8 @@ def _controls(controller: SQPController, seed: int, n_steps: int) -> np.ndarray:
 @pytest.mark.parametrize("mode", ["rti", "sqp"])
 def test_compiled_and_numpy_fills_give_the_same_closed_loop_bit_for_bit(backend, mode):
     n_steps = 60 if mode == "rti" else 25
-    compiled = SQPController(Problem(), mode=mode, backend=backend, fill="compiled")
-    plain = SQPController(Problem(), mode=mode, backend=backend, fill="numpy")
+    compiled = SQPController(Problem(), preset=PLAIN, mode=mode, backend=backend, fill="compiled")
+    plain = SQPController(Problem(), preset=PLAIN, mode=mode, backend=backend, fill="numpy")
     assert compiled.setup_info["compiled_fill"] == 1.0
     assert plain.setup_info["compiled_fill"] == 0.0
     for seed in (0, 7):
@@ -40,7 +43,7 @@ def test_compiled_and_numpy_fills_give_the_same_closed_loop_bit_for_bit(backend,
 
 @needs_compiler
 def test_the_compiled_rollout_is_the_problems_rollout():
-    ctrl = SQPController(Problem(), fill="compiled")
+    ctrl = SQPController(Problem(), preset=PLAIN, fill="compiled")
     rng = np.random.default_rng(3)
     for _ in range(20):
         x = rng.normal(0.0, [1.0, 1.0, 3.0])
@@ -58,15 +61,20 @@ def test_a_fill_whose_numbers_differ_by_an_ulp_is_refused(tmp_path, monkeypatch)
     )
     assert unfused != qp_fill.C_SOURCE
     monkeypatch.setattr(qp_fill, "C_SOURCE", unfused)
-    assert SQPController(Problem(), fill="auto").setup_info["compiled_fill"] == 0.0
+    assert SQPController(Problem(), preset=PLAIN, fill="auto").setup_info["compiled_fill"] == 0.0
     with pytest.raises(ControllerError, match="fill='compiled' is not available"):
-        SQPController(Problem(), fill="compiled")
+        SQPController(Problem(), preset=PLAIN, fill="compiled")
 
 
 def test_where_the_compiled_fill_does_not_apply_auto_keeps_numpy():
-    # A heading-aware margin is not in the C code; neither are qpsolvers' backends.
-    risk = SQPController(Problem(), preset="tuned-risk", fill="auto")
-    assert risk.setup_info["compiled_fill"] == 0.0
+    # A heading-aware margin is not in the C code (so the default runs the numpy fill);
+    # neither are qpsolvers' backends.
+    for preset in ("tuned-risk", "tuned"):
+        ctrl = SQPController(Problem(), preset=preset, fill="auto")
+        assert ctrl.setup_info["compiled_fill"] == 0.0
+    if nlp_codegen.find_compiler() is not None:
+        plain = SQPController(Problem(), preset=PLAIN, fill="auto")
+        assert plain.setup_info["compiled_fill"] == 1.0
     others = [b for b in installed_backends() if b not in ("osqp", "clarabel")]
     if others:
         ctrl = SQPController(Problem(), backend=others[0], fill="auto")

@@ -23,6 +23,9 @@ from mpc_zoo.controllers.ltv_cvxpy import LTVController, check_solver, fitting_s
 from mpc_zoo.model import Problem, rollout_nominal
 from mpc_zoo.simulate import simulate
 
+PLAIN_MARGIN = "tuned-sigma"
+"""The fixed stage margins: these tests check the plain tangent half-spaces (the default's
+heading-aware rows are checked in test_heading_gradient)."""
 TIGHT_OSQP = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 200_000, "polishing": True}
 
 
@@ -84,7 +87,7 @@ def test_halfspace_is_tangent_to_the_inflated_circle(px: float, py: float, radiu
 
 
 def test_controller_fills_the_halfspaces_of_the_nominal() -> None:
-    ctrl = LTVController()
+    ctrl = LTVController(preset=PLAIN_MARGIN)
     x = _x_near_obstacle()
     states, controls = feasible_guess(ctrl.problem, ctrl.settings, 0, x)
     ctrl.solve_linearised(0, x, states, controls)
@@ -101,7 +104,7 @@ def test_qp_model_equals_the_exact_objective_at_the_nominal() -> None:
     """At the linearisation point the convex model is exact: dynamics, the Gauss-Newton
     heading residual and the half-space slacks all reproduce the true CEC objective (the
     map bounds are hard, so they add nothing to it)."""
-    ctrl = LTVController()
+    ctrl = LTVController(preset=PLAIN_MARGIN)
     x = _x_near_obstacle()
     t = 7
     states, controls = feasible_guess(ctrl.problem, ctrl.settings, t, x)
@@ -127,7 +130,7 @@ def test_qp_model_equals_the_exact_objective_at_the_nominal() -> None:
 
 
 def test_plan_is_consistent_with_the_model_and_improves_on_the_guess() -> None:
-    ctrl = LTVController(solver_options=TIGHT_OSQP)
+    ctrl = LTVController(preset=PLAIN_MARGIN, solver_options=TIGHT_OSQP)
     x = _x_near_obstacle()
     states, controls = feasible_guess(ctrl.problem, ctrl.settings, 0, x)
     # Relinearise a few times about the last plan: a converged QP plan is feasible for the
@@ -395,9 +398,10 @@ def test_cvxpy_qp_matches_the_sqp_qp_on_the_same_linearisation(map_margin: float
         a = ltv.solve_linearised(t, x, states, controls)
         b = other.solve_linearised(t, x, states, controls)
         assert a.status == Status.OK and b.status == Status.OK
-        # Measured agreement is ~1e-7; 1e-6 leaves room for solver round-off only.
-        np.testing.assert_allclose(a.control, b.control, atol=1e-6)
-        np.testing.assert_allclose(a.plan_controls, b.plan_controls, atol=1e-6)
+        # Measured agreement is 1e-7 to 1.2e-6 (the default's heading-aware rows are the
+        # least well conditioned); 5e-6 leaves room for solver round-off only.
+        np.testing.assert_allclose(a.control, b.control, atol=5e-6)
+        np.testing.assert_allclose(a.plan_controls, b.plan_controls, atol=5e-6)
 
 
 def test_solving_about_a_given_nominal_leaves_the_plan_alone(

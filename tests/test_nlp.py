@@ -16,6 +16,10 @@ from mpc_zoo.controllers.base import Status
 from mpc_zoo.controllers.nlp import NLPController
 from mpc_zoo.model import Problem, obstacle_distances, rollout_nominal, step
 
+PLAIN = "tuned-sigma"
+"""Fixed stage margins: the tests of the plain margin rows, the solvers' agreement and the
+layout use it (the default's heading-aware and hard rows: test_hard_obstacles, test_risk)."""
+
 
 def _instance() -> tuple[Problem, int, np.ndarray]:
     """The first step of the course: from x0 = (1.5, 0, pi/2) the plan passes obstacle C2
@@ -35,7 +39,7 @@ def test_instance_is_one_where_an_obstacle_matters():
 @pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
 def test_plan_honours_bounds_dynamics_and_margins(solver):
     problem, t, x = _instance()
-    ctrl = NLPController(problem, solver=solver)
+    ctrl = NLPController(problem, solver=solver, preset=PLAIN)
     result = ctrl.step(t, x)
     assert result.status == Status.OK, result.solver_status
     assert result.iterations > 0
@@ -60,8 +64,8 @@ def test_plan_honours_bounds_dynamics_and_margins(solver):
 def test_ipopt_and_fatrop_reach_the_same_optimum():
     problem, t, x = _instance()
     tight = {"tol": 1e-9, "acceptable_tol": 1e-9}
-    ipopt = NLPController(problem, solver="ipopt", solver_options=tight)
-    fatrop = NLPController(problem, solver="fatrop", solver_options={"tol": 1e-9})
+    ipopt = NLPController(problem, solver="ipopt", preset=PLAIN, solver_options=tight)
+    fatrop = NLPController(problem, solver="fatrop", preset=PLAIN, solver_options={"tol": 1e-9})
     a, b = ipopt.step(t, x), fatrop.step(t, x)
     assert a.status == Status.OK and b.status == Status.OK
     settings = ipopt.settings
@@ -83,7 +87,7 @@ def test_ipopt_and_fatrop_reach_the_same_optimum():
 
 def test_layout_has_obstacle_slacks_only_and_no_map_rows():
     problem = Problem()
-    ctrl = NLPController(problem, solver="fatrop")
+    ctrl = NLPController(problem, solver="fatrop", preset=PLAIN)
     T, n_obs = ctrl.settings.horizon, len(problem.obstacles)
     lay = ctrl._built.layout
     assert lay.s_index.shape == (T, n_obs)
@@ -99,10 +103,10 @@ def test_map_bounds_are_hard_bounds_on_the_plan(solver):
     # [-1.7, 1.7]^2 cuts it off, so the bounds are active on the plan, and they hold to
     # the solvers' bound relaxation (no slack, no penalty).
     problem, t, x = _instance()
-    ctrl = NLPController(problem, solver=solver, map_margin=1.3)
+    ctrl = NLPController(problem, solver=solver, preset=PLAIN, map_margin=1.3)
     lower, upper = cec.map_bounds(problem, ctrl.settings, x)
     np.testing.assert_allclose(upper, [1.7, 1.7])
-    free = NLPController(problem, solver=solver).step(t, x)
+    free = NLPController(problem, solver=solver, preset=PLAIN).step(t, x)
     assert free.plan_states[1:, :2].max() > upper[0] + 0.1  # the map_margin=0 plan leaves it
     result = ctrl.step(t, x)
     assert result.status == Status.OK, result.solver_status
@@ -213,7 +217,7 @@ def test_solver_exception_falls_back_like_a_failed_solve(monkeypatch):
 
     monkeypatch.setattr(ctrl._built.call, "solve", crash)
     fallback = ctrl.step(1, step(problem, x, good.control))
-    assert len(calls) == 1
+    assert len(calls) == 2  # the default (hard_obstacles) retries once, standing still
     assert fallback.status == Status.FALLBACK
     assert "injected solver crash" in fallback.solver_status
     np.testing.assert_allclose(fallback.control, good.plan_controls[1])

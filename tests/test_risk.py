@@ -297,13 +297,13 @@ def test_cec_margin_rules() -> None:
 
     problem = Problem()
     sigma = problem.sigma[0]
-    tuned = cec.resolve_settings("tuned")
-    assert cec.margins(problem, tuned) == pytest.approx(
+    sigma_rule = cec.resolve_settings("tuned-sigma")
+    assert cec.margins(problem, sigma_rule) == pytest.approx(
         4.0 * sigma * np.sqrt(np.minimum(np.arange(1, 16), 2))
     )
-    assert cec.resolve_settings("tuned-sigma") == tuned
-    assert not cec.margin_model(problem, tuned).heading_aware
-    risky = cec.resolve_settings("tuned", margin_rule="risk", collision_risk=1e-3)
+    assert not cec.margin_model(problem, sigma_rule).heading_aware
+    assert cec.margin_model(problem, cec.resolve_settings()).heading_aware  # the default
+    risky = cec.resolve_settings("tuned-sigma", margin_rule="risk", collision_risk=1e-3)
     expected = stage_margins(
         sigma, 15, 1e-3, growth_cap=2, sigma_theta=problem.sigma[2], step_length=0.5
     )

@@ -164,6 +164,8 @@ def _parameter_layout(
         layout["bounds"] = (T, n_obs)
     if n_obs and problem.settings.heading_room_gradient:
         layout.update({f"heading{j}": (T,) for j in range(n_obs)})
+        layout.update({f"base_normal{j}": (T, 2) for j in range(n_obs)})
+        layout["base_bounds"] = (T, n_obs)
     if n_obs and problem.settings.hard_obstacles:
         layout["slack_caps"] = (T, n_obs)
         layout["first_speed_limit"] = (1,)
@@ -261,6 +263,10 @@ class _CvxpyQP:
                 buf[f"normal{j}"][:] = lin.normals[:, j]
                 if lin.heading_coefficients is not None:
                     buf[f"heading{j}"][:] = lin.heading_coefficients[:, j]
+                if lin.base_normals is not None:
+                    buf[f"base_normal{j}"][:] = lin.base_normals[:, j]
+            if lin.base_bounds is not None:
+                buf["base_bounds"][:] = lin.base_bounds
         self.pack.commit()
 
 
@@ -320,6 +326,9 @@ def _obstacles(
         if f"heading{j}" in par:
             lhs = lhs + cp.multiply(par[f"heading{j}"], x_pred[:, 2])
         rows.append(lhs >= par["bounds"][:, j])
+        if f"base_normal{j}" in par:  # the base margin's row, sharing the slack
+            base = cp.sum(cp.multiply(par[f"base_normal{j}"], x_pred[:, :2]), axis=1)
+            rows.append(base + slack[:, j] >= par["base_bounds"][:, j])
     return rows
 
 

@@ -106,14 +106,16 @@ class _Layout:
     O: IndexArray  # (T, n_obs) obstacle rows
     MB: IndexArray  # (T, 2) map-bound rows, l <= p_{i+1} <= u
     SP: IndexArray  # (T, n_obs) slack-sign rows, s >= 0
+    OB: IndexArray  # (T, n_obs) base-margin obstacle rows (heading_room_gradient), else (T, 0)
     n: int
     m: int
     var_shift: IndexArray  # z index of the same entity one stage later (last repeated)
 
 
-def _layout(horizon: int, n_obs: int) -> _Layout:
+def _layout(horizon: int, n_obs: int, base_rows: bool = False) -> _Layout:
     """Variables ``z = (u, x_1..x_T, s)`` and rows (dynamics, control bounds, obstacles,
-    map bounds, slack signs), each block numbered stage by stage."""
+    map bounds, slack signs and, with ``base_rows``, the base-margin obstacle rows), each
+    block numbered stage by stage."""
 
     def blocks(*widths: int) -> tuple[list[IndexArray], int]:
         out, start = [], 0
@@ -123,8 +125,8 @@ def _layout(horizon: int, n_obs: int) -> _Layout:
         return out, start
 
     (U, X, S), n = blocks(2, 3, n_obs)
-    (D, UB, O, MB, SP), m = blocks(3, 2, n_obs, 2, n_obs)
-    return _Layout(U, X, S, D, UB, O, MB, SP, n, m, stage_shift_index(n, [U, X, S]))
+    (D, UB, O, MB, SP, OB), m = blocks(3, 2, n_obs, 2, n_obs, n_obs if base_rows else 0)
+    return _Layout(U, X, S, D, UB, O, MB, SP, OB, n, m, stage_shift_index(n, [U, X, S]))
 
 
 @dataclass
@@ -165,6 +167,9 @@ def _constraint_triplets(problem: CECProblem, lay: _Layout) -> _Triplets:
     A.add("obs_s", lay.O, lay.S, 1.0)
     A.add("map_bounds", lay.MB, lay.X[:, :2], 1.0)
     A.add("slack_pos", lay.SP, lay.S, 1.0)
+    # the base-margin rows share their obstacle's slack (none without the gradient)
+    A.add("obs_base_p", lay.OB[:, :, None], lay.X[:, None, :2], 0.0)
+    A.add("obs_base_s", lay.OB, lay.S[:, : lay.OB.shape[1]], 1.0)
     return A
 
 
@@ -212,6 +217,7 @@ def _row_bounds(problem: CECProblem, lay: _Layout) -> tuple[FloatArray, FloatArr
         # start so that every backend is told these rows have an upper side
         upper[lay.SP] = problem.margins[:, None]
     lower[lay.O] = 0.0  # obstacle rows: l is written at every step, u stays +inf
+    lower[lay.OB] = 0.0
     return lower, upper
 
 
@@ -220,7 +226,7 @@ class _QPFill:
 
     def __init__(self, problem: CECProblem) -> None:
         T, n_obs = problem.horizon, problem.n_obstacles
-        lay = _layout(T, n_obs)
+        lay = _layout(T, n_obs, base_rows=problem.settings.heading_room_gradient)
         A = _constraint_triplets(problem, lay)
         P = _cost_triplets(problem, lay)
         A_rows, A_cols, self.A_vals = A.arrays()
@@ -265,6 +271,8 @@ class _QPFill:
         self._theta_flat = lay.X[:, 2].copy()
         self._obs_width = _obstacle_row_width(problem)
         self._obs_rows = np.zeros((T, n_obs, self._obs_width))
+        self._A_obs_base = A.slices["obs_base_p"]
+        self._obs_base_flat = lay.OB.ravel()
 
     def fill(self, lin: LinearisedQP) -> QPData:
         """Write the linearised problem into the value arrays (views, not copies)."""
@@ -284,6 +292,9 @@ class _QPFill:
             self._obs_rows[..., :2] = lin.normals
             self._obs_rows[..., 2] = lin.heading_coefficients
             self.A_vals[self._A_obs] = self._obs_rows.ravel()
+        if lin.base_normals is not None and lin.base_bounds is not None:
+            self.A_vals[self._A_obs_base] = lin.base_normals.ravel()
+            self.l[self._obs_base_flat] = lin.base_bounds.ravel()
         self.l[self._obs_flat] = lin.bounds.ravel()
         if lin.slack_caps is not None:
             self.u[self._slack_flat] = lin.slack_caps.ravel()
@@ -320,6 +331,10 @@ class _QPFill:
         z[lay.S] = np.maximum(
             0.0, offsets - np.einsum("toi,ti->to", rows, nominal.states[1:, :width])
         )
+        if lay.OB.size:
+            base = self.A_vals[self._A_obs_base].reshape(self.horizon, self.n_obs, 2)
+            needed = self.l[lay.OB] - np.einsum("toi,ti->to", base, nominal.states[1:, :2])
+            z[lay.S] = np.maximum(z[lay.S], needed)
         return z
 
 
