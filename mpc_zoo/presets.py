@@ -5,7 +5,9 @@ table of its own (``mpc_zoo.cec.PRESETS``, ``mpc_zoo.gpi.PRESETS``), because gri
 horizons only mean something to their own family; every controller class that accepts
 ``preset=`` lists its family's names in ``preset_names``, and a study passes its
 ``--preset`` only to controllers whose ``preset_names`` contain it. Every family's
-default preset is ``"tuned"``. The cost weights behind ``seed`` and ``tuned`` are not
+default preset is ``"tuned"``, except the peer toolkits', ``"tuned-sigma"``
+(``mpc_zoo.controllers.peers.common.PEER_DEFAULT_PRESET``): the CEC default has rows no
+peer writes. The cost weights behind ``seed`` and ``tuned`` are not
 repeated per family: they live once, here, in :data:`COST_WEIGHTS`.
 """
 

@@ -17,6 +17,17 @@ def test_a_label_with_settings_builds_that_controller_with_them() -> None:
     assert default.qp_tol == pytest.approx(1e-4)
 
 
+def test_every_row_solves_the_peers_problem_unless_the_label_names_a_preset() -> None:
+    # the project's default has rows no peer writes; both sides of a pair take the peers'
+    from mpc_zoo.cec import resolve_settings
+    from mpc_zoo.controllers.peers.common import PEER_DEFAULT_PRESET
+
+    project = make_labelled("rti-osqp")
+    assert project.cec.settings == resolve_settings(PEER_DEFAULT_PRESET)  # type: ignore[attr-defined]
+    named = make_labelled("rti-osqp preset=tuned")
+    assert named.cec.settings == resolve_settings("tuned")  # type: ignore[attr-defined]
+
+
 def test_a_label_reads_values_as_the_studies_set_does() -> None:
     controller = make_labelled("nlp-ipopt preset=tuned-risk hard_obstacles=True")
     assert controller.cec.settings.hard_obstacles is True  # type: ignore[attr-defined]

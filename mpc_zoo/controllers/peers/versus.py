@@ -28,6 +28,7 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
+from mpc_zoo.controllers.peers.common import PEER_DEFAULT_PRESET
 from mpc_zoo.model import FloatArray
 from mpc_zoo.simulate import simulate
 
@@ -48,9 +49,14 @@ A counterpart may carry settings after its registered name, ``"name key=value ..
 
 
 def make_labelled(label: str) -> controllers.Controller:
-    """The controller a row label names: a registered name, then ``key=value`` settings."""
+    """The controller a row label names: a registered name, then ``key=value`` settings.
+
+    Every row, peer or project, solves the peers' default problem (``preset`` is
+    :data:`~mpc_zoo.controllers.peers.common.PEER_DEFAULT_PRESET` unless the label names
+    another): the project's default has a heading-aware margin and hard obstacle rows
+    that no peer writes, so its rows would solve another problem."""
     name, *assignments = label.split()
-    settings: dict[str, Any] = {}
+    settings: dict[str, Any] = {"preset": PEER_DEFAULT_PRESET}
     for assignment in assignments:
         key, _, text = assignment.partition("=")
         settings[key] = _parse_value(text)
