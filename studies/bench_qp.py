@@ -32,6 +32,7 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
+from mpc_zoo.cec import resolve_settings
 from mpc_zoo.controllers.registry import spec
 from mpc_zoo.metrics import percentiles
 from mpc_zoo.scenarios import Scenario, load_scenario
@@ -67,6 +68,8 @@ def bench(
     frame = rollout.to_frame()
     metrics = rollout.metrics()
     label = name + (BASELINE_SUFFIX if settings.get("fill") == "numpy" else "")
+    if "preset" in settings:
+        label += f" preset={settings['preset']}"
     row: dict[str, float | str] = {"controller": label}
     for column, label in (("step_time", "step"), ("build_time", "build"), ("solve_time", "solve")):
         stats = percentiles(frame[column].to_numpy() * 1e3)
@@ -157,6 +160,14 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help=f"skip the same-run baseline rows ({BASELINE_SUFFIX.strip()}) of issue 17's targets",
     )
+    parser.add_argument(
+        "--also-preset",
+        action="append",
+        default=[],
+        metavar="PRESET",
+        help="also run every controller with this CEC preset, in the same run (e.g. "
+        "tuned-sigma, the fixed margins the compiled fill implements)",
+    )
     args = parser.parse_args(argv)
     names = args.controllers or sqp_family()
     try:
@@ -170,6 +181,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         parser.error(str(exc))
     runs: list[tuple[str, dict[str, Any]]] = [(name, {}) for name in names]
+    for preset in args.also_preset:
+        try:
+            resolve_settings(preset)
+        except ValueError as exc:
+            parser.error(f"--also-preset: {exc}")
+        runs += [(name, {"preset": preset}) for name in names]
     if not args.no_baseline:
         runs += [(name, {"fill": "numpy"}) for name in names if name in TARGETS_17]
     rows = []

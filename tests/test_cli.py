@@ -391,3 +391,18 @@ def test_bench_qp_runs_on_the_scenario_it_is_given(capsys: pytest.CaptureFixture
     assert "scenario obstacles-none:" in out
     assert "the targets below are set on the course problem" in out
     assert "target rti-osqp:" in out  # the pinned target lines still come out
+
+
+def test_bench_qp_also_runs_another_preset_in_the_same_run(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from studies import bench_qp
+
+    if "rti-osqp" not in controllers.available(include_benchmark=True):
+        pytest.skip("rti-osqp is not installed here")
+    argv = ["rti-osqp", "--no-baseline", "--scenario", "obstacles-none"]
+    assert bench_qp.main([*argv, "--also-preset", "tuned-sigma"]) == 0
+    out = capsys.readouterr().out
+    assert "rti-osqp preset=tuned-sigma" in out
+    with pytest.raises(SystemExit):
+        bench_qp.main([*argv, "--also-preset", "nosuch"])
