@@ -33,6 +33,10 @@ from mpc_zoo.model import (
 )
 
 NOMINAL_SOURCES: tuple[str, ...] = ("shifted-plan", "feasible-guess", "given")
+CORE_SMOOTHING = 1e-6
+"""Metres added in quadrature to the distance of the hard obstacle rows (``hard_obstacles``)
+so that their derivative exists at an obstacle's centre: it moves the distance by at most
+1e-12 m / distance."""
 
 
 @dataclass(frozen=True)
@@ -460,8 +464,13 @@ class CECProblem:
         import casadi as ca
 
         centers, radii = self.obstacle_centers, self.obstacle_radii
+        # + CORE_SMOOTHING^2 under the root: differentiable at the centre itself (a robot
+        # measured there, standing still, is a point these rows must take)
         return [
-            ca.sqrt((x[0] - centers[j, 0]) ** 2 + (x[1] - centers[j, 1]) ** 2) - radii[j]
+            ca.sqrt(
+                (x[0] - centers[j, 0]) ** 2 + (x[1] - centers[j, 1]) ** 2 + CORE_SMOOTHING**2
+            )
+            - radii[j]
             for j in range(self.n_obstacles)
         ]
 
@@ -472,8 +481,18 @@ class CECProblem:
 
         centers, radii = self.obstacle_centers, self.obstacle_radii
         rows = []
+        # With heading room or hard rows the distance is smoothed as the hard rows' is, so
+        # that a predicted state at the centre itself (the standing-still retry of a robot
+        # measured there) has a value and a derivative; the fixed-margin presets keep the
+        # plain distance, so their figures reproduce to the bit.
+        smoothing = (
+            CORE_SMOOTHING**2
+            if self.margin_model.heading_aware or self.settings.hard_obstacles
+            else 0.0
+        )
         for j in range(self.n_obstacles):
-            dist = ca.sqrt((x[0] - centers[j, 0]) ** 2 + (x[1] - centers[j, 1]) ** 2)
+            squared = (x[0] - centers[j, 0]) ** 2 + (x[1] - centers[j, 1]) ** 2
+            dist = ca.sqrt(squared + smoothing) if smoothing else ca.sqrt(squared)
             margin = self.margin_model.symbolic_margin(i + 1, x, centers[j], dist)
             rows.append(dist + slacks[j] - (radii[j] + margin))
         return rows
