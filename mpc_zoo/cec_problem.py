@@ -467,9 +467,7 @@ class CECProblem:
         # + CORE_SMOOTHING^2 under the root: differentiable at the centre itself (a robot
         # measured there, standing still, is a point these rows must take)
         return [
-            ca.sqrt(
-                (x[0] - centers[j, 0]) ** 2 + (x[1] - centers[j, 1]) ** 2 + CORE_SMOOTHING**2
-            )
+            ca.sqrt((x[0] - centers[j, 0]) ** 2 + (x[1] - centers[j, 1]) ** 2 + CORE_SMOOTHING**2)
             - radii[j]
             for j in range(self.n_obstacles)
         ]
