@@ -114,15 +114,19 @@ def _factory(name: str) -> type:
 @pytest.mark.parametrize("name", CONTRACT_CONTROLLERS)
 def test_preset_rule_holds_for_every_controller_that_takes_presets(name: str) -> None:
     """A controller class that accepts ``preset=`` lists its family's presets in
-    ``preset_names``, and its default preset is "tuned"."""
+    ``preset_names``, and its default preset is "tuned" (the peers': "tuned-sigma", whose
+    rows they write; mpc_zoo.presets)."""
+    from mpc_zoo.controllers.peers.common import PEER_DEFAULT_PRESET
+
     factory = _factory(name)
+    default = PEER_DEFAULT_PRESET if controllers.spec(name).family == "peer" else DEFAULT_PRESET
     parameter = inspect.signature(factory).parameters.get("preset")
     if parameter is None:
         assert not hasattr(factory, "preset_names") or not factory.preset_names
         return
     names = getattr(factory, "preset_names", None)
     assert isinstance(names, tuple) and all(isinstance(n, str) for n in names)
-    assert parameter.default == DEFAULT_PRESET
-    assert DEFAULT_PRESET in names
-    registered_preset = controllers.spec(name).settings.get("preset", DEFAULT_PRESET)
+    assert parameter.default == default
+    assert default in names
+    registered_preset = controllers.spec(name).settings.get("preset", default)
     assert registered_preset in names
