@@ -22,6 +22,7 @@ import numpy as np
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo import cec
+from mpc_zoo.controllers.peers.common import PEER_DEFAULT_PRESET
 from mpc_zoo.model import FloatArray, Problem
 from mpc_zoo.simulate import simulate
 
@@ -84,8 +85,9 @@ def reference_plans(
     problem: Problem | None = None,
     n_steps: int | None = None,
 ) -> ReferencePlans:
-    """Roll the reference controller out and score its plan at every state."""
-    ctrl = controllers.make(controller, problem=problem)
+    """Roll the reference controller out and score its plan at every state, on the peers'
+    problem (:data:`~mpc_zoo.controllers.peers.common.PEER_DEFAULT_PRESET`)."""
+    ctrl = controllers.make(controller, problem=problem, preset=PEER_DEFAULT_PRESET)
     rollout = simulate(ctrl, seed=seed, n_steps=n_steps)
     settings = _settings_of(ctrl)
     n = len(rollout.results)
