@@ -195,6 +195,12 @@ class CECProblem:
         self.margin_model = cec.margin_model(problem, settings)
         """The margins and, with ``heading_room``, how a state facing an obstacle adds
         to them (:class:`mpc_zoo.risk.MarginModel`)."""
+        self.linearised_heading_room = bool(
+            settings.heading_room_gradient and self.margin_model.heading_aware and self.n_obstacles
+        )
+        """Whether the linearisations carry the heading room's gradient and the base rows:
+        ``heading_room_gradient``, with a heading room to linearise (none without position
+        noise) and obstacles to apply it to."""
         self.margins = self.margin_model.stage_margins
         """The margin of x_{i+1} facing no obstacle, (T,)."""
         self.obstacle_centers = problem.obstacle_centers
@@ -294,7 +300,7 @@ class CECProblem:
             inflated = self.obstacle_radii[None, :] + margins
         normals, bounds = cec.obstacle_halfspaces(self.obstacle_centers, inflated, states[1:, :2])
         base_normals = base_bounds = None
-        if self.settings.heading_room_gradient and self.n_obstacles:
+        if self.linearised_heading_room:
             base_normals, base_bounds = self._base_halfspaces(x, states)
             # ||p - c|| - r - M(p, theta) >= 0 with M linearised at the nominal: the row
             # n' p - dM/dp' p - dM/dtheta theta >= n' c + r + M - dM/dp' pb - dM/dtheta thb.

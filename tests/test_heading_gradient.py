@@ -187,3 +187,13 @@ def test_the_nlp_ignores_it() -> None:
         for preset in ("tuned", "tuned-safe")
     ]
     assert errors[0] == errors[1]
+
+
+@pytest.mark.parametrize("name", ["rti-osqp", "ltv-osqp"])
+def test_without_position_noise_there_is_no_heading_room_to_linearise(name: str) -> None:
+    # a user's noise-free problem: the default's gradient rows have nothing to carry
+    problem = Problem(sigma=(0.0, 0.0, 0.0))
+    ctrl = controllers.make(name, problem=problem)
+    assert not ctrl.cec.linearised_heading_room  # type: ignore[attr-defined]
+    result = ctrl.step(0, problem.x0_array)
+    assert result.status == Status.OK

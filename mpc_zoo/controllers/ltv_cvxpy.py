@@ -162,7 +162,7 @@ def _parameter_layout(
     }
     if n_obs:
         layout["bounds"] = (T, n_obs)
-    if n_obs and problem.settings.heading_room_gradient:
+    if problem.linearised_heading_room:
         layout.update({f"heading{j}": (T,) for j in range(n_obs)})
         layout.update({f"base_normal{j}": (T, 2) for j in range(n_obs)})
         layout["base_bounds"] = (T, n_obs)

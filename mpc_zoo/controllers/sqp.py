@@ -175,7 +175,7 @@ def _constraint_triplets(problem: CECProblem, lay: _Layout) -> _Triplets:
 
 def _obstacle_row_width(problem: CECProblem) -> int:
     """The state entries of x_{i+1} in an obstacle row: p, and th with the gradient."""
-    return 3 if problem.settings.heading_room_gradient else 2
+    return 3 if problem.linearised_heading_room else 2
 
 
 def _cost_triplets(problem: CECProblem, lay: _Layout) -> _Triplets:
@@ -226,7 +226,7 @@ class _QPFill:
 
     def __init__(self, problem: CECProblem) -> None:
         T, n_obs = problem.horizon, problem.n_obstacles
-        lay = _layout(T, n_obs, base_rows=problem.settings.heading_room_gradient)
+        lay = _layout(T, n_obs, base_rows=problem.linearised_heading_room)
         A = _constraint_triplets(problem, lay)
         P = _cost_triplets(problem, lay)
         A_rows, A_cols, self.A_vals = A.arrays()
