@@ -29,6 +29,7 @@ import dataclasses
 import sys
 import time
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -59,8 +60,11 @@ from studies.cli import (
 from studies.runner import (
     RUN_OK,
     SCENARIOS,
+    CarriedRunsDiffer,
     RunStore,
     StudyConfig,
+    carried_runs,
+    check_carried,
     run_study,
     scenario,
     study_tasks,
@@ -309,6 +313,28 @@ def safety_summary(
     return table
 
 
+def reused_runs(study: SafetyStudy, folders: Sequence[Path]) -> dict[str, pd.DataFrame]:
+    """Per part, the runs of the earlier study folders ``folders`` this study would make,
+    each controller's first one rerun and checked (:mod:`studies.runner.carry`)."""
+    for folder in folders:
+        if not folder.is_dir():
+            raise UsageError(f"--reuse {folder}: not a folder")
+    carried: dict[str, pd.DataFrame] = {}
+    for part in study.parts:
+        sources = [f / part.name for f in folders if (f / part.name).is_dir()]
+        if not sources:
+            continue
+        tasks = study_tasks(part)
+        try:
+            table = carried_runs(sources, tasks)
+            check_carried(table, tasks)
+        except CarriedRunsDiffer as exc:
+            raise UsageError(str(exc)) from None
+        if not table.empty:
+            carried[part.name] = table
+    return carried
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = StudyArgumentParser(
         prog="python -m studies.safety",
@@ -356,6 +382,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="clearance [m] below which an episode counts as a near miss",
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the clearance figure")
+    parser.add_argument(
+        "--reuse",
+        nargs="+",
+        type=Path,
+        default=[],
+        metavar="FOLDER",
+        help="take the matching runs of earlier safety studies' folders instead of running "
+        "them again (one per controller is rerun first and must reproduce to the bit)",
+    )
     add_execution_arguments(parser)
     add_folder_arguments(parser, STUDY_KIND)
     return parser
@@ -369,6 +404,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         study = build_study(args)
         for part in study.parts:
             check_before_running(part, study_tasks(part))
+        carried = reused_runs(study, args.reuse)
         folder = open_folder(
             dataclasses.replace(study.first, out_dir=args.out, name=study.first.out_dir.name),
             resume=args.resume,
@@ -386,7 +422,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         for part in study.parts:
             store = RunStore(folder.partial / part.name, write_steps=False)
-            result = run_study(part, store=store, resume=args.resume, progress=True)
+            result = run_study(
+                part,
+                store=store,
+                resume=args.resume,
+                progress=True,
+                carried=carried.get(part.name),
+            )
             tables[part.name] = result.runs
             summaries[part.name] = safety_summary(
                 result.runs, part.steps(), study.confidence, study.near_miss_m
@@ -405,6 +447,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             figure,
             time.perf_counter() - start,
             sys.argv if argv is None else ["python", "-m", "studies.safety", *argv],
+            carried={name: len(table) for name, table in carried.items()},
         )
     except KeyboardInterrupt:
         return interrupted(store)

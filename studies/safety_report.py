@@ -127,6 +127,19 @@ def summary_markdown(table: pd.DataFrame, confidence: float) -> list[str]:
     return lines
 
 
+def _carried_lines(carried: Mapping[str, int]) -> list[str]:
+    """The sentence saying which runs came from earlier studies (``--reuse``)."""
+    if not sum(carried.values()):
+        return []
+    parts = ", ".join(f"{n} in {part_title(name)}" for name, n in carried.items() if n)
+    return [
+        f"{sum(carried.values())} of these runs were carried over from earlier studies "
+        f"(`--reuse`; {parts}), not run again: each controller's first carried run was "
+        "rerun and reproduced its stored outcome to the bit.",
+        "",
+    ]
+
+
 def write_report(
     study: SafetyStudy,
     tables: Mapping[str, pd.DataFrame],
@@ -135,6 +148,7 @@ def write_report(
     figure: Sequence[Path],
     elapsed_s: float,
     command_line: Sequence[str] | None = None,
+    carried: Mapping[str, int] | None = None,
 ) -> Path:
     made = provenance(command_line)
     first = study.first
@@ -153,6 +167,7 @@ def write_report(
         f"{sum(len(t) for t in tables.values())} runs in {elapsed_s:.0f} s. The problem and "
         f"its scoring: `{PROBLEM_DOC}`.",
         "",
+        *_carried_lines(carried or {}),
         "## How to read it",
         "",
         f"- **per-episode risk**: the fraction of episodes with at least one step inside an "

@@ -148,3 +148,69 @@ def test_bad_input_is_one_line_and_exit_2(
     error = capsys.readouterr().err.strip()
     assert len(error.splitlines()) == 1 and message in error
     assert not (tmp_path / "safety").exists()
+
+
+def _baseline_study(out: Path, name: str, episodes: int, *extra: str) -> int:
+    return main(
+        [
+            "--controllers",
+            "baseline-p",
+            "--episodes",
+            str(episodes),
+            "--first-seed",
+            "20",
+            "--noise",
+            "course",
+            "--no-plots",
+            "--jobs",
+            "1",
+            "--out",
+            str(out),
+            "--name",
+            name,
+            *extra,
+        ]
+    )
+
+
+def test_reuse_carries_an_earlier_studys_runs_and_checks_they_reproduce(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert _baseline_study(tmp_path, "small", 2) == 0
+    small = tmp_path / "small"
+    part = "course-course-noise"
+    assert _baseline_study(tmp_path, "grown", 4, "--reuse", str(small)) == 0
+    grown = pd.read_csv(tmp_path / "grown" / part / "runs.csv")
+    before = pd.read_csv(small / part / "runs.csv")
+    assert list(grown["seed"]) == [20, 21, 22, 23]
+    # the carried rows are the stored ones, timings included (they were not run again)
+    carried = grown[grown["seed"] < 22].reset_index(drop=True)
+    pd.testing.assert_frame_equal(carried, before, check_dtype=False)
+    assert "2 of these runs were carried over" in (tmp_path / "grown" / "safety.md").read_text(
+        encoding="utf-8"
+    )
+    # the same study run afresh gives the same outcomes
+    assert _baseline_study(tmp_path, "fresh", 4) == 0
+    fresh = pd.read_csv(tmp_path / "fresh" / part / "runs.csv")
+    for column in ("collision_steps", "min_clearance", "aligned_error_trans"):
+        assert list(fresh[column]) == list(grown[column])
+    capsys.readouterr()
+    # a stored outcome this code does not reproduce is refused, naming the run
+    before.loc[before["seed"] == 20, "min_clearance"] += 0.5
+    before.to_csv(small / part / "runs.csv", index=False)
+    with pytest.raises(SystemExit) as exit_info:
+        _baseline_study(tmp_path, "refused", 4, "--reuse", str(small))
+    assert exit_info.value.code == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1
+    assert "baseline-p seed 20 does not reproduce" in error and "min_clearance" in error
+    assert not list((tmp_path / "refused").rglob("*.csv"))  # nothing run, nothing written
+
+
+def test_reuse_of_a_missing_folder_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        _baseline_study(tmp_path, "x", 2, "--reuse", str(tmp_path / "nosuch"))
+    assert exit_info.value.code == 2
+    assert "--reuse" in capsys.readouterr().err and not list(tmp_path.rglob("*.csv"))

@@ -15,12 +15,20 @@ The package's modules are the runner's rooms, in the order data flows through th
 * :mod:`~studies.runner.folder`: each study in its own folder with a manifest, published
   only when it has finished (:class:`StudyFolder`);
 * :mod:`~studies.runner.study`: :func:`run_study`, tying the above together;
+* :mod:`~studies.runner.carry`: runs carried over from an earlier study, checked to
+  reproduce (``--reuse``);
 * :mod:`~studies.runner.summary`: one row per controller over the seeds.
 
 Everything public is re-exported here: ``from studies.runner import run_study``.
 """
 
 from mpc_zoo.scenarios import Scenario
+from studies.runner.carry import (
+    REPRODUCED_COLUMNS,
+    CarriedRunsDiffer,
+    carried_runs,
+    check_carried,
+)
 from studies.runner.checks import (
     SchedulerUnreachable,
     SettingsError,
@@ -68,7 +76,7 @@ from studies.runner.schema import (
     step_schema,
 )
 from studies.runner.store import RunStore, StoreIntegrityError, has_parquet
-from studies.runner.study import StudyResult, run_study, run_tasks
+from studies.runner.study import StudyResult, comparable_runs, run_study, run_tasks
 from studies.runner.summary import SUMMARY_COLUMNS, summarise
 from studies.runner.tasks import RunOutcome, RunTask, failed_outcome, run_one, study_tasks
 
@@ -77,6 +85,7 @@ __all__ = [
     "DEFAULT_OUT_ROOT",
     "EXECUTORS",
     "OPTIONAL_STEP_COLUMNS",
+    "REPRODUCED_COLUMNS",
     "RUN_FAILED",
     "RUN_KEY",
     "RUN_OK",
@@ -85,6 +94,7 @@ __all__ = [
     "STATUS_CATEGORIES",
     "STEP_SCHEMA",
     "SUMMARY_COLUMNS",
+    "CarriedRunsDiffer",
     "OutcomeCallback",
     "RunOutcome",
     "RunStore",
@@ -99,11 +109,14 @@ __all__ = [
     "StudyFolderError",
     "StudyResult",
     "accepts_setting",
+    "carried_runs",
+    "check_carried",
     "check_scheduler",
     "check_schema",
     "check_settings",
     "check_writable",
     "coerce",
+    "comparable_runs",
     "dask_available",
     "dask_client",
     "default_study_name",

@@ -41,7 +41,7 @@ class StudyResult:
         return summarise(self.runs, self.steps)
 
 
-def _comparable(
+def comparable_runs(
     existing: pd.DataFrame, tasks: Iterable[RunTask], key: Sequence[str]
 ) -> pd.DataFrame:
     """Rows of ``existing`` that are runs of ``tasks`` with the same settings and length."""
@@ -75,21 +75,33 @@ def run_tasks(
     retry_failed: bool = False,
     progress: bool = False,
     schema_tags: Mapping[str, str] | None = None,
+    carried: pd.DataFrame | None = None,
 ) -> tuple[pd.DataFrame, pd.DataFrame, dict[str, dict[str, Any]], int]:
-    """Run ``tasks`` (skipping those already stored when resuming); return the tables."""
+    """Run ``tasks`` (skipping those already stored when resuming, and those in
+    ``carried``, runs of an earlier study: :mod:`studies.runner.carry`); return the
+    tables."""
     tags = dict(schema_tags or {})
     schema = run_schema(tags)
     key = [*RUN_KEY, *tags]
     kept = empty_table(schema)
     if store is not None:
         if resume:
-            kept = _comparable(store.load_for_resume(), tasks, key)
+            kept = comparable_runs(store.load_for_resume(), tasks, key)
             if retry_failed:
                 kept = kept[kept["status"] == RUN_OK]
             kept = coerce(kept, schema)
             store.rewrite_runs(kept)
         else:
             store.reset()
+    if carried is not None and not carried.empty:
+        if config.write_steps:
+            raise ValueError("carried runs have no steps: only a study without steps takes them")
+        have = set(kept[key].itertuples(index=False, name=None))
+        extra = comparable_runs(carried, tasks, key)
+        extra = extra[[k not in have for k in extra[key].itertuples(index=False, name=None)]]
+        kept = coerce(pd.concat([kept, extra], ignore_index=True), schema)
+        if store is not None:
+            store.rewrite_runs(kept)
     done = set(kept[key].itertuples(index=False, name=None))
     todo = [t for t in tasks if t.key() not in done]
 
@@ -164,16 +176,24 @@ def run_study(
     resume: bool = False,
     retry_failed: bool = False,
     progress: bool = False,
+    carried: pd.DataFrame | None = None,
 ) -> StudyResult:
     """Run the study ``config`` describes and return its tables.
 
     Without ``store`` nothing touches the disk. With one, rows are appended as runs
     finish, and ``resume=True`` keeps the stored runs whose key, settings, length and
-    noise mode match and runs only the others (``retry_failed`` reruns failed ones too)."""
+    noise mode match and runs only the others (``retry_failed`` reruns failed ones too);
+    the runs of ``carried`` that match are taken as they are."""
     start = time.perf_counter()
     tasks = study_tasks(config)
     runs, steps, info, n_new = run_tasks(
-        tasks, config, store=store, resume=resume, retry_failed=retry_failed, progress=progress
+        tasks,
+        config,
+        store=store,
+        resume=resume,
+        retry_failed=retry_failed,
+        progress=progress,
+        carried=carried,
     )
     controller_info: dict[str, dict[str, Any]] = {}
     for name in config.controller_names():

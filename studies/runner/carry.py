@@ -1,0 +1,92 @@
+"""Runs carried over from an earlier study instead of being run again.
+
+A safety study of 2000 episodes is a 1000-episode study and 1000 more: the runs of the
+first, stored in its folder, are the same runs (same controller, scenario, seed,
+settings, length and noise) the larger one would make, and a run is deterministic. So
+:func:`carried_runs` reads the successful runs of another study's part folder that are
+runs of this study's tasks, and :func:`check_carried` reruns one of them per controller
+and compares its outcome with the stored one to the bit: if the code has changed what a
+run does since, the carried rows are refused (:class:`CarriedRunsDiffer`) rather than
+mixed with new ones. Only for studies that write no step tables (a carried row has no
+steps).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import pandas as pd
+
+from studies.runner.schema import RUN_KEY, RUN_OK, coerce, empty_table, run_schema
+from studies.runner.store import RunStore
+from studies.runner.study import comparable_runs
+from studies.runner.tasks import RunTask, run_one
+
+REPRODUCED_COLUMNS: tuple[str, ...] = (
+    "collision_steps",
+    "min_clearance",
+    "outside_map_steps",
+    "aligned_error_trans",
+    "aligned_error_rot",
+    "course_error_trans",
+    "discounted_cost",
+    "n_fallback",
+    "n_failed",
+)
+"""The outcome columns a rerun must reproduce exactly (timings never do)."""
+
+
+class CarriedRunsDiffer(ValueError):
+    """A carried run does not reproduce with this code (a user's mistake: one line)."""
+
+
+def carried_runs(sources: Sequence[Path | str], tasks: Sequence[RunTask]) -> pd.DataFrame:
+    """The successful runs stored in the part folders ``sources`` that are runs of
+    ``tasks`` (same key, settings, length and noise mode); the first folder holding a
+    key wins. A folder without a run table is an error naming it."""
+    schema = run_schema()
+    key = list(RUN_KEY)
+    frames: list[pd.DataFrame] = []
+    seen: set[tuple[object, ...]] = set()
+    for source in sources:
+        store = RunStore(source, write_steps=False)
+        if not store.runs_path.is_file():
+            raise CarriedRunsDiffer(f"--reuse {source}: no run table ({store.runs_path.name})")
+        table = store.load_runs()
+        table = comparable_runs(table[table["status"] == RUN_OK], tasks, key)
+        fresh = [k not in seen for k in table[key].itertuples(index=False, name=None)]
+        table = table[fresh]
+        seen.update(table[key].itertuples(index=False, name=None))
+        frames.append(table)
+    if not frames:
+        return empty_table(schema)
+    return coerce(pd.concat(frames, ignore_index=True), schema)
+
+
+def _same(stored: object, rerun: object) -> bool:
+    a, b = float(stored), float(rerun)  # type: ignore[arg-type]
+    return a == b or (math.isnan(a) and math.isnan(b))
+
+
+def check_carried(carried: pd.DataFrame, tasks: Sequence[RunTask]) -> int:
+    """Rerun each controller's first carried run and compare :data:`REPRODUCED_COLUMNS`
+    to the bit; raises :class:`CarriedRunsDiffer` naming the run and the first column
+    that differs. Returns the number of runs checked."""
+    by_key = {t.key(): t for t in tasks}
+    checked = 0
+    for _, rows in carried.groupby("controller", sort=False):
+        row = rows.sort_values("seed").iloc[0]
+        task = by_key[tuple(row[k] for k in RUN_KEY)]
+        outcome = run_one(dataclasses.replace(task, with_steps=False))
+        checked += 1
+        for column in REPRODUCED_COLUMNS:
+            if not _same(row[column], outcome.row.get(column, math.nan)):
+                raise CarriedRunsDiffer(
+                    f"carried run {row['controller']} seed {row['seed']} does not reproduce "
+                    f"with this code ({column}: stored {row[column]!r}, rerun "
+                    f"{outcome.row.get(column)!r}); run it afresh instead of --reuse"
+                )
+    return checked
