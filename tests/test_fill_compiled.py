@@ -16,8 +16,10 @@ needs_compiler = pytest.mark.skipif(
     nlp_codegen.find_compiler() is None, reason="the compiled fill needs a C compiler"
 )
 PLAIN = "tuned-sigma"
-"""The compiled fill implements the fixed stage margins only (not the default's heading-aware
-rows and slack caps)."""
+"""Fixed stage margins: the compiled fill's first set of obstacle rows."""
+PRESETS = (PLAIN, "tuned")
+"""The two sets of obstacle rows the C code implements: fixed margins, and the default's
+heading-aware rows with base rows, ray rows, slack caps and the bound on v_0."""
 NATIVE = [b for b in ("osqp", "clarabel") if b in installed_backends()]
 
 
@@ -27,12 +29,13 @@ def _controls(controller: SQPController, seed: int, n_steps: int) -> np.ndarray:
 
 
 @needs_compiler
+@pytest.mark.parametrize("preset", PRESETS)
 @pytest.mark.parametrize("backend", NATIVE)
 @pytest.mark.parametrize("mode", ["rti", "sqp"])
-def test_compiled_and_numpy_fills_give_the_same_closed_loop_bit_for_bit(backend, mode):
+def test_compiled_and_numpy_fills_give_the_same_closed_loop_bit_for_bit(backend, mode, preset):
     n_steps = 60 if mode == "rti" else 25
-    compiled = SQPController(Problem(), preset=PLAIN, mode=mode, backend=backend, fill="compiled")
-    plain = SQPController(Problem(), preset=PLAIN, mode=mode, backend=backend, fill="numpy")
+    compiled = SQPController(Problem(), preset=preset, mode=mode, backend=backend, fill="compiled")
+    plain = SQPController(Problem(), preset=preset, mode=mode, backend=backend, fill="numpy")
     assert compiled.setup_info["compiled_fill"] == 1.0
     assert plain.setup_info["compiled_fill"] == 0.0
     for seed in (0, 7):
@@ -66,15 +69,59 @@ def test_a_fill_whose_numbers_differ_by_an_ulp_is_refused(tmp_path, monkeypatch)
         SQPController(Problem(), preset=PLAIN, fill="compiled")
 
 
+@needs_compiler
+def test_the_default_rows_are_the_numpy_rows_around_and_inside_the_obstacles():
+    # states all around both obstacles (inside their margins, and inside them), perturbed
+    # nominals, some given and some rolled out: x_1's ray rows, the base rows, the slack
+    # caps and the bound on v_0 take every branch
+    from mpc_zoo.cec_problem import Nominal
+
+    ctrl = SQPController(Problem(), fill="compiled")
+    qp, fill, cec = ctrl._qp, ctrl._compiled, ctrl.cec
+    assert fill is not None
+    rng = np.random.default_rng(5)
+    for k in range(400):
+        centre = cec.obstacle_centers[k % 2]
+        angle, distance = rng.uniform(-np.pi, np.pi), rng.uniform(0.2, 1.2)
+        x = np.r_[centre + distance * np.array([np.cos(angle), np.sin(angle)]), rng.uniform(-9, 9)]
+        t = int(rng.integers(0, 500))
+        guess = cec.feasible_guess(t, x)
+        controls = guess.controls + rng.normal(0.0, 0.3, guess.controls.shape)
+        states = cec.rollout(x, controls)
+        given = k % 3 == 1
+        if given:
+            states = states + rng.normal(0.0, 0.1, states.shape)
+        fill.fill(t, x, states if given else None, controls)
+        got = [a.copy() for a in (qp.P_vals, qp.A_vals, qp.q, qp.l, qp.u)]
+        data = qp.fill(cec.linearise(t, x, Nominal(states, controls, "given")))
+        for want, value in zip(
+            (data.P_vals, data.A_vals, data.q, data.l, data.u), got, strict=True
+        ):
+            np.testing.assert_array_equal(value, want)
+
+
+@needs_compiler
+def test_default_rows_whose_numbers_differ_by_an_ulp_are_refused(tmp_path, monkeypatch):
+    # numpy's (m, 2) @ (2,) fuses its second product here; the plain sum moves the slack
+    # caps and the ray rows by an ulp now and then
+    monkeypatch.setenv("MPC_ZOO_CACHE", str(tmp_path))
+    unfused = qp_fill.C_SOURCE.replace("return fma(a0, x0, a1 * x1);", "return a0 * x0 + a1 * x1;")
+    assert unfused != qp_fill.C_SOURCE
+    monkeypatch.setattr(qp_fill, "C_SOURCE", unfused)
+    assert SQPController(Problem(), preset=PLAIN, fill="auto").setup_info["compiled_fill"] == 1.0
+    assert SQPController(Problem(), fill="auto").setup_info["compiled_fill"] == 0.0
+
+
 def test_where_the_compiled_fill_does_not_apply_auto_keeps_numpy():
-    # A heading-aware margin is not in the C code (so the default runs the numpy fill);
-    # neither are qpsolvers' backends.
-    for preset in ("tuned-risk", "tuned"):
+    # The heading room held at the nominal heading (tuned-risk) and the hard rows without
+    # the gradient (tuned-safe) are not in the C code; neither are qpsolvers' backends.
+    for preset in ("tuned-risk", "tuned-safe"):
         ctrl = SQPController(Problem(), preset=preset, fill="auto")
         assert ctrl.setup_info["compiled_fill"] == 0.0
     if nlp_codegen.find_compiler() is not None:
-        plain = SQPController(Problem(), preset=PLAIN, fill="auto")
-        assert plain.setup_info["compiled_fill"] == 1.0
+        for preset in PRESETS:
+            ctrl = SQPController(Problem(), preset=preset, fill="auto")
+            assert ctrl.setup_info["compiled_fill"] == 1.0
     others = [b for b in installed_backends() if b not in ("osqp", "clarabel")]
     if others:
         ctrl = SQPController(Problem(), backend=others[0], fill="auto")

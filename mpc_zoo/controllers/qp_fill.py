@@ -6,7 +6,9 @@ backend then gathers those into its own CSC data arrays: about twenty small nump
 and as many temporaries per step, more time than OSQP's warm-started solve. Here one C
 function does the same work in place: from the measured state and the nominal controls
 it rolls out the nominal states, linearises the dynamics, the heading residual and the
-obstacle half-spaces, writes every value into the same value arrays (triplet order, so
+obstacle half-spaces (with fixed margins, or the default preset's rows: the heading
+room's gradient, the base-margin rows, x_1's rows on its ray, the slack caps and the
+bound on v_0), writes every value into the same value arrays (triplet order, so
 that SQP's merit and model values read them unchanged), and then runs the gathers the
 backend asked for (:class:`mpc_zoo.controllers.qp_backends.Gather`) straight into the
 solver's own buffers.
@@ -14,7 +16,8 @@ solver's own buffers.
 The C code repeats numpy's floating-point operations one by one, in the same order, so
 the numbers are the same to the last bit (a one-ulp change moves a 240-step closed loop
 visibly): numpy's batched ``matmul`` of the 3x3 Jacobians is a fused multiply-add chain
-(``fma``), ``einsum`` over two terms a plain product sum, ``cos``/``sin``/``hypot`` the C
+(``fma``), so is its ``(m, 2) @ (2,)`` (one product, then a fused one: BLAS's kernel),
+``einsum`` over two terms a plain product sum, ``cos``/``sin``/``hypot`` the C
 library's. Whether numpy's kernels fuse depends on the machine, so
 :func:`compiled_fill` checks the compiled numbers against the numpy fill bit for bit on
 a set of nominals before it is used, and returns None (the numpy path stays) when they
@@ -69,8 +72,133 @@ typedef struct {
     double *P, *A, *q, *lu;            /* the QP's value arrays; lu = (l, u) */
     const int *dyn_rows, *obs_rows, *map_rows, *pos_q, *theta_q;
     int A_dyn, B_dyn, A_obs, P_theta;  /* slice starts in A's and P's values */
+    /* mode 1 (the default preset): heading-aware margins linearised in each obstacle row,
+       base-margin rows, x_1's rows on its ray, capped slacks and the bound on v_0 */
+    int mode, A_obs_base, first_speed_row;
+    double rm2, two_ts, turn_steps, v_upper;
+    const double *stage_margins;       /* (T) */
+    const double *radii;               /* (n_obs) */
+    const int *base_rows, *slack_rows; /* (T, n_obs) */
     Gather gathers[MAX_GATHERS];
 } Fill;
+
+/* numpy's (m, 2) @ (2,) on this machine's BLAS kernel: one product, then a fused one */
+static double dot2(double a0, double a1, double x0, double x1) { return fma(a0, x0, a1 * x1); }
+
+/* cec.ray_halfspaces for one circle: 1 and the row where defined, else 0 */
+static int ray_row(const double *x, double c0, double c1, double radius, double *n0,
+                   double *n1, double *b)
+{
+    const double h0 = cos(x[2]), h1 = sin(x[2]);
+    const double d0 = x[0] - c0, d1 = x[1] - c1;
+    const double along = dot2(d0, d1, h0, h1);
+    const double gap = (d0 * d0 + d1 * d1) - radius * radius;
+    const double disc = along * along - gap;
+    const int enters = along < 0.0 && disc > 0.0;
+    const double entry = -along - sqrt(disc > 0.0 ? disc : 0.0);
+    const double away = -along > 0.0 ? -along : 0.0;
+    const double reach = enters ? entry : away;
+    const double t0 = d0 + reach * h0, t1 = d1 + reach * h1;
+    const double length = hypot(t0, t1);
+    if (!(gap > 0.0 && length > 1e-12)) return 0;
+    *n0 = t0 / length;
+    *n1 = t1 / length;
+    double off = *n0 * c0;
+    off = off + *n1 * c1;
+    *b = off + radius;
+    return 1;
+}
+
+/* CECProblem.first_speed_limit */
+static double speed_limit(const Fill *f)
+{
+    const double *x = f->x0;
+    const double h0 = cos(x[2]), h1 = sin(x[2]);
+    double best = INFINITY;
+    for (int j = 0; j < f->n_obs; ++j) {
+        const double d0 = x[0] - f->centers[2 * j], d1 = x[1] - f->centers[2 * j + 1];
+        const double along = dot2(d0, d1, h0, h1);
+        const double r = f->radii[j];
+        const double gap = (d0 * d0 + d1 * d1) - r * r;
+        const double disc = along * along - gap;
+        if (along < 0.0 && disc > 0.0 && gap > 0.0) {
+            const double entry = -along - sqrt(disc);
+            if (entry < best) best = entry;
+        }
+    }
+    return best / f->dt;
+}
+
+static double maximum(double a, double b) { return (a >= b || isnan(a)) ? a : b; }
+
+/* the obstacle rows of stage i, mode 1 (CECProblem.linearise under the default) */
+static void heading_rows(const Fill *f, int i, double *l, double *u)
+{
+    const int no = f->n_obs;
+    const double *xn = f->states + 3 * (i + 1);
+    const double c = cos(xn[2]), s = sin(xn[2]);
+    for (int j = 0; j < no; ++j) {
+        const double cx = f->centers[2 * j], cy = f->centers[2 * j + 1], r = f->radii[j];
+        const double base_inflated = f->inflated[no * i + j];
+        /* MarginModel.state_margins and state_margin_gradients */
+        const double w0 = cx - xn[0], w1 = cy - xn[1];
+        const double distance = maximum(hypot(w0, w1), 1e-9);
+        const double facing = (c * w0 + s * w1) / distance;
+        const double toward = 0.5 * (facing + fabs(facing));
+        const double room = f->turn_steps * toward * toward;
+        const double m0 = f->stage_margins[i];
+        const double margin = sqrt(m0 * m0 + f->rm2 * room);
+        const double e0 = w0 / distance, e1 = w1 / distance;
+        const double facing2 = c * e0 + s * e1;
+        const double d_room = f->two_ts * maximum(facing2, 0.0);
+        const double scale = f->rm2 * d_room / (2.0 * margin);
+        const double d_heading = scale * (-s * e0 + c * e1);
+        const double dp0 = -scale * (c - facing2 * e0) / distance;
+        const double dp1 = -scale * (s - facing2 * e1) / distance;
+        /* cec.obstacle_halfspaces at the heading-aware and at the base margin */
+        const double d0 = xn[0] - cx, d1 = xn[1] - cy;
+        const double dist = hypot(d0, d1);
+        double n0 = 1.0, n1 = 0.0;
+        if (dist > 1e-9) { n0 = d0 / dist; n1 = d1 / dist; }
+        double b = n0 * cx;
+        b = b + n1 * cy;
+        double bb = b + base_inflated;
+        b = b + (r + margin);
+        double nb0 = n0, nb1 = n1;
+        /* the margin's gradient: n' p - dM/dp' p - dM/dth th >= ... */
+        n0 = n0 - dp0;
+        n1 = n1 - dp1;
+        const double hc = -d_heading;
+        b = b - ((dp0 * xn[0] + dp1 * xn[1]) + d_heading * xn[2]);
+        if (i == 0) {
+            double rn0, rn1, rb;
+            if (ray_row(f->x0, cx, cy, r + margin, &rn0, &rn1, &rb)) {
+                n0 = rn0;
+                n1 = rn1;
+                b = rb + hc * xn[2];
+            }
+            if (ray_row(f->x0, cx, cy, base_inflated, &rn0, &rn1, &rb)) {
+                nb0 = rn0;
+                nb1 = rn1;
+                bb = rb;
+            }
+        }
+        /* CECProblem.slack_caps of both rows, at the base margin */
+        const double margin_b = base_inflated - r;
+        const double cap_b = maximum(margin_b, bb - dot2(nb0, nb1, f->x0[0], f->x0[1]));
+        const double here = dot2(n0, n1, f->x0[0], f->x0[1]) + hc * xn[2];
+        const double cap_g = maximum(margin_b, b - here);
+        const int k = no * i + j;
+        f->A[f->A_obs + 3 * k] = n0;
+        f->A[f->A_obs + 3 * k + 1] = n1;
+        f->A[f->A_obs + 3 * k + 2] = hc;
+        f->A[f->A_obs_base + 2 * k] = nb0;
+        f->A[f->A_obs_base + 2 * k + 1] = nb1;
+        l[f->obs_rows[k]] = b;
+        l[f->base_rows[k]] = bb;
+        u[f->slack_rows[k]] = maximum(cap_b, cap_g);
+    }
+}
 
 void mpc_zoo_rollout(int T, double dt, const double *x, const double *u, double *out)
 {
@@ -139,7 +267,8 @@ void mpc_zoo_fill(const Fill *f, int rollout)
             u[row] = f->map_upper[k] >= p ? f->map_upper[k] : p;
             f->q[f->pos_q[2 * i + k]] = f->position_linear[2 * i + k];
         }
-        for (int j = 0; j < no; ++j) {
+        if (f->mode == 1) heading_rows(f, i, l, u);
+        else for (int j = 0; j < no; ++j) {
             const double d0 = xn[0] - f->centers[2 * j], d1 = xn[1] - f->centers[2 * j + 1];
             const double dist = hypot(d0, d1);
             double n0 = 1.0, n1 = 0.0;
@@ -157,6 +286,10 @@ void mpc_zoo_fill(const Fill *f, int rollout)
         const double cw2 = f->cw2[i];
         f->P[f->P_theta + i] = cw2 * jac * jac;
         f->q[f->theta_q[i]] = cw2 * jac * (rho - jac * xn[2]);
+    }
+    if (f->mode == 1) {
+        const double limit = speed_limit(f);
+        u[f->first_speed_row] = limit < f->v_upper ? limit : f->v_upper;
     }
     for (int g = 0; g < f->n_gather; ++g) {
         const Gather *G = &f->gathers[g];
@@ -211,6 +344,12 @@ class _Fill(ctypes.Structure):
         ("lu", _D),
         *((name, _I) for name in ("dyn_rows", "obs_rows", "map_rows", "pos_q", "theta_q")),
         *((name, ctypes.c_int) for name in ("A_dyn", "B_dyn", "A_obs", "P_theta")),
+        *((name, ctypes.c_int) for name in ("mode", "A_obs_base", "first_speed_row")),
+        *((name, ctypes.c_double) for name in ("rm2", "two_ts", "turn_steps", "v_upper")),
+        ("stage_margins", _D),
+        ("radii", _D),
+        ("base_rows", _I),
+        ("slack_rows", _I),
         ("gathers", _Gather * MAX_GATHERS),
     ]
 
@@ -371,6 +510,25 @@ class CompiledFill:
         f.B_dyn = qp.slices["dyn_B"].start
         f.A_obs = qp.slices["obs_p"].start
         f.P_theta = qp.slices["heading"].start
+        f.mode = 1 if default_rows(problem) else 0
+        if f.mode == 1:
+            margins = problem.margin_model
+            f.rm2 = float(margins.room_margin**2)
+            f.two_ts = float(2.0 * margins.turn_steps)
+            f.turn_steps = float(margins.turn_steps)
+            f.v_upper = float(problem.u_upper[0])
+            f.A_obs_base = qp.slices["obs_base_p"].start
+            f.first_speed_row = int(lay.UB[0, 0])
+            more_ints = {"base_rows": _int32(lay.OB), "slack_rows": _int32(lay.SP)}
+            more_doubles = {
+                "stage_margins": np.ascontiguousarray(margins.stage_margins, dtype=float),
+                "radii": np.ascontiguousarray(problem.obstacle_radii, dtype=float),
+            }
+            for name, iarray in more_ints.items():
+                setattr(f, name, _iptr(iarray))
+            for name, darray in more_doubles.items():
+                setattr(f, name, _dptr(darray))
+            self._keep += [*more_ints.values(), *more_doubles.values()]
         f.n_gather = len(gathers)
         for k, gather in enumerate(gathers):
             g = f.gathers[k]
@@ -409,12 +567,32 @@ class CompiledFill:
         self._lib.fill(self._ref, 0 if states is not None else 1)
 
 
+def plain_rows(problem: CECProblem) -> bool:
+    """Whether the obstacle rows are fixed-margin tangents (``tuned-sigma`` and the like):
+    no heading room, no hard obstacles, no ray rows."""
+    settings = problem.settings
+    return not (
+        problem.margin_model.heading_aware or settings.hard_obstacles or settings.exact_first_stage
+    )
+
+
+def default_rows(problem: CECProblem) -> bool:
+    """Whether the obstacle rows are the default preset's: the heading room linearised
+    (with base-margin rows), x_1's rows on its ray, capped slacks and the bound on v_0."""
+    settings = problem.settings
+    return bool(
+        problem.n_obstacles
+        and problem.linearised_heading_room
+        and settings.hard_obstacles
+        and settings.exact_first_stage
+    )
+
+
 def compiled_fill(qp: _QPFill, problem: CECProblem, gathers: list[Gather]) -> CompiledFill | None:
-    """A :class:`CompiledFill` for ``qp`` when the problem's linearisation is the one the
-    C code implements (a margin that does not depend on the heading, no slack caps), a
-    compiler is there, and its numbers equal the numpy fill's bit for bit (:func:`agrees`); else
-    None."""
-    if problem.margin_model.heading_aware or problem.settings.hard_obstacles:
+    """A :class:`CompiledFill` for ``qp`` when the problem's linearisation is one the C
+    code implements (:func:`plain_rows` or :func:`default_rows`), a compiler is there,
+    and its numbers equal the numpy fill's bit for bit (:func:`agrees`); else None."""
+    if not (plain_rows(problem) or default_rows(problem)):
         return None
     library = _library()
     if library is None:
@@ -423,12 +601,13 @@ def compiled_fill(qp: _QPFill, problem: CECProblem, gathers: list[Gather]) -> Co
     return fill if agrees(fill, qp, problem) else None
 
 
-def agrees(fill: CompiledFill, qp: _QPFill, problem: CECProblem, samples: int = 24) -> bool:
+def agrees(fill: CompiledFill, qp: _QPFill, problem: CECProblem, samples: int = 36) -> bool:
     """Whether the compiled fill writes exactly (bit for bit) the numpy fill's values,
     its gathers included, on ``samples`` nominals: the proportional-law guess from
     perturbed states at spread-out steps with perturbed controls, some with a nominal
-    point at an obstacle's centre, half given and half rolled out. The compiled fill
-    runs first, so a value it failed to write would still hold the last sample's."""
+    point at an obstacle's centre, a third from states around an obstacle (inside its
+    margin, and inside it), half given and half rolled out. The compiled fill runs
+    first, so a value it failed to write would still hold the last sample's."""
     from mpc_zoo.cec_problem import Nominal
 
     rng = np.random.default_rng(20260101)
@@ -436,6 +615,10 @@ def agrees(fill: CompiledFill, qp: _QPFill, problem: CECProblem, samples: int = 
     for k in range(samples):
         t = int(rng.integers(0, 1000))
         x = base + rng.normal(0.0, [1.0, 1.0, 3.0])
+        if problem.n_obstacles and k % 3 == 2:
+            centre = problem.obstacle_centers[k % problem.n_obstacles]
+            angle, distance = rng.uniform(-np.pi, np.pi), rng.uniform(0.2, 1.2)
+            x[:2] = centre + distance * np.array([np.cos(angle), np.sin(angle)])
         guess = problem.feasible_guess(t, x)
         controls = guess.controls + rng.normal(0.0, 0.3, guess.controls.shape)
         states = problem.rollout(x, controls)

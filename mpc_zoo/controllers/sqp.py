@@ -435,8 +435,9 @@ class SQPController(PlanningController):
         if compiled is None and self.fill == "compiled":
             raise ControllerError(
                 f"fill='compiled' is not available for backend {self.backend_name!r} here "
-                "(it needs the osqp or clarabel backend, a C compiler, a margin that does "
-                "not depend on the heading, and numbers equal to the numpy fill's)"
+                "(it needs the osqp or clarabel backend, a C compiler, the obstacle rows "
+                "of fixed margins or of the default preset, and numbers equal to the numpy "
+                "fill's)"
             )
         return compiled
 
