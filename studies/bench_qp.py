@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         metavar="PRESET",
         help="also run every controller with this CEC preset, in the same run (e.g. "
-        "tuned-sigma, the fixed margins the compiled fill implements)",
+        "tuned-sigma, the previous default)",
     )
     args = parser.parse_args(argv)
     names = args.controllers or sqp_family()
