@@ -140,9 +140,13 @@ static void heading_rows(const Fill *f, int i, double *l, double *u)
     for (int j = 0; j < no; ++j) {
         const double cx = f->centers[2 * j], cy = f->centers[2 * j + 1], r = f->radii[j];
         const double base_inflated = f->inflated[no * i + j];
+        /* cec.obstacle_halfspaces' offset from the centre; its negation (exact) is
+           MarginModel's direction to the centre, of the same length */
+        const double d0 = xn[0] - cx, d1 = xn[1] - cy;
+        const double dist = hypot(d0, d1);
         /* MarginModel.state_margins and state_margin_gradients */
-        const double w0 = cx - xn[0], w1 = cy - xn[1];
-        const double distance = maximum(hypot(w0, w1), 1e-9);
+        const double w0 = -d0, w1 = -d1;
+        const double distance = maximum(dist, 1e-9);
         const double facing = (c * w0 + s * w1) / distance;
         const double toward = 0.5 * (facing + fabs(facing));
         const double room = f->turn_steps * toward * toward;
@@ -156,8 +160,6 @@ static void heading_rows(const Fill *f, int i, double *l, double *u)
         const double dp0 = -scale * (c - facing2 * e0) / distance;
         const double dp1 = -scale * (s - facing2 * e1) / distance;
         /* cec.obstacle_halfspaces at the heading-aware and at the base margin */
-        const double d0 = xn[0] - cx, d1 = xn[1] - cy;
-        const double dist = hypot(d0, d1);
         double n0 = 1.0, n1 = 0.0;
         if (dist > 1e-9) { n0 = d0 / dist; n1 = d1 / dist; }
         double b = n0 * cx;
