@@ -99,6 +99,14 @@ class CECSettings:
     where the measured heading's ray enters the inflated circle (:func:`ray_halfspaces`),
     which is exact because x_1 can only move along that ray, instead of at the nominal
     x_1, whose tangent lets a fast step cut into the circle."""
+    first_stage_entry: bool = False
+    """Linearisations only, with ``hard_obstacles``: when the robot is already inside an
+    obstacle's margin and its measured heading's ray enters the obstacle itself, take
+    x_1's rows for that obstacle at the entry point (the farthest x_1 can go, see
+    :meth:`mpc_zoo.cec_problem.CECProblem.first_speed_limit`) instead of at the nominal
+    x_1. Along the part of the ray x_1 can reach, the margin's violation only grows, and
+    the tangent at the entry point says so; a tangent at a nominal x_1 beyond the entry
+    can say the opposite, and a QP that believed it drove x_1 onto the obstacle's edge."""
     hard_obstacles: bool = False
     """Keep every predicted position out of the obstacles themselves as a hard constraint
     (the margin beyond them stays soft): a plan may then use its slack only inside the
@@ -152,6 +160,14 @@ class CECSettings:
             )
         if self.heading_room_gradient and not self.heading_room:
             raise ValueError("heading_room_gradient needs heading_room=True")
+        if not isinstance(self.first_stage_entry, bool):
+            raise ValueError(
+                f"first_stage_entry must be True or False, got {self.first_stage_entry!r}"
+            )
+        if self.first_stage_entry and not (self.hard_obstacles and self.exact_first_stage):
+            raise ValueError(
+                "first_stage_entry needs hard_obstacles=True and exact_first_stage=True"
+            )
         if not isinstance(self.exact_first_stage, bool):
             raise ValueError(
                 f"exact_first_stage must be True or False, got {self.exact_first_stage!r}"
@@ -201,6 +217,12 @@ PRESETS["tuned-safe"] = PRESETS["tuned-risk"].replace(hard_obstacles=True)
 # solves the exact margin, so for it "tuned" is "tuned-safe". Measured over 2000 fresh
 # episodes per noise mode in results/safety/ (README, "Safety").
 PRESETS["tuned"] = PRESETS["tuned-safe"].replace(heading_room_gradient=True)
+# The default with x_1's rows taken where the ray enters an obstacle for a robot inside its
+# margin (first_stage_entry): it answers one of ltv-osqp's two collisions in 2000 crn
+# episodes (seed 11023) at no measurable cost, but it changes about 60 % of the episodes,
+# and every 1000- and 2000-episode figure of the default would have to be made again for
+# it to become the default (README, "Safety").
+PRESETS["tuned-entry"] = PRESETS["tuned"].replace(first_stage_entry=True)
 DEFAULT_PRESET = SHARED_DEFAULT_PRESET
 
 
@@ -385,6 +407,20 @@ def obstacle_halfspaces(
             np.array([1.0, 0.0]),
         )
     return normals, np.einsum("tmi,mi->tm", normals, centers) + radii
+
+
+def ray_entries(x: FloatArray, centers: FloatArray, radii: FloatArray) -> FloatArray:
+    """How far along its heading's ray a robot at ``x`` can go before it enters each
+    circle (``centers`` (m, 2), ``radii`` (m,)): (m,), ``inf`` where the ray misses the
+    circle or the robot is inside it already."""
+    p0 = np.asarray(x, dtype=float)[:2]
+    heading = np.array([math.cos(float(x[2])), math.sin(float(x[2]))])
+    d = p0 - np.asarray(centers, dtype=float)
+    along = d @ heading  # < 0: the ray heads toward the centre
+    gap = np.einsum("mi,mi->m", d, d) - np.asarray(radii, dtype=float) ** 2
+    discriminant = along**2 - gap
+    ahead = (along < 0.0) & (discriminant > 0.0) & (gap > 0.0)
+    return np.where(ahead, -along - np.sqrt(np.maximum(discriminant, 0.0)), math.inf)
 
 
 def ray_halfspaces(

@@ -318,6 +318,17 @@ class CECProblem:
             if heading_coefficients is not None:
                 # x_1's position is exact on the ray; its margin still turns with th_1
                 bounds[0, defined] += heading_coefficients[0, defined] * states[1, 2]
+            if self.settings.first_stage_entry:
+                self._entry_rows(
+                    x,
+                    states,
+                    inflated[0],
+                    normals,
+                    bounds,
+                    heading_coefficients,
+                    base_normals,
+                    base_bounds,
+                )
         lower, upper = self.map_bounds(x)
         caps, speed_limit = None, math.inf
         if self.settings.hard_obstacles:
@@ -370,6 +381,58 @@ class CECProblem:
             normals[0, defined], bounds[0, defined] = ray_normals[defined], ray_bounds[defined]
         return normals, bounds
 
+    def _entry_rows(
+        self,
+        x: FloatArray,
+        states: FloatArray,
+        inflated_first: FloatArray,
+        normals: FloatArray,
+        bounds: FloatArray,
+        heading_coefficients: FloatArray | None,
+        base_normals: FloatArray | None,
+        base_bounds: FloatArray | None,
+    ) -> None:
+        """``first_stage_entry``: x_1's rows, in place, for each obstacle whose edge the
+        robot's ray enters while the robot is inside the row's inflated circle (outside
+        it, the ray row is exact already), taken at the entry point: the tangent there,
+        with the margin of a state at that point and x_1's nominal heading (its heading
+        coefficient kept, as on the ray rows)."""
+        entries = cec.ray_entries(x, self.obstacle_centers, self.obstacle_radii)
+        if not np.any(np.isfinite(entries)):
+            return
+        p0 = np.asarray(x, dtype=float)[:2]
+        from_centres = p0 - self.obstacle_centers
+        distance_squared = np.einsum("mi,mi->m", from_centres, from_centres)
+        heading = np.array([math.cos(float(x[2])), math.sin(float(x[2]))])
+        moved = states[1:].copy()
+        for j in np.flatnonzero(np.isfinite(entries)):
+            center = self.obstacle_centers[j]
+            point = p0 + entries[j] * heading
+            diff = point - center
+            normal = diff / np.hypot(diff[0], diff[1])
+            # written out (no BLAS dot), so that the compiled fill can repeat it exactly
+            offset = float(normal[0] * center[0]) + float(normal[1] * center[1])
+            if (
+                base_normals is not None
+                and base_bounds is not None
+                and distance_squared[j] - self.inflated_radii[0, j] ** 2 <= 0.0
+            ):
+                base_normals[0, j] = normal
+                base_bounds[0, j] = offset + self.inflated_radii[0, j]
+            if distance_squared[j] - inflated_first[j] ** 2 > 0.0:
+                continue
+            normals[0, j] = normal
+            if heading_coefficients is None:
+                bounds[0, j] = offset + inflated_first[j]
+                continue
+            moved[0, :2] = point
+            margins, _, d_heading = self.margin_model.state_margin_gradients(
+                moved, self.obstacle_centers[j : j + 1]
+            )
+            heading_coefficients[0, j] = -d_heading[0, 0]
+            radius = self.obstacle_radii[j] + margins[0, 0]
+            bounds[0, j] = (offset + radius) - d_heading[0, 0] * states[1, 2]
+
     def first_speed_limit(self, x: FloatArray) -> float:
         """The largest v_0 that keeps x_1 out of every obstacle, exactly (the linearising
         controllers' bound under ``hard_obstacles``; the NLP's obstacle rows are exact).
@@ -382,17 +445,8 @@ class CECProblem:
         slack caps keep it from going deeper). Stopping to turn away whenever the robot
         faces an obstacle from inside its margin was tried and measured worse (held-out
         seeds: the noise walks a standing robot in, and tracking suffers)."""
-        p0 = np.asarray(x, dtype=float)[:2]
-        heading = np.array([math.cos(float(x[2])), math.sin(float(x[2]))])
-        d = p0 - self.obstacle_centers
-        along = d @ heading  # < 0: the ray heads toward the centre
-        gap = np.einsum("mi,mi->m", d, d) - self.obstacle_radii**2
-        discriminant = along**2 - gap
-        ahead = (along < 0.0) & (discriminant > 0.0) & (gap > 0.0)
-        if not np.any(ahead):
-            return math.inf
-        entry = -along[ahead] - np.sqrt(discriminant[ahead])
-        return float(np.min(entry)) / self.problem.dt
+        entries = cec.ray_entries(x, self.obstacle_centers, self.obstacle_radii)
+        return float(np.min(entries)) / self.problem.dt if entries.size else math.inf
 
     def core_allowance(self, x: FloatArray) -> FloatArray:
         """How deep inside each obstacle the robot at ``x`` already is (0 outside), (n_obs,).

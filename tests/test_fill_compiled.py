@@ -17,9 +17,10 @@ needs_compiler = pytest.mark.skipif(
 )
 PLAIN = "tuned-sigma"
 """Fixed stage margins: the compiled fill's first set of obstacle rows."""
-PRESETS = (PLAIN, "tuned")
-"""The two sets of obstacle rows the C code implements: fixed margins, and the default's
-heading-aware rows with base rows, ray rows, slack caps and the bound on v_0."""
+PRESETS = (PLAIN, "tuned", "tuned-entry")
+"""The sets of obstacle rows the C code implements: fixed margins, the default's
+heading-aware rows with base rows, ray rows, slack caps and the bound on v_0, and those
+with x_1's entry rows."""
 NATIVE = [b for b in ("osqp", "clarabel") if b in installed_backends()]
 
 
@@ -70,20 +71,29 @@ def test_a_fill_whose_numbers_differ_by_an_ulp_is_refused(tmp_path, monkeypatch)
 
 
 @needs_compiler
-def test_the_default_rows_are_the_numpy_rows_around_and_inside_the_obstacles():
+@pytest.mark.parametrize("preset", ["tuned", "tuned-entry"])
+def test_the_default_rows_are_the_numpy_rows_around_and_inside_the_obstacles(preset):
     # states all around both obstacles (inside their margins, and inside them), perturbed
     # nominals, some given and some rolled out: x_1's ray rows, the base rows, the slack
-    # caps and the bound on v_0 take every branch
+    # caps, the bound on v_0 and the entry rows take every branch
+    from mpc_zoo import cec as cec_module
     from mpc_zoo.cec_problem import Nominal
 
-    ctrl = SQPController(Problem(), fill="compiled")
+    ctrl = SQPController(Problem(), preset=preset, fill="compiled")
     qp, fill, cec = ctrl._qp, ctrl._compiled, ctrl.cec
     assert fill is not None
     rng = np.random.default_rng(5)
+    entering = 0
     for k in range(400):
         centre = cec.obstacle_centers[k % 2]
         angle, distance = rng.uniform(-np.pi, np.pi), rng.uniform(0.2, 1.2)
         x = np.r_[centre + distance * np.array([np.cos(angle), np.sin(angle)]), rng.uniform(-9, 9)]
+        if k % 4 == 3:  # inside the margin, heading into the obstacle
+            outward = np.array([np.cos(angle), np.sin(angle)])
+            x[:2] = centre + (0.5 + rng.uniform(0.01, 0.15)) * outward
+            x[2] = angle + np.pi + rng.uniform(-0.5, 0.5)
+        entries = cec_module.ray_entries(x, cec.obstacle_centers, cec.obstacle_radii)
+        entering += bool(np.isfinite(entries[k % 2]))
         t = int(rng.integers(0, 500))
         guess = cec.feasible_guess(t, x)
         controls = guess.controls + rng.normal(0.0, 0.3, guess.controls.shape)
@@ -98,6 +108,7 @@ def test_the_default_rows_are_the_numpy_rows_around_and_inside_the_obstacles():
             (data.P_vals, data.A_vals, data.q, data.l, data.u), got, strict=True
         ):
             np.testing.assert_array_equal(value, want)
+    assert entering >= 100
 
 
 @needs_compiler

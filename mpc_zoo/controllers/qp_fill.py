@@ -79,6 +79,7 @@ typedef struct {
     const double *stage_margins;       /* (T) */
     const double *radii;               /* (n_obs) */
     const int *base_rows, *slack_rows; /* (T, n_obs) */
+    int entry_rows;                    /* settings.first_stage_entry */
     Gather gathers[MAX_GATHERS];
 } Fill;
 
@@ -131,6 +132,43 @@ static double speed_limit(const Fill *f)
 
 static double maximum(double a, double b) { return (a >= b || isnan(a)) ? a : b; }
 
+/* MarginModel.state_margins and state_margin_gradients at stage i for a state with
+   heading (c, s) whose direction to the centre is (w0, w1), at distance dist */
+typedef struct { double margin, d_heading, dp0, dp1; } Room;
+
+static Room heading_room(const Fill *f, int i, double w0, double w1, double dist, double c,
+                         double s)
+{
+    Room out;
+    const double distance = maximum(dist, 1e-9);
+    const double facing = (c * w0 + s * w1) / distance;
+    const double toward = 0.5 * (facing + fabs(facing));
+    const double room = f->turn_steps * toward * toward;
+    const double m0 = f->stage_margins[i];
+    out.margin = sqrt(m0 * m0 + f->rm2 * room);
+    const double e0 = w0 / distance, e1 = w1 / distance;
+    const double facing2 = c * e0 + s * e1;
+    const double d_room = f->two_ts * maximum(facing2, 0.0);
+    const double scale = f->rm2 * d_room / (2.0 * out.margin);
+    out.d_heading = scale * (-s * e0 + c * e1);
+    out.dp0 = -scale * (c - facing2 * e0) / distance;
+    out.dp1 = -scale * (s - facing2 * e1) / distance;
+    return out;
+}
+
+/* cec.ray_entries for one circle: 1 and the distance along the ray, else 0 */
+static int ray_entry(const double *x, double c0, double c1, double r, double *entry)
+{
+    const double h0 = cos(x[2]), h1 = sin(x[2]);
+    const double d0 = x[0] - c0, d1 = x[1] - c1;
+    const double along = dot2(d0, d1, h0, h1);
+    const double gap = (d0 * d0 + d1 * d1) - r * r;
+    const double disc = along * along - gap;
+    if (!(along < 0.0 && disc > 0.0 && gap > 0.0)) return 0;
+    *entry = -along - sqrt(disc);
+    return 1;
+}
+
 /* the obstacle rows of stage i, mode 1 (CECProblem.linearise under the default) */
 static void heading_rows(const Fill *f, int i, double *l, double *u)
 {
@@ -144,21 +182,8 @@ static void heading_rows(const Fill *f, int i, double *l, double *u)
            MarginModel's direction to the centre, of the same length */
         const double d0 = xn[0] - cx, d1 = xn[1] - cy;
         const double dist = hypot(d0, d1);
-        /* MarginModel.state_margins and state_margin_gradients */
-        const double w0 = -d0, w1 = -d1;
-        const double distance = maximum(dist, 1e-9);
-        const double facing = (c * w0 + s * w1) / distance;
-        const double toward = 0.5 * (facing + fabs(facing));
-        const double room = f->turn_steps * toward * toward;
-        const double m0 = f->stage_margins[i];
-        const double margin = sqrt(m0 * m0 + f->rm2 * room);
-        const double e0 = w0 / distance, e1 = w1 / distance;
-        const double facing2 = c * e0 + s * e1;
-        const double d_room = f->two_ts * maximum(facing2, 0.0);
-        const double scale = f->rm2 * d_room / (2.0 * margin);
-        const double d_heading = scale * (-s * e0 + c * e1);
-        const double dp0 = -scale * (c - facing2 * e0) / distance;
-        const double dp1 = -scale * (s - facing2 * e1) / distance;
+        const Room room = heading_room(f, i, -d0, -d1, dist, c, s);
+        const double margin = room.margin;
         /* cec.obstacle_halfspaces at the heading-aware and at the base margin */
         double n0 = 1.0, n1 = 0.0;
         if (dist > 1e-9) { n0 = d0 / dist; n1 = d1 / dist; }
@@ -168,12 +193,12 @@ static void heading_rows(const Fill *f, int i, double *l, double *u)
         b = b + (r + margin);
         double nb0 = n0, nb1 = n1;
         /* the margin's gradient: n' p - dM/dp' p - dM/dth th >= ... */
-        n0 = n0 - dp0;
-        n1 = n1 - dp1;
-        const double hc = -d_heading;
-        b = b - ((dp0 * xn[0] + dp1 * xn[1]) + d_heading * xn[2]);
+        n0 = n0 - room.dp0;
+        n1 = n1 - room.dp1;
+        double hc = -room.d_heading;
+        b = b - ((room.dp0 * xn[0] + room.dp1 * xn[1]) + room.d_heading * xn[2]);
         if (i == 0) {
-            double rn0, rn1, rb;
+            double rn0, rn1, rb, entry;
             if (ray_row(f->x0, cx, cy, r + margin, &rn0, &rn1, &rb)) {
                 n0 = rn0;
                 n1 = rn1;
@@ -183,6 +208,30 @@ static void heading_rows(const Fill *f, int i, double *l, double *u)
                 nb0 = rn0;
                 nb1 = rn1;
                 bb = rb;
+            }
+            /* CECProblem._entry_rows */
+            if (f->entry_rows && ray_entry(f->x0, cx, cy, r, &entry)) {
+                const double px = f->x0[0] + entry * cos(f->x0[2]);
+                const double py = f->x0[1] + entry * sin(f->x0[2]);
+                const double e0 = px - cx, e1 = py - cy;
+                const double length = hypot(e0, e1);
+                const double en0 = e0 / length, en1 = e1 / length;
+                double offset = en0 * cx;
+                offset = offset + en1 * cy;
+                const double g0 = f->x0[0] - cx, g1 = f->x0[1] - cy;
+                const double gap = g0 * g0 + g1 * g1;
+                if (gap - base_inflated * base_inflated <= 0.0) {
+                    nb0 = en0;
+                    nb1 = en1;
+                    bb = offset + base_inflated;
+                }
+                if (gap - (r + margin) * (r + margin) <= 0.0) {
+                    const Room at = heading_room(f, 0, cx - px, cy - py, hypot(e0, e1), c, s);
+                    n0 = en0;
+                    n1 = en1;
+                    hc = -at.d_heading;
+                    b = (offset + (r + at.margin)) - at.d_heading * xn[2];
+                }
             }
         }
         /* CECProblem.slack_caps of both rows, at the base margin */
@@ -352,6 +401,7 @@ class _Fill(ctypes.Structure):
         ("radii", _D),
         ("base_rows", _I),
         ("slack_rows", _I),
+        ("entry_rows", ctypes.c_int),
         ("gathers", _Gather * MAX_GATHERS),
     ]
 
@@ -521,6 +571,7 @@ class CompiledFill:
             f.v_upper = float(problem.u_upper[0])
             f.A_obs_base = qp.slices["obs_base_p"].start
             f.first_speed_row = int(lay.UB[0, 0])
+            f.entry_rows = int(problem.settings.first_stage_entry)
             more_ints = {"base_rows": _int32(lay.OB), "slack_rows": _int32(lay.SP)}
             more_doubles = {
                 "stage_margins": np.ascontiguousarray(margins.stage_margins, dtype=float),
@@ -608,8 +659,9 @@ def agrees(fill: CompiledFill, qp: _QPFill, problem: CECProblem, samples: int = 
     its gathers included, on ``samples`` nominals: the proportional-law guess from
     perturbed states at spread-out steps with perturbed controls, some with a nominal
     point at an obstacle's centre, a third from states around an obstacle (inside its
-    margin, and inside it), half given and half rolled out. The compiled fill runs
-    first, so a value it failed to write would still hold the last sample's."""
+    margin, and inside it, some heading into it), half given and half rolled out. The
+    compiled fill runs first, so a value it failed to write would still hold the last
+    sample's."""
     from mpc_zoo.cec_problem import Nominal
 
     rng = np.random.default_rng(20260101)
@@ -618,8 +670,12 @@ def agrees(fill: CompiledFill, qp: _QPFill, problem: CECProblem, samples: int = 
         t = int(rng.integers(0, 1000))
         x = base + rng.normal(0.0, [1.0, 1.0, 3.0])
         if problem.n_obstacles and k % 3 == 2:
-            centre = problem.obstacle_centers[k % problem.n_obstacles]
+            j = k % problem.n_obstacles
+            centre = problem.obstacle_centers[j]
             angle, distance = rng.uniform(-np.pi, np.pi), rng.uniform(0.2, 1.2)
+            if k % 6 == 5:  # inside the margin, heading into the obstacle: the entry rows
+                distance = problem.obstacle_radii[j] + rng.uniform(0.01, 0.15)
+                x[2] = angle + np.pi + rng.uniform(-0.5, 0.5)
             x[:2] = centre + distance * np.array([np.cos(angle), np.sin(angle)])
         guess = problem.feasible_guess(t, x)
         controls = guess.controls + rng.normal(0.0, 0.3, guess.controls.shape)
