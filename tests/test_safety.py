@@ -205,6 +205,45 @@ def test_reuse_carries_an_earlier_studys_runs_and_checks_they_reproduce(
     assert len(error.splitlines()) == 1
     assert "baseline-p seed 20 does not reproduce" in error and "min_clearance" in error
     assert not list((tmp_path / "refused").rglob("*.csv"))  # nothing run, nothing written
+    # runs made under other resolved settings (a preset whose meaning changed) are refused
+    # even when the one rerun reproduces
+    before.loc[before["seed"] == 20, "min_clearance"] -= 0.5
+    before["settings_digest"] = before["settings_digest"].astype(object)
+    before.loc[before["seed"] == 21, "settings_digest"] = "0123456789abcdef"
+    before.to_csv(small / part / "runs.csv", index=False)
+    with pytest.raises(SystemExit) as exit_info:
+        _baseline_study(tmp_path, "refused", 4, "--reuse", str(small))
+    assert exit_info.value.code == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1
+    assert "1 carried run(s) of baseline-p (first: seed 21)" in error
+    assert "other resolved settings" in error
+
+
+def test_reuse_refuses_runs_that_predate_settings_digests(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    def study(name: str, episodes: int, *extra: str) -> int:
+        head = ["--controllers", "rti-osqp", "--episodes", str(episodes), "--first-seed", "3"]
+        where = ["--noise", "crn", "--no-plots", "--jobs", "1", "--out", str(tmp_path)]
+        return main([*head, *where, "--name", name, *extra])
+
+    assert study("old", 1) == 0
+    runs = tmp_path / "old" / "course-crn-noise" / "runs.csv"
+    table = pd.read_csv(runs)
+    assert table["settings_digest"].astype(str).str.fullmatch("[0-9a-f]{16}").all()
+    # a table written before the digest existed still reads (the rows carry over to
+    # --resume), but its runs cannot be shown to use this code's settings
+    table.drop(columns="settings_digest").to_csv(runs, index=False)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        study("new", 2, "--reuse", str(tmp_path / "old"))
+    assert exit_info.value.code == 2
+    error = capsys.readouterr().err.strip()
+    assert "other resolved settings" in error and "predates settings digests" in error
+    assert study("old", 1, "--resume") == 0
+    resumed = pd.read_csv(runs)
+    assert len(resumed) == 1 and resumed["settings_digest"].isna().all()
 
 
 def test_reuse_of_a_missing_folder_is_one_line(

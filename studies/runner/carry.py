@@ -73,15 +73,28 @@ def _same(stored: object, rerun: object) -> bool:
 
 def check_carried(carried: pd.DataFrame, tasks: Sequence[RunTask]) -> int:
     """Rerun each controller's first carried run and compare :data:`REPRODUCED_COLUMNS`
-    to the bit; raises :class:`CarriedRunsDiffer` naming the run and the first column
-    that differs. Returns the number of runs checked."""
+    to the bit, and every carried run's ``settings_digest`` with the rerun's (one run
+    that reproduces proves nothing about runs made under another meaning of the same
+    preset); raises :class:`CarriedRunsDiffer` naming the run and what differs. Returns
+    the number of runs checked."""
     by_key = {t.key(): t for t in tasks}
     checked = 0
-    for _, rows in carried.groupby("controller", sort=False):
+    for controller, rows in carried.groupby("controller", sort=False):
         row = rows.sort_values("seed").iloc[0]
         task = by_key[tuple(row[k] for k in RUN_KEY)]
         outcome = run_one(dataclasses.replace(task, with_steps=False))
         checked += 1
+        digest = str(outcome.row.get("settings_digest", ""))
+        other = rows[rows["settings_digest"].astype(str) != digest]
+        if len(other):
+            unrecorded = (other["settings_digest"].astype(str) == "").all()
+            raise CarriedRunsDiffer(
+                f"{len(other)} carried run(s) of {controller} (first: seed "
+                f"{int(other['seed'].min())}) were made with other resolved settings than "
+                f"this code's"
+                + (" (their table predates settings digests)" if unrecorded else "")
+                + "; run them afresh instead of --reuse"
+            )
         for column in REPRODUCED_COLUMNS:
             if not _same(row[column], outcome.row.get(column, math.nan)):
                 raise CarriedRunsDiffer(

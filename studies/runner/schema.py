@@ -46,9 +46,13 @@ RUN_SCHEMA: dict[str, str] = {
     "wall_time": "float64",
     "attempts": "int64",
     "settings": "str",
+    "settings_digest": "str",
     **{name: _nullable(dtype) for name, dtype in METRIC_COLUMNS.items()},
 }
-"""Per-run table: keys, run bookkeeping, then every core metric (ints nullable)."""
+"""Per-run table: keys, run bookkeeping, then every core metric (ints nullable).
+``settings`` are the overrides the study asked for; ``settings_digest`` identifies the
+settings the controller resolved them to (a preset's meaning can change between
+versions), "" where it keeps none or the run failed."""
 
 STATUS_CATEGORIES = [s.value for s in Status]
 
@@ -93,6 +97,10 @@ folder) and rollouts of a version without them read back as not measured, not as
 error."""
 
 
+OPTIONAL_RUN_COLUMNS: dict[str, object] = {"settings_digest": ""}
+"""Run columns a table may lack (tables written before they were recorded)."""
+
+
 def run_schema(extra: Mapping[str, str] | None = None) -> dict[str, str]:
     """The per-run schema with ``extra`` tag columns (a sweep's settings) after the keys."""
     if not extra:
@@ -117,12 +125,10 @@ def coerce(frame: pd.DataFrame, schema: Mapping[str, str]) -> pd.DataFrame:
     """``frame`` with exactly the schema's columns, in order, cast to the declared dtypes.
 
     Missing columns are an error (a table from another schema is not silently padded),
-    except the :data:`OPTIONAL_STEP_COLUMNS`, filled with their "not recorded" value."""
-    padded = {
-        c: OPTIONAL_STEP_COLUMNS[c]
-        for c in schema
-        if c not in frame.columns and c in OPTIONAL_STEP_COLUMNS
-    }
+    except the :data:`OPTIONAL_STEP_COLUMNS` and :data:`OPTIONAL_RUN_COLUMNS`, filled
+    with their "not recorded" value."""
+    optional = {**OPTIONAL_STEP_COLUMNS, **OPTIONAL_RUN_COLUMNS}
+    padded = {c: optional[c] for c in schema if c not in frame.columns and c in optional}
     if padded:
         frame = frame.assign(**padded)
     missing = [c for c in schema if c not in frame.columns]

@@ -26,6 +26,7 @@ import pandas as pd
 
 from mpc_zoo.fileio import replaced_atomically
 from studies.runner.schema import (
+    OPTIONAL_RUN_COLUMNS,
     RUN_FAILED,
     RUN_KEY,
     RUN_OK,
@@ -102,7 +103,11 @@ class RunStore:
         records = [(reader.line_num, fields) for fields in reader]
         header = records[0][1]
         body = records[1:]
-        if header != list(self.run_schema):
+        # a table written before an optional column existed reads with it "not recorded"
+        expected = [
+            c for c in self.run_schema if c in header or c not in OPTIONAL_RUN_COLUMNS
+        ]
+        if header != expected:
             missing = [c for c in self.run_schema if c not in header]
             extra = [c for c in header if c not in self.run_schema]
             return empty_table(self.run_schema), (
@@ -135,6 +140,8 @@ class RunStore:
         if row["status"] not in (RUN_OK, RUN_FAILED):
             return f"status={row['status']!r}"
         for column, dtype in self.run_schema.items():
+            if column not in row:  # an optional column the table predates
+                continue
             value = row[column]
             if dtype == "str":
                 continue

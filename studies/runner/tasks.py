@@ -8,6 +8,7 @@ controller that raises becomes a ``failed`` row carrying the message.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -77,6 +78,7 @@ def _base_row(task: RunTask) -> dict[str, Any]:
         "noise_scale": float(task.noise_scale),
         "n_steps": n_steps,
         "settings": settings_json(dict(task.settings)),
+        "settings_digest": "",
         "attempts": 1,
     }
 
@@ -100,6 +102,13 @@ def _controller_settings_record(controller: Any) -> dict[str, Any]:
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return dataclasses.asdict(value)
     return {}
+
+
+def settings_digest(resolved: dict[str, Any]) -> str:
+    """A short fingerprint of a controller's resolved settings ("" for none)."""
+    if not resolved:
+        return ""
+    return hashlib.sha256(settings_json(resolved).encode()).hexdigest()[:16]
 
 
 def run_one(task: RunTask) -> RunOutcome:
@@ -141,6 +150,7 @@ def run_one(task: RunTask) -> RunOutcome:
         return failed_outcome(task, message, time.perf_counter() - start)
     row = _base_row(task)
     row.update(status=RUN_OK, error="", wall_time=time.perf_counter() - start, **metrics)
+    row["settings_digest"] = settings_digest(info["controller_settings"])
     return RunOutcome(row=row, steps=steps, info=info)
 
 
