@@ -104,9 +104,7 @@ class RunStore:
         header = records[0][1]
         body = records[1:]
         # a table written before an optional column existed reads with it "not recorded"
-        expected = [
-            c for c in self.run_schema if c in header or c not in OPTIONAL_RUN_COLUMNS
-        ]
+        expected = [c for c in self.run_schema if c in header or c not in OPTIONAL_RUN_COLUMNS]
         if header != expected:
             missing = [c for c in self.run_schema if c not in header]
             extra = [c for c in header if c not in self.run_schema]
