@@ -100,7 +100,7 @@ class CECSettings:
     which is exact because x_1 can only move along that ray, instead of at the nominal
     x_1, whose tangent lets a fast step cut into the circle."""
     first_stage_entry: bool = False
-    """Linearisations only, with ``hard_obstacles``: when the robot is already inside an
+    """Linearisations only (the NLP's rows are exact): when the robot is already inside an
     obstacle's margin and its measured heading's ray enters the obstacle itself, take
     x_1's rows for that obstacle at the entry point (the farthest x_1 can go, see
     :meth:`mpc_zoo.cec_problem.CECProblem.first_speed_limit`) instead of at the nominal
@@ -164,10 +164,6 @@ class CECSettings:
             raise ValueError(
                 f"first_stage_entry must be True or False, got {self.first_stage_entry!r}"
             )
-        if self.first_stage_entry and not (self.hard_obstacles and self.exact_first_stage):
-            raise ValueError(
-                "first_stage_entry needs hard_obstacles=True and exact_first_stage=True"
-            )
         if not isinstance(self.exact_first_stage, bool):
             raise ValueError(
                 f"exact_first_stage must be True or False, got {self.exact_first_stage!r}"
@@ -211,18 +207,20 @@ PRESETS: dict[str, CECSettings] = {
 # linearising controllers pay about 4.5 % with it, because they hold the heading room at
 # the nominal heading.
 PRESETS["tuned-safe"] = PRESETS["tuned-risk"].replace(hard_obstacles=True)
-# The default: tuned-safe with the heading room linearised in the QPs' obstacle rows (and
-# the base margin kept as a second row), which brings the linearising controllers' price
-# down from about 4.5 % to 2.5-3.0 % (held-out seeds 1000-1199, both noise modes); the NLP
-# solves the exact margin, so for it "tuned" is "tuned-safe". Measured over 2000 fresh
-# episodes per noise mode in results/safety/ (README, "Safety").
-PRESETS["tuned"] = PRESETS["tuned-safe"].replace(heading_room_gradient=True)
-# The default with x_1's rows taken where the ray enters an obstacle for a robot inside its
-# margin (first_stage_entry): it answers one of ltv-osqp's two collisions in 2000 crn
-# episodes (seed 11023) at no measurable cost, but it changes about 60 % of the episodes,
-# and every 1000- and 2000-episode figure of the default would have to be made again for
-# it to become the default (README, "Safety").
-PRESETS["tuned-entry"] = PRESETS["tuned"].replace(first_stage_entry=True)
+# tuned-safe with the heading room linearised in the QPs' obstacle rows (and the base margin
+# kept as a second row), which brings the linearising controllers' price down from about
+# 4.5 % to 2.5-3.0 % (held-out seeds 1000-1199, both noise modes); the NLP solves the exact
+# margin, so for it this is "tuned-safe". The default ("tuned") until first_stage_entry;
+# the 2000- and 1000-episode studies of results/safety/ made before it used it.
+PRESETS["tuned-gradient"] = PRESETS["tuned-safe"].replace(heading_room_gradient=True)
+# The default: tuned-gradient with x_1's rows taken where the measured heading's ray enters
+# an obstacle, for a robot inside that obstacle's margin (first_stage_entry). A tangent at
+# a nominal x_1 beyond the entry had told the QPs that driving on reduces the violation,
+# and they drove x_1 onto the obstacle's edge: one of ltv-osqp's two collision episodes
+# in 2000 crn episodes under tuned-gradient (seed 11023, with rti-clarabel and
+# ltv-clarabel), and the one of sqp-osqp and sqp-clarabel in 1000 (seed 10960). The NLP's
+# rows are exact, so for it "tuned" is "tuned-gradient" and "tuned-safe" (README, "Safety").
+PRESETS["tuned"] = PRESETS["tuned-gradient"].replace(first_stage_entry=True)
 DEFAULT_PRESET = SHARED_DEFAULT_PRESET
 
 

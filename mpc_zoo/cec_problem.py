@@ -318,17 +318,17 @@ class CECProblem:
             if heading_coefficients is not None:
                 # x_1's position is exact on the ray; its margin still turns with th_1
                 bounds[0, defined] += heading_coefficients[0, defined] * states[1, 2]
-            if self.settings.first_stage_entry:
-                self._entry_rows(
-                    x,
-                    states,
-                    inflated[0],
-                    normals,
-                    bounds,
-                    heading_coefficients,
-                    base_normals,
-                    base_bounds,
-                )
+        if self.settings.first_stage_entry and self.n_obstacles:
+            self._entry_rows(
+                x,
+                states,
+                inflated[0],
+                normals,
+                bounds,
+                heading_coefficients,
+                base_normals,
+                base_bounds,
+            )
         lower, upper = self.map_bounds(x)
         caps, speed_limit = None, math.inf
         if self.settings.hard_obstacles:

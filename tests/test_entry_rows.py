@@ -54,13 +54,11 @@ def _first_stage_violation(cec: CECProblem, x: np.ndarray, nominal: Nominal, spe
     return qp, np.array(main), np.array(base)
 
 
-def test_the_preset_is_the_default_with_entry_rows_and_the_setting_is_validated() -> None:
-    assert resolve_settings("tuned-entry") == resolve_settings("tuned", first_stage_entry=True)
-    assert not resolve_settings().first_stage_entry
+def test_the_default_takes_the_entry_rows_and_the_setting_is_validated() -> None:
+    assert resolve_settings() == resolve_settings("tuned-gradient", first_stage_entry=True)
+    assert resolve_settings().first_stage_entry
     with pytest.raises(ValueError, match="first_stage_entry"):
         CECSettings(first_stage_entry="yes")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="first_stage_entry needs hard_obstacles"):
-        resolve_settings("tuned-risk", first_stage_entry=True)
 
 
 def test_a_nominal_beyond_the_entry_misleads_the_old_rows() -> None:
@@ -105,10 +103,9 @@ def test_rows_of_an_obstacle_the_ray_misses_or_the_robot_is_outside_of_are_uncha
 
 def test_the_recorded_collision_is_gone() -> None:
     # rti-clarabel drives ltv-osqp's path on crn seed 11023 (README, "Safety"): into C2
-    # with the nominal's rows, past it with the entry rows
-    nominal_rows = resolve_settings("tuned-safe", heading_room_gradient=True)
-    old = simulate(make("rti-clarabel", preset=nominal_rows), seed=11023, noise="crn")
-    new = simulate(make("rti-clarabel", preset="tuned-entry"), seed=11023, noise="crn")
+    # with the nominal's rows (the previous default), past it with the entry rows
+    old = simulate(make("rti-clarabel", preset="tuned-gradient"), seed=11023, noise="crn")
+    new = simulate(make("rti-clarabel"), seed=11023, noise="crn")
     assert old.metrics()["collision_steps"] >= 1
     assert new.metrics()["collision_steps"] == 0
     assert new.metrics()["min_clearance"] > 0.0

@@ -17,10 +17,10 @@ needs_compiler = pytest.mark.skipif(
 )
 PLAIN = "tuned-sigma"
 """Fixed stage margins: the compiled fill's first set of obstacle rows."""
-PRESETS = (PLAIN, "tuned", "tuned-entry")
+PRESETS = (PLAIN, "tuned-gradient", "tuned")
 """The sets of obstacle rows the C code implements: fixed margins, the default's
-heading-aware rows with base rows, ray rows, slack caps and the bound on v_0, and those
-with x_1's entry rows."""
+previous default's heading-aware rows with base rows, ray rows, slack caps and the bound
+on v_0, and the default's, which add x_1's entry rows."""
 NATIVE = [b for b in ("osqp", "clarabel") if b in installed_backends()]
 
 
@@ -71,7 +71,7 @@ def test_a_fill_whose_numbers_differ_by_an_ulp_is_refused(tmp_path, monkeypatch)
 
 
 @needs_compiler
-@pytest.mark.parametrize("preset", ["tuned", "tuned-entry"])
+@pytest.mark.parametrize("preset", ["tuned-gradient", "tuned"])
 def test_the_default_rows_are_the_numpy_rows_around_and_inside_the_obstacles(preset):
     # states all around both obstacles (inside their margins, and inside them), perturbed
     # nominals, some given and some rolled out: x_1's ray rows, the base rows, the slack

@@ -26,7 +26,7 @@ RADIUS = PROBLEM.obstacles[1].radius
 
 
 def _gradient_problem(**changes: object) -> CECProblem:
-    return CECProblem(PROBLEM, resolve_settings("tuned", **changes))
+    return CECProblem(PROBLEM, resolve_settings("tuned-gradient", **changes))
 
 
 def _towards_c2(cec: CECProblem) -> tuple[np.ndarray, Nominal]:
@@ -37,7 +37,9 @@ def _towards_c2(cec: CECProblem) -> tuple[np.ndarray, Nominal]:
 
 
 def test_the_default_linearises_the_heading_room_and_keeps_the_rest_of_tuned_safe() -> None:
-    assert resolve_settings("tuned") == resolve_settings("tuned-safe", heading_room_gradient=True)
+    assert resolve_settings("tuned-gradient") == resolve_settings(
+        "tuned-safe", heading_room_gradient=True
+    )
     assert resolve_settings().heading_room_gradient
 
 
@@ -177,16 +179,18 @@ def test_every_qp_family_writes_the_same_rows(name: str) -> None:
 
 
 def test_the_nlp_ignores_it() -> None:
-    # the NLP's margin is exact: the default and tuned-safe are the same problem for it
+    # the NLP's rows are exact: the default, tuned-gradient and tuned-safe differ only in
+    # how the linearising controllers write theirs, so they are one problem for it
     from mpc_zoo.simulate import simulate
 
-    errors = [
-        simulate(controllers.make("nlp-fatrop", preset=preset), seed=3, noise="course").metrics()[
-            "aligned_error_trans"
-        ]
-        for preset in ("tuned", "tuned-safe")
+    controls = [
+        np.array(
+            simulate(controllers.make("nlp-fatrop", preset=preset), seed=3, noise="course").controls
+        )
+        for preset in ("tuned", "tuned-gradient", "tuned-safe")
     ]
-    assert errors[0] == errors[1]
+    np.testing.assert_array_equal(controls[0], controls[1])
+    np.testing.assert_array_equal(controls[0], controls[2])
 
 
 @pytest.mark.parametrize("name", ["rti-osqp", "ltv-osqp"])
