@@ -173,6 +173,16 @@ def _baseline_study(out: Path, name: str, episodes: int, *extra: str) -> int:
     )
 
 
+def _refused_reuse(out: Path, source: Path, capsys: pytest.CaptureFixture[str]) -> str:
+    """The one-line error (exit 2) of a 4-episode study refusing ``--reuse source``."""
+    with pytest.raises(SystemExit) as exit_info:
+        _baseline_study(out, "refused", 4, "--reuse", str(source))
+    assert exit_info.value.code == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1
+    return error
+
+
 def test_reuse_carries_an_earlier_studys_runs_and_checks_they_reproduce(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -198,11 +208,7 @@ def test_reuse_carries_an_earlier_studys_runs_and_checks_they_reproduce(
     # a stored outcome this code does not reproduce is refused, naming the run
     before.loc[before["seed"] == 20, "min_clearance"] += 0.5
     before.to_csv(small / part / "runs.csv", index=False)
-    with pytest.raises(SystemExit) as exit_info:
-        _baseline_study(tmp_path, "refused", 4, "--reuse", str(small))
-    assert exit_info.value.code == 2
-    error = capsys.readouterr().err.strip()
-    assert len(error.splitlines()) == 1
+    error = _refused_reuse(tmp_path, small, capsys)
     assert "baseline-p seed 20 does not reproduce" in error and "min_clearance" in error
     assert not list((tmp_path / "refused").rglob("*.csv"))  # nothing run, nothing written
     # runs made under other resolved settings (a preset whose meaning changed) are refused
@@ -211,11 +217,7 @@ def test_reuse_carries_an_earlier_studys_runs_and_checks_they_reproduce(
     before["settings_digest"] = before["settings_digest"].astype(object)
     before.loc[before["seed"] == 21, "settings_digest"] = "0123456789abcdef"
     before.to_csv(small / part / "runs.csv", index=False)
-    with pytest.raises(SystemExit) as exit_info:
-        _baseline_study(tmp_path, "refused", 4, "--reuse", str(small))
-    assert exit_info.value.code == 2
-    error = capsys.readouterr().err.strip()
-    assert len(error.splitlines()) == 1
+    error = _refused_reuse(tmp_path, small, capsys)
     assert "1 carried run(s) of baseline-p (first: seed 21)" in error
     assert "other resolved settings" in error
 

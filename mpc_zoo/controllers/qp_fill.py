@@ -110,23 +110,27 @@ static int ray_row(const double *x, double c0, double c1, double radius, double 
     return 1;
 }
 
+/* cec.ray_entries for one circle: 1 and the distance along the ray, else 0 */
+static int ray_entry(const double *x, double c0, double c1, double r, double *entry)
+{
+    const double h0 = cos(x[2]), h1 = sin(x[2]);
+    const double d0 = x[0] - c0, d1 = x[1] - c1;
+    const double along = dot2(d0, d1, h0, h1);
+    const double gap = (d0 * d0 + d1 * d1) - r * r;
+    const double disc = along * along - gap;
+    if (!(along < 0.0 && disc > 0.0 && gap > 0.0)) return 0;
+    *entry = -along - sqrt(disc);
+    return 1;
+}
+
 /* CECProblem.first_speed_limit */
 static double speed_limit(const Fill *f)
 {
-    const double *x = f->x0;
-    const double h0 = cos(x[2]), h1 = sin(x[2]);
-    double best = INFINITY;
-    for (int j = 0; j < f->n_obs; ++j) {
-        const double d0 = x[0] - f->centers[2 * j], d1 = x[1] - f->centers[2 * j + 1];
-        const double along = dot2(d0, d1, h0, h1);
-        const double r = f->radii[j];
-        const double gap = (d0 * d0 + d1 * d1) - r * r;
-        const double disc = along * along - gap;
-        if (along < 0.0 && disc > 0.0 && gap > 0.0) {
-            const double entry = -along - sqrt(disc);
-            if (entry < best) best = entry;
-        }
-    }
+    double best = INFINITY, entry;
+    for (int j = 0; j < f->n_obs; ++j)
+        if (ray_entry(f->x0, f->centers[2 * j], f->centers[2 * j + 1], f->radii[j], &entry)
+            && entry < best)
+            best = entry;
     return best / f->dt;
 }
 
@@ -154,19 +158,6 @@ static Room heading_room(const Fill *f, int i, double w0, double w1, double dist
     out.dp0 = -scale * (c - facing2 * e0) / distance;
     out.dp1 = -scale * (s - facing2 * e1) / distance;
     return out;
-}
-
-/* cec.ray_entries for one circle: 1 and the distance along the ray, else 0 */
-static int ray_entry(const double *x, double c0, double c1, double r, double *entry)
-{
-    const double h0 = cos(x[2]), h1 = sin(x[2]);
-    const double d0 = x[0] - c0, d1 = x[1] - c1;
-    const double along = dot2(d0, d1, h0, h1);
-    const double gap = (d0 * d0 + d1 * d1) - r * r;
-    const double disc = along * along - gap;
-    if (!(along < 0.0 && disc > 0.0 && gap > 0.0)) return 0;
-    *entry = -along - sqrt(disc);
-    return 1;
 }
 
 /* the obstacle rows of stage i, mode 1 (CECProblem.linearise under the default) */
@@ -226,7 +217,7 @@ static void heading_rows(const Fill *f, int i, double *l, double *u)
                     bb = offset + base_inflated;
                 }
                 if (gap - (r + margin) * (r + margin) <= 0.0) {
-                    const Room at = heading_room(f, 0, cx - px, cy - py, hypot(e0, e1), c, s);
+                    const Room at = heading_room(f, 0, cx - px, cy - py, length, c, s);
                     n0 = en0;
                     n1 = en1;
                     hc = -at.d_heading;
