@@ -245,6 +245,10 @@ sys.exit(main({argv!r}))
 """
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("executor", ["serial", "process", "dask"])
 def test_ctrl_c_is_one_line_exit_130_and_resume_finishes(executor: str, tmp_path: Path) -> None:
     if executor == "dask":
@@ -261,6 +265,10 @@ def test_ctrl_c_is_one_line_exit_130_and_resume_finishes(executor: str, tmp_path
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,  # its own process group, as a terminal's foreground job
+        # and, like one, with Ctrl-C's default action: a shell starts background jobs with
+        # SIGINT ignored, Python keeps an inherited SIG_IGN, and the child would then
+        # never see the interrupt this test sends (pytest run as `pytest &` did so)
+        preexec_fn=_default_sigint,
     )
     runs_csv = tmp_path / "out" / "solver_shootout-course.partial" / "runs.csv"
     try:
