@@ -6,13 +6,26 @@ fallback and failure counts of one full episode. It uses only the public API
 (``controllers.make``, ``simulate``, ``Rollout.metrics``), so it survives any change of
 the code behind it.
 
+The last bits of floating-point results depend on the CPU: numpy picks its float64
+transcendental kernels (SVML on AVX-512) and OpenBLAS its kernels by the instruction
+set, and the closed loops of the iterative solvers (OSQP's ADMM, SCS) carry such a
+difference of 1e-16 to 1e-4 relative (``ltv-osqp`` to 1.4 %). So there is one record per
+numerics platform (:func:`numerics_platform`): ``closed_loop.csv``, the first one,
+written on the 2-core Intel Xeon machines of the first sessions (AVX-512), and
+``closed_loop-<platform>.csv`` for each platform added since. A replay must equal one of
+them entirely.
+
 Regenerate (only when a change of behaviour is intended, and say so in the commit)::
 
     python -m tests.golden.closed_loop
+
+It writes the record of the platform at hand; an intended change of behaviour makes
+the other platforms' records stale, so delete them in the same commit.
 """
 
 from __future__ import annotations
 
+import platform
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -20,6 +33,7 @@ from pathlib import Path
 import pandas as pd
 
 GOLDEN_FILE = Path(__file__).with_name("closed_loop.csv")
+"""The first record (an AVX-512 Intel Xeon); :func:`golden_files` lists every record."""
 NOISE_MODES = ("crn", "course")
 SEEDS = tuple(range(10))
 BENCHMARK_ONLY_SEEDS = (0, 1)
@@ -36,6 +50,32 @@ PEER_FAMILY = "peer"
 """Not pinned here: the peer toolkits' closed loops follow their own versions (rockit,
 do-mpc, acados), not this project's code; tests/test_peers.py checks that they solve the
 shared problem."""
+
+
+def numerics_platform() -> str:
+    """The class of CPU numerics this machine computes with, e.g. ``x86_64-avx2``.
+
+    On x86-64 it is the widest vector extension numpy dispatches to, which also decides
+    whether numpy uses SVML and which kernels OpenBLAS picks.
+    """
+    machine = platform.machine().lower() or "unknown"
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as features
+    except ImportError:  # numpy < 2
+        from numpy.core._multiarray_umath import __cpu_features__ as features
+    for extension in ("AVX512F", "AVX2", "AVX"):
+        if features.get(extension):
+            return f"{machine}-{extension.lower()}"
+    return machine
+
+
+def platform_file(label: str) -> Path:
+    return GOLDEN_FILE.with_name(f"closed_loop-{label}.csv")
+
+
+def golden_files() -> list[Path]:
+    """Every numerics platform's record, the first one first."""
+    return [GOLDEN_FILE, *sorted(GOLDEN_FILE.parent.glob("closed_loop-*.csv"))]
 
 
 def golden_cases() -> list[tuple[str, str, int]]:
@@ -74,9 +114,14 @@ def run_cases(cases: list[tuple[str, str, int]], jobs: int = 2) -> pd.DataFrame:
 
 
 def main() -> int:
+    label = numerics_platform()
+    target = platform_file(label)
     table = run_cases(golden_cases())
-    table.to_csv(GOLDEN_FILE, index=False, float_format="%.17g")
-    print(f"wrote {len(table)} rows to {GOLDEN_FILE}")
+    table.to_csv(target, index=False, float_format="%.17g")
+    print(f"wrote {len(table)} rows to {target} (numerics platform {label})")
+    stale = [f.name for f in golden_files() if f != target]
+    if stale:
+        print(f"if this change of behaviour is intended, delete the other records: {stale}")
     return 0
 
 
