@@ -11,7 +11,13 @@ import numpy as np
 import pandas as pd
 
 from mpc_zoo.fileio import replaced_atomically
-from studies.report import NOT_MEASURED, PROBLEM_DOC, noise_mode_sentence, provenance
+from studies.report import (
+    NOT_MEASURED,
+    PROBLEM_DOC,
+    environment,
+    noise_mode_sentence,
+    provenance,
+)
 from studies.runner import RUN_OK, scenario
 from studies.safety import (
     FIGURE_STEM,
@@ -140,6 +146,22 @@ def _carried_lines(carried: Mapping[str, int]) -> list[str]:
     ]
 
 
+SOLVER_LIBRARIES: tuple[str, ...] = ("numpy", "casadi", "osqp", "clarabel", "cvxpy", "scs")
+"""The versions the report's machine line names: a closed loop's last bits follow them."""
+
+
+def _machine_line(env: Mapping[str, Any]) -> str:
+    versions = ", ".join(
+        f"{name} {env['libraries'].get(name, NOT_MEASURED)}" for name in SOLVER_LIBRARIES
+    )
+    return (
+        f"Ran on {env['cpu']} (numerics platform `{env['numerics']}`, {env['usable_cores']} "
+        f"usable cores), Python {env['python']}, {versions}. Collision counts are draws of "
+        "the closed loops: on another CPU or with other solver versions the same seeds "
+        "take slightly different paths, so compare rates and bounds, not single episodes."
+    )
+
+
 def write_report(
     study: SafetyStudy,
     tables: Mapping[str, pd.DataFrame],
@@ -161,6 +183,8 @@ def write_report(
         f"mpc_zoo {made.version}, commit `{made.commit or 'unknown'}`"
         + (" (with uncommitted changes)" if made.dirty else "")
         + (f"; command `{made.command}`" if made.command else ""),
+        "",
+        _machine_line(environment()),
         "",
         f"{len(seeds)} episodes per controller and part (seeds {seeds[0]}-{seeds[-1]}, "
         f"{first.steps()} steps each), {len(names)} controllers, "

@@ -109,6 +109,16 @@ def test_command_text_writes_a_module_run_back_as_dash_m() -> None:
     assert report.command_text(["tool", "--x"]) == "tool --x"
 
 
+def test_numerics_platform_names_the_machine_and_its_widest_vector_extension() -> None:
+    import platform
+
+    label = report.numerics_platform()
+    machine = platform.machine().lower()
+    assert label == machine or label.startswith(f"{machine}-")
+    assert label.removeprefix(machine).removeprefix("-") in {"", "avx512f", "avx2", "avx"}
+    assert report.environment()["numerics"] == label
+
+
 def test_provenance_of_this_checkout_and_of_a_folder_outside_git(tmp_path: Path) -> None:
     here = report.provenance(["/repo/studies/sweep.py", "--grid", "horizon=5,10"])
     assert here.version == mpc_zoo.__version__

@@ -122,6 +122,7 @@ def test_the_study_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     report = (folder / "safety.md").read_text(encoding="utf-8")
     assert "## course, course noise" in report and "`baseline-p@slow`: `k_v=0.3`" in report
     assert "Clopper-Pearson" in report
+    assert "Ran on " in report and "numerics platform `" in report and "osqp " in report
     assert "study folder" in capsys.readouterr().out
 
 

@@ -33,6 +33,7 @@ from studies.report.provenance import (
     cpu_model,
     environment,
     library_versions,
+    numerics_platform,
     provenance,
     qpsolvers_backends,
 )
@@ -82,6 +83,7 @@ __all__ = [
     "library_versions",
     "markdown_table",
     "noise_mode_sentence",
+    "numerics_platform",
     "provenance",
     "qpsolvers_backends",
     "reliability_section",

@@ -4,6 +4,7 @@ line, the machine and every solver library's version."""
 from __future__ import annotations
 
 import datetime as _dt
+import importlib
 import importlib.metadata
 import os
 import platform
@@ -109,6 +110,27 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
+def numerics_platform() -> str:
+    """The class of CPU numerics this machine computes with, e.g. ``x86_64-avx2``.
+
+    The last bits of a closed loop depend on it: on x86-64 the widest vector extension
+    numpy dispatches to decides its float64 kernels (SVML on AVX-512) and the kernels
+    OpenBLAS picks, and the iterative solvers carry such a difference along the episode.
+    """
+    machine = platform.machine().lower() or "unknown"
+    features: dict[str, bool] = {}
+    for module in ("numpy._core._multiarray_umath", "numpy.core._multiarray_umath"):
+        try:  # numpy >= 2, then numpy 1
+            features = importlib.import_module(module).__cpu_features__
+            break
+        except (ImportError, AttributeError):
+            continue
+    for extension in ("AVX512F", "AVX2", "AVX"):
+        if features.get(extension):
+            return f"{machine}-{extension.lower()}"
+    return machine
+
+
 def library_versions(names: Sequence[str] = LIBRARIES) -> dict[str, str]:
     versions = {}
     for name in names:
@@ -137,6 +159,7 @@ def environment() -> dict[str, Any]:
     return {
         "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
         "cpu": cpu_model(),
+        "numerics": numerics_platform(),
         "cores": os.cpu_count() or 0,
         "usable_cores": affinity,
         "platform": platform.platform(),

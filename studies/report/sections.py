@@ -84,6 +84,7 @@ def header_section(
         f"| Command | {command.replace('|', '/')} |",
         f"| Date | {env['date']} |",
         f"| CPU | {env['cpu']} |",
+        f"| Numerics platform | {env.get('numerics', NOT_MEASURED)} |",
         f"| Cores | {env['cores']} ({env['usable_cores']} usable) |",
         f"| Platform | {env['platform']} |",
         f"| Python | {env['python']} |",

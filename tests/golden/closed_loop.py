@@ -10,9 +10,10 @@ The last bits of floating-point results depend on the CPU: numpy picks its float
 transcendental kernels (SVML on AVX-512) and OpenBLAS its kernels by the instruction
 set, and the closed loops of the iterative solvers (OSQP's ADMM, SCS) carry such a
 difference of 1e-16 to 1e-4 relative (``ltv-osqp`` to 1.4 %). So there is one record per
-numerics platform (:func:`numerics_platform`): ``closed_loop.csv``, the first one,
-written on the 2-core Intel Xeon machines of the first sessions (AVX-512), and
-``closed_loop-<platform>.csv`` for each platform added since. A replay must equal one of
+numerics platform (:func:`studies.report.provenance.numerics_platform`):
+``closed_loop.csv``, the first one, written on the 2-core Intel Xeon machines of the
+first sessions (AVX-512), and ``closed_loop-<platform>.csv`` for each platform added
+since. A replay must equal one of
 them entirely.
 
 Regenerate (only when a change of behaviour is intended, and say so in the commit)::
@@ -25,12 +26,13 @@ the other platforms' records stale, so delete them in the same commit.
 
 from __future__ import annotations
 
-import platform
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import pandas as pd
+
+from studies.report.provenance import numerics_platform
 
 GOLDEN_FILE = Path(__file__).with_name("closed_loop.csv")
 """The first record (an AVX-512 Intel Xeon); :func:`golden_files` lists every record."""
@@ -50,23 +52,6 @@ PEER_FAMILY = "peer"
 """Not pinned here: the peer toolkits' closed loops follow their own versions (rockit,
 do-mpc, acados), not this project's code; tests/test_peers.py checks that they solve the
 shared problem."""
-
-
-def numerics_platform() -> str:
-    """The class of CPU numerics this machine computes with, e.g. ``x86_64-avx2``.
-
-    On x86-64 it is the widest vector extension numpy dispatches to, which also decides
-    whether numpy uses SVML and which kernels OpenBLAS picks.
-    """
-    machine = platform.machine().lower() or "unknown"
-    try:
-        from numpy._core._multiarray_umath import __cpu_features__ as features
-    except ImportError:  # numpy < 2
-        from numpy.core._multiarray_umath import __cpu_features__ as features
-    for extension in ("AVX512F", "AVX2", "AVX"):
-        if features.get(extension):
-            return f"{machine}-{extension.lower()}"
-    return machine
 
 
 def platform_file(label: str) -> Path:
