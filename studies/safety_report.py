@@ -18,6 +18,7 @@ from studies.report import (
     noise_mode_sentence,
     provenance,
 )
+from studies.report.provenance import NOT_INSTALLED
 from studies.runner import RUN_OK, scenario
 from studies.safety import (
     FIGURE_STEM,
@@ -146,13 +147,11 @@ def _carried_lines(carried: Mapping[str, int]) -> list[str]:
     ]
 
 
-SOLVER_LIBRARIES: tuple[str, ...] = ("numpy", "casadi", "osqp", "clarabel", "cvxpy", "scs")
-"""The versions the report's machine line names: a closed loop's last bits follow them."""
-
-
 def _machine_line(env: Mapping[str, Any]) -> str:
     versions = ", ".join(
-        f"{name} {env['libraries'].get(name, NOT_MEASURED)}" for name in SOLVER_LIBRARIES
+        f"{name} {version}"
+        for name, version in env["libraries"].items()
+        if version != NOT_INSTALLED
     )
     return (
         f"Ran on {env['cpu']} (numerics platform `{env['numerics']}`, {env['usable_cores']} "

@@ -15,6 +15,7 @@ import pandas as pd
 import pytest
 
 import mpc_zoo.controllers as controllers
+from studies.report.provenance import numerics_platform
 from tests.golden.closed_loop import (
     COUNT_COLUMNS,
     FLOAT_COLUMNS,
@@ -22,7 +23,6 @@ from tests.golden.closed_loop import (
     PEER_FAMILY,
     golden_cases,
     golden_files,
-    numerics_platform,
     run_cases,
 )
 

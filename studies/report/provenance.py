@@ -40,6 +40,7 @@ LIBRARIES: tuple[str, ...] = (
     "distributed",
 )
 """Packages whose versions every report states (solvers first)."""
+NOT_INSTALLED = "not installed"
 
 
 # -- what made the study -------------------------------------------------------------------
@@ -137,7 +138,7 @@ def library_versions(names: Sequence[str] = LIBRARIES) -> dict[str, str]:
         try:
             versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
-            versions[name] = "not installed"
+            versions[name] = NOT_INSTALLED
     return versions
 
 

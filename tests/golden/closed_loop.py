@@ -13,8 +13,7 @@ difference of 1e-16 to 1e-4 relative (``ltv-osqp`` to 1.4 %). So there is one re
 numerics platform (:func:`studies.report.provenance.numerics_platform`):
 ``closed_loop.csv``, the first one, written on the 2-core Intel Xeon machines of the
 first sessions (AVX-512), and ``closed_loop-<platform>.csv`` for each platform added
-since. A replay must equal one of
-them entirely.
+since. A replay must equal one of them entirely.
 
 Regenerate (only when a change of behaviour is intended, and say so in the commit)::
 
