@@ -1,107 +1,243 @@
-"""Behaviour is pinned: every registered controller's closed loop equals the golden record.
+"""Behaviour is pinned by two golden records, and neither needs a file per CPU.
 
-The record (``tests/golden/closed_loop.csv``) was written before the CEC formulation was
-moved into one problem object; any refactor must reproduce it. Errors must agree to 1e-6
-relative, and the collision, fallback and failure counts exactly. The last bits of the
-numbers depend on the CPU (``tests/golden/closed_loop.py``), so there is one record per
-numerics platform, and the replay must equal one of them entirely: a change of code that
-moved the numbers would have to land exactly on another CPU's figures to pass.
+- **Open loop** (``tests/golden/open_loop.py``): every registered controller's first
+  planned controls from ten fixed states, each solved by a new controller. One solve does
+  not carry a last-bit difference along a loop, so the tolerance is tight: 100 times
+  what a state move of 1e-11 (relative, about 1e5 last bits) changed at record time,
+  never below 1e-7. A solve that such a move flips (an active set, a grid tie, a solver
+  that fails on one side) is recorded as degenerate with its envelope. This is the check
+  that catches a change of a controller's formulation or settings: the mutation tests
+  below change one weight by 1 %, the obstacles by 1 mm and a QP iteration cap, and
+  each is caught with the controller and the value named.
+- **Closed loop** (``tests/golden/closed_loop.py``): the records of unchanged code on
+  the three machine kinds measured (Intel Xeon AVX-512, AMD EPYC AVX2, AMD EPYC
+  AVX-512). Per controller, a replay may differ from the Intel record by three times the
+  largest difference between two machine kinds, per episode and on the mean, and never
+  by less than 1e-6 (1e-7 on the mean); counts by three times their measured spread
+  (collision counts agree exactly on all three kinds, so they must agree exactly here).
+  For the controllers whose loops are bit-stable (GPI, the baseline, FATROP, the
+  interior-point QPs) this stays at the floor; for ``ltv-osqp`` it is 10 % of an
+  episode (its measured spread is 3.3 %, 0.1 % on the mean), which is why the open-loop
+  record is the tight one.
 """
 
 from __future__ import annotations
 
-import numpy as np
+import dataclasses
+from collections.abc import Callable
+
 import pandas as pd
 import pytest
 
 import mpc_zoo.controllers as controllers
-from studies.report.provenance import numerics_platform
+from mpc_zoo.controllers.base import StepResult
+from mpc_zoo.model import Obstacle, Problem
 from tests.golden.closed_loop import (
     COUNT_COLUMNS,
     FLOAT_COLUMNS,
     KEY,
-    PEER_FAMILY,
+    RECORDS,
+    REFERENCE_RECORD,
+    closed_loop_differences,
     golden_cases,
-    golden_files,
+    load_records,
+    machine_spread,
     run_cases,
 )
-
-RELATIVE_TOLERANCE = 1e-6
+from tests.golden.open_loop import (
+    OPEN_LOOP_FILE,
+    STATES,
+    differences,
+    pinned_controllers,
+    run_all,
+    solve_cases,
+)
 
 
 @pytest.fixture(scope="module")
 def records() -> dict[str, pd.DataFrame]:
-    return {
-        path.name: pd.read_csv(path).set_index(list(KEY)).sort_index() for path in golden_files()
-    }
+    return load_records()
 
 
 @pytest.fixture(scope="module")
-def replayed() -> pd.DataFrame:
-    return run_cases(golden_cases()).set_index(list(KEY)).sort_index()
+def open_loop_record() -> pd.DataFrame:
+    return pd.read_csv(OPEN_LOOP_FILE)
 
 
-@pytest.mark.parametrize("record", [path.name for path in golden_files()])
-def test_golden_record_covers_every_available_controller(
-    records: dict[str, pd.DataFrame], record: str
+# -- the closed-loop records -------------------------------------------------------------
+@pytest.mark.parametrize("label", list(RECORDS))
+def test_every_machine_record_covers_every_controller(
+    records: dict[str, pd.DataFrame], label: str
 ) -> None:
-    recorded = set(records[record].index.get_level_values("controller"))
-    pinned = {
-        n
-        for n in controllers.available(include_benchmark=True)
-        if controllers.spec(n).family != PEER_FAMILY
-    }
-    missing = pinned - recorded
-    assert not missing, f"controllers without a golden record in {record}: {sorted(missing)}"
+    recorded = set(records[label].index.get_level_values("controller"))
+    missing = set(pinned_controllers()) - recorded
+    assert not missing, f"controllers without a closed-loop record in {label}: {sorted(missing)}"
 
 
-def differences(expected: pd.DataFrame, replayed: pd.DataFrame) -> list[str]:
-    """Every value of ``replayed`` that ``expected`` does not match, one line each."""
-    common = expected.index.intersection(replayed.index)
-    if len(common) != len(replayed):
-        return [f"{len(replayed) - len(common)} replayed cases have no row in the record"]
-    expected, actual = expected.loc[common], replayed.loc[common]
-    mismatches: list[str] = []
-    for column in FLOAT_COLUMNS:
-        close = np.isclose(actual[column], expected[column], rtol=RELATIVE_TOLERANCE, atol=0.0)
-        for key in common[~close]:
-            mismatches.append(
-                f"{key} {column}: {actual.at[key, column]!r} != {expected.at[key, column]!r}"
-            )
-    for column in COUNT_COLUMNS:
-        differ = actual[column].to_numpy() != expected[column].to_numpy()
-        for key in common[differ]:
-            mismatches.append(
-                f"{key} {column}: {actual.at[key, column]} != {expected.at[key, column]}"
-            )
-    return mismatches
+@pytest.mark.parametrize("label", list(RECORDS))
+def test_the_check_accepts_every_machine_kinds_replay_of_unchanged_code(
+    records: dict[str, pd.DataFrame], label: str
+) -> None:
+    spread = machine_spread(records)
+    assert closed_loop_differences(records[REFERENCE_RECORD], records[label], spread) == []
 
 
-def test_a_record_that_differs_in_one_value_is_not_matched(
+def test_the_tolerance_is_the_floor_where_loops_are_bit_stable_and_wide_where_not(
     records: dict[str, pd.DataFrame],
 ) -> None:
-    record = next(iter(records.values()))
-    moved = record.copy()
-    moved.iloc[3, moved.columns.get_loc(FLOAT_COLUMNS[0])] *= 1 + 10 * RELATIVE_TOLERANCE
-    moved.iloc[5, moved.columns.get_loc(COUNT_COLUMNS[0])] += 1
-    assert differences(record, record) == []
-    assert len(differences(record, moved)) == 2
-    assert differences(record.iloc[1:], moved) == ["1 replayed cases have no row in the record"]
+    spread = machine_spread(records)
+    for name in ("gpi", "baseline-p", "nlp-fatrop", "rti-clarabel"):
+        assert spread[name].episode_rtol == 1e-6
+        assert spread[name].episode_count == dict.fromkeys(COUNT_COLUMNS, 0)
+    assert 0.05 < spread["ltv-osqp"].episode_rtol < 0.2
+    assert all(t.episode_count["collision_steps"] == 0 for t in spread.values())
+
+
+def test_a_closed_loop_value_moved_beyond_its_tolerance_is_named(
+    records: dict[str, pd.DataFrame],
+) -> None:
+    spread = machine_spread(records)
+    reference = records[REFERENCE_RECORD]
+    moved = reference.copy()
+    key = ("nlp-fatrop", "crn", 3)
+    moved.loc[key, FLOAT_COLUMNS[0]] *= 1 + 2 * spread["nlp-fatrop"].episode_rtol
+    moved.loc[("gpi", "course", 5), "collision_steps"] += 1
+    lines = closed_loop_differences(reference, moved, spread)
+    assert any(line.startswith("nlp-fatrop ('crn', 3) aligned_error_trans") for line in lines)
+    assert any(line.startswith("gpi ('course', 5) collision_steps") for line in lines)
+    assert any(line.startswith("gpi total collision_steps") for line in lines)
+    # within tolerance: accepted
+    near = reference.copy()
+    near.loc[key, FLOAT_COLUMNS[0]] *= 1 + 0.5 * spread["nlp-fatrop"].episode_rtol
+    assert closed_loop_differences(reference, near, spread) == []
 
 
 @pytest.mark.slow
-def test_closed_loop_equals_the_golden_record(
-    records: dict[str, pd.DataFrame], replayed: pd.DataFrame
+def test_closed_loop_replay_is_within_the_spread_of_the_machine_kinds(
+    records: dict[str, pd.DataFrame],
 ) -> None:
+    replayed = run_cases(golden_cases()).set_index(list(KEY)).sort_index()
     assert len(replayed) == len(golden_cases()) > 0
-    found = {name: differences(record, replayed) for name, record in records.items()}
-    if any(not lines for lines in found.values()):
-        return
-    report = [
-        f"the replay matches no record (this machine's numerics platform: "
-        f"{numerics_platform()}; a new platform is recorded with "
-        f"python -m tests.golden.closed_loop, only where the code is known unchanged)"
-    ]
-    for name, lines in found.items():
-        report += [f"{name}: {len(lines)} differences", *lines[:20]]
-    pytest.fail("\n".join(report))
+    lines = closed_loop_differences(records[REFERENCE_RECORD], replayed, machine_spread(records))
+    assert not lines, "\n".join([f"{len(lines)} closed-loop values moved:", *lines[:30]])
+
+
+# -- the open-loop record ----------------------------------------------------------------
+def test_open_loop_record_covers_every_controller_and_state(open_loop_record: pd.DataFrame) -> None:
+    expected = {(n, label) for n in pinned_controllers() for label, _, _ in STATES}
+    recorded = set(zip(open_loop_record["controller"], open_loop_record["case"], strict=True))
+    assert expected <= recorded, f"missing open-loop cases: {sorted(expected - recorded)[:10]}"
+
+
+def test_degenerate_cases_are_recorded_with_their_envelope(open_loop_record: pd.DataFrame) -> None:
+    degenerate = open_loop_record[open_loop_record["degenerate"]]
+    regular = open_loop_record[~open_loop_record["degenerate"]]
+    # a flipping solve is marked and bounded by what its probes found, never by a
+    # tolerance wide enough to hide a change
+    assert (degenerate["probe_spread"] > 1e-4).all()
+    assert (regular["probe_spread"] <= 1e-4).all()
+    assert (degenerate["u0_v_hi"] - degenerate["u0_v_lo"] >= 0).all()
+    # most cases are regular: the states are chosen where the solves are well posed
+    assert len(degenerate) <= 0.1 * len(open_loop_record)
+
+
+@pytest.mark.slow
+def test_open_loop_replay_equals_the_record(open_loop_record: pd.DataFrame) -> None:
+    replayed = run_all_without_probes()
+    lines = differences(open_loop_record, replayed)
+    assert not lines, "\n".join([f"{len(lines)} open-loop values moved:", *lines[:30]])
+
+
+def run_all_without_probes() -> pd.DataFrame:
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        rows = [r for rs in pool.map(_solve_without_probes, pinned_controllers()) for r in rs]
+    return pd.DataFrame(rows)
+
+
+def _solve_without_probes(name: str) -> list[dict[str, object]]:
+    return solve_cases(name, probes_per_case=0)
+
+
+# -- mutations: the open-loop check bites ------------------------------------------------
+def _scaled_weight(name: str) -> dict[str, object]:
+    """The controller's position weight Q with its first entry 1 % larger."""
+    Q = controllers.make(name).settings.Q  # type: ignore[attr-defined]
+    return {"Q": ((Q[0][0] * 1.01, Q[0][1]), (Q[1][0], Q[1][1]))}
+
+
+def _grown_obstacles() -> Problem:
+    course = Problem()
+    grown = tuple(Obstacle(o.center, o.radius + 1e-3) for o in course.obstacles)
+    return dataclasses.replace(course, obstacles=grown)
+
+
+def _caught(record: pd.DataFrame, name: str, mutated: list[dict[str, object]]) -> list[str]:
+    lines = differences(record[record["controller"] == name], pd.DataFrame(mutated))
+    assert lines, f"the open-loop check missed a mutation of {name}"
+    assert all(line.startswith(name) for line in lines)
+    return lines
+
+
+MUTATED = ("nlp-ipopt", "nlp-fatrop", "rti-osqp", "sqp-clarabel", "ltv-osqp", "ltv-scs")
+
+
+@pytest.mark.parametrize("name", MUTATED)
+def test_a_one_percent_weight_change_is_caught(open_loop_record: pd.DataFrame, name: str) -> None:
+    overrides = _scaled_weight(name)
+    mutated = solve_cases(name, lambda n: controllers.make(n, **overrides), probes_per_case=0)
+    lines = _caught(open_loop_record, name, mutated)
+    assert any("u0_" in line or "u1_" in line for line in lines), lines
+
+
+@pytest.mark.parametrize("name", MUTATED)
+def test_a_one_millimetre_obstacle_margin_change_is_caught(
+    open_loop_record: pd.DataFrame, name: str
+) -> None:
+    problem = _grown_obstacles()
+    mutated = solve_cases(name, lambda n: controllers.make(n, problem=problem), probes_per_case=0)
+    lines = _caught(open_loop_record, name, mutated)
+    assert any("obstacle" in line for line in lines), lines
+
+
+def _capped_cases(name: str, setting: str, needed: Callable[[StepResult], int]) -> list[dict]:
+    """Each state solved with the iteration cap ``setting`` one below what that solve
+    needs on this machine (measured here, not taken from the record, whose counts may
+    be another CPU's); states whose solve already stops at its cap are left out."""
+    mutated: list[dict] = []
+    for case in STATES:
+        _, t, state = case
+        free = controllers.make(name)
+        cap = needed(free.step(t, state)) - 1
+        limit = getattr(free, setting)
+        if cap < 1 or (limit is not None and cap + 1 >= limit):
+            continue
+
+        def capped(n: str, cap: int = cap) -> controllers.Controller:
+            return controllers.make(n, **{setting: cap})
+
+        mutated += solve_cases(name, capped, probes_per_case=0, states=(case,))
+    return mutated
+
+
+@pytest.mark.parametrize("name", ["rti-osqp", "rti-clarabel", "rti-scs"])
+def test_a_qp_iteration_cap_one_below_what_a_solve_needs_is_caught(
+    open_loop_record: pd.DataFrame, name: str
+) -> None:
+    # an RTI step is one QP: its iterations are that QP's
+    mutated = _capped_cases(name, "qp_max_iter", lambda result: result.iterations)
+    assert len(mutated) >= 5
+    lines = _caught(open_loop_record, name, mutated)
+    assert len({line.split()[1] for line in lines}) >= len(mutated) // 2, lines
+
+
+@pytest.mark.parametrize("name", ["sqp-osqp", "sqp-clarabel"])
+def test_an_sqp_iteration_cap_one_below_what_a_solve_needs_is_caught(
+    open_loop_record: pd.DataFrame, name: str
+) -> None:
+    # an SQP step's QP iterations are summed over its QPs: cap the SQP iterations
+    mutated = _capped_cases(name, "max_sqp_iter", lambda r: int(r.info["sqp_iterations"]))
+    assert len(mutated) >= 5
+    lines = _caught(open_loop_record, name, mutated)
+    assert len({line.split()[1] for line in lines}) >= len(mutated) // 2, lines
