@@ -54,24 +54,38 @@ from mpc_zoo.model import (
 from mpc_zoo.presets import COST_WEIGHTS, resolve_preset
 from mpc_zoo.presets import DEFAULT_PRESET as SHARED_DEFAULT_PRESET
 from mpc_zoo.risk import MarginModel, risk_quantile, stage_margins, turn_away_steps
+from mpc_zoo.validation import MAX_HORIZON, flag, integer, real
 
 MARGIN_RULES: tuple[str, ...] = ("sigma_multiple", "risk")
 
 
 @dataclass(frozen=True)
 class CECSettings:
-    """Settings of the finite-horizon CEC problem (shared by all CEC controllers)."""
+    """Settings of the finite-horizon CEC problem (shared by all CEC controllers).
+
+    The weights ``Q``, ``R``, ``q`` and ``gamma`` a controller plans with are, in this
+    order, an explicit setting, the preset's, the problem's (:mod:`mpc_zoo.presets`,
+    "Which weights a controller plans with"): a field left ``None`` takes the problem's.
+    Every field is checked when the settings are made, with its bound in the message
+    (:mod:`mpc_zoo.validation`; the horizon at most
+    :data:`~mpc_zoo.validation.MAX_HORIZON` steps).
+    """
 
     horizon: int = 15
-    """Prediction horizon T in steps."""
+    """Prediction horizon T in steps: the plan holds u_0 .. u_{T-1} and x_1 .. x_T."""
     Q: tuple[tuple[float, float], tuple[float, float]] | None = None
-    """Position-error weight (2x2, positive definite); None takes the problem's."""
+    """Position-error weight (2x2, positive definite) of ``e_p' Q e_p`` in each stage's
+    cost; None takes the problem's (``Problem.Q``)."""
     R: tuple[tuple[float, float], tuple[float, float]] | None = None
-    """Control weight (2x2, positive definite); None takes the problem's."""
+    """Control weight (2x2, positive definite) of ``u' R u`` in each stage's cost; None
+    takes the problem's (``Problem.R``)."""
     q: float | None = None
-    """Heading-error weight of ``q (1 - cos th~)^2``; None takes the problem's."""
+    """Heading-error weight of ``q (1 - cos th~)^2``, th~ the heading error; None takes
+    the problem's (``Problem.q``)."""
     gamma: float | None = None
-    """Discount factor in (0, 1]; None takes the problem's."""
+    """Discount factor in (0, 1]: plan stage i (u_i and x_{i+1}'s cost) is weighted by
+    gamma^i (1: no discount). None takes the problem's (``Problem.gamma``, the course's
+    0.95)."""
     terminal_weight: float = 0.0
     """Extra weight on the state cost of x_T (times gamma^T): a cheap stand-in for the
     cost-to-go beyond the horizon. 0 is the seed report's choice (no terminal cost)."""
@@ -119,55 +133,44 @@ class CECSettings:
     """Keep predicted positions this far inside the map bounds (metres)."""
 
     def __post_init__(self) -> None:
-        if int(self.horizon) != self.horizon or self.horizon < 1:
-            raise ValueError(f"horizon must be a positive integer, got {self.horizon!r}")
-        object.__setattr__(self, "horizon", int(self.horizon))
+        # Each check names the field and its bound (mpc_zoo.validation); the horizon's
+        # upper bound keeps a slip from building a problem for minutes before any run.
+        object.__setattr__(self, "horizon", integer(self.horizon, "horizon", 1, MAX_HORIZON))
         if self.Q is not None:
             object.__setattr__(self, "Q", _as_matrix(self.Q, 2, "Q"))
         if self.R is not None:
             object.__setattr__(self, "R", _as_matrix(self.R, 2, "R"))
-        if self.q is not None and (not math.isfinite(self.q) or self.q <= 0):
-            raise ValueError(f"q must be > 0, got {self.q!r}")
-        if self.gamma is not None and not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
+        if self.q is not None:
+            real(self.q, "q", 0.0, low_open=True)
+        if self.gamma is not None:
+            real(self.gamma, "gamma", 0.0, 1.0, low_open=True)
         for name in ("terminal_weight", "margin_sigmas", "map_margin"):
-            value = getattr(self, name)
-            if not math.isfinite(value) or value < 0:
-                raise ValueError(f"{name} must be >= 0, got {value!r}")
-        if self.margin is not None and (not math.isfinite(self.margin) or self.margin < 0):
-            raise ValueError(f"margin must be >= 0 or None, got {self.margin!r}")
-        if (
-            int(self.margin_growth_steps) != self.margin_growth_steps
-            or self.margin_growth_steps < 1
-        ):
-            raise ValueError(
-                f"margin_growth_steps must be a positive integer, got {self.margin_growth_steps!r}"
-            )
-        if not math.isfinite(self.slack_penalty) or self.slack_penalty <= 0:
-            raise ValueError(f"slack_penalty must be > 0, got {self.slack_penalty!r}")
+            real(getattr(self, name), name, 0.0)
+        if self.margin is not None:
+            real(self.margin, "margin", 0.0)
+        # The growth beyond the horizon changes nothing; the same bound as the horizon's.
+        object.__setattr__(
+            self,
+            "margin_growth_steps",
+            integer(self.margin_growth_steps, "margin_growth_steps", 1, MAX_HORIZON),
+        )
+        real(self.slack_penalty, "slack_penalty", 0.0, low_open=True)
         if self.margin_rule not in MARGIN_RULES:
             raise ValueError(f"margin_rule must be one of {MARGIN_RULES}, got {self.margin_rule!r}")
+        real(self.collision_risk, "collision_risk", 0.0, 0.5, low_open=True, high_open=True)
         risk_quantile(self.collision_risk)  # a ValueError naming collision_risk if bad
-        if not isinstance(self.heading_room, bool):
-            raise ValueError(f"heading_room must be True or False, got {self.heading_room!r}")
+        for name in (
+            "heading_room",
+            "hard_obstacles",
+            "heading_room_gradient",
+            "first_stage_entry",
+            "exact_first_stage",
+        ):
+            flag(getattr(self, name), name)
         if self.heading_room and self.margin is not None:
             raise ValueError("heading_room needs a noise-aware margin (margin=None)")
-        if not isinstance(self.hard_obstacles, bool):
-            raise ValueError(f"hard_obstacles must be True or False, got {self.hard_obstacles!r}")
-        if not isinstance(self.heading_room_gradient, bool):
-            raise ValueError(
-                f"heading_room_gradient must be True or False, got {self.heading_room_gradient!r}"
-            )
         if self.heading_room_gradient and not self.heading_room:
             raise ValueError("heading_room_gradient needs heading_room=True")
-        if not isinstance(self.first_stage_entry, bool):
-            raise ValueError(
-                f"first_stage_entry must be True or False, got {self.first_stage_entry!r}"
-            )
-        if not isinstance(self.exact_first_stage, bool):
-            raise ValueError(
-                f"exact_first_stage must be True or False, got {self.exact_first_stage!r}"
-            )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -179,15 +182,15 @@ class CECSettings:
 PRESETS: dict[str, CECSettings] = {
     # The seed report's values: Q = R = I, q = 1, gamma = 0.95, T = 15, no terminal cost.
     "seed": CECSettings(**COST_WEIGHTS["seed"].all_fields()),
-    # The tuned weights (see README, "Tuned weights") with a margin that covers two steps
+    # The tuned weights (docs/presets.md) with a margin that covers two steps
     # of noise: the robot cannot back away (v >= 0), so a push toward an obstacle can be
     # followed by a second one before it has turned. Chosen on held-out seeds 100-139 in
     # both noise modes (nlp-fatrop: aligned 22.26 crn / 22.11 course, no collision; the
     # one-step margin gave 21.96 but 2 collision steps in course mode). It was "tuned",
-    # the default, until the safety study (README, "Safety") measured 2-9 collision
+    # the default, until the safety study (docs/safety.md) measured 2-9 collision
     # episodes in 2000 with it; every figure made before then is reproduced with it.
     "tuned-sigma": CECSettings(**COST_WEIGHTS["tuned"].all_fields(), margin_growth_steps=2),
-    # The tuned weights with the margin from a risk level (mpc_zoo.risk; README, "Safety"):
+    # The tuned weights with the margin from a risk level (mpc_zoo.risk; docs/safety.md):
     # per-stage risk 3.2e-5 (4.0 sigma) of the noise accumulated over two steps, plus
     # heading room, and (for the linearising controllers) x_1's exact half-space. Chosen
     # with nlp-fatrop and rti-osqp on held-out seeds 1000-1199 in both noise modes against
@@ -201,9 +204,9 @@ PRESETS: dict[str, CECSettings] = {
         exact_first_stage=True,
     ),
 }
-# tuned-risk with the obstacles themselves hard (README, "Safety"): the settings under which
+# tuned-risk with the obstacles themselves hard (docs/safety.md): the settings under which
 # nlp-ipopt and nlp-fatrop had no collision in 2000 fresh episodes per noise mode
-# (results/safety/*-hard-2000) at about 2 % more aligned error than "tuned-sigma"; the
+# (docs/safety.md, its *-hard-2000 runs) at about 2 % more aligned error than "tuned-sigma"; the
 # linearising controllers pay about 4.5 % with it, because they hold the heading room at
 # the nominal heading.
 PRESETS["tuned-safe"] = PRESETS["tuned-risk"].replace(hard_obstacles=True)
@@ -211,7 +214,7 @@ PRESETS["tuned-safe"] = PRESETS["tuned-risk"].replace(hard_obstacles=True)
 # kept as a second row), which brings the linearising controllers' price down from about
 # 4.5 % to 2.5-3.0 % (held-out seeds 1000-1199, both noise modes); the NLP solves the exact
 # margin, so for it this is "tuned-safe". The default ("tuned") until first_stage_entry;
-# the 2000- and 1000-episode studies of results/safety/ made before it used it.
+# the 2000- and 1000-episode safety studies made before it used it (docs/safety.md).
 PRESETS["tuned-gradient"] = PRESETS["tuned-safe"].replace(heading_room_gradient=True)
 # The default: tuned-gradient with x_1's rows taken where the measured heading's ray enters
 # an obstacle, for a robot inside that obstacle's margin (first_stage_entry). A tangent at
@@ -219,7 +222,7 @@ PRESETS["tuned-gradient"] = PRESETS["tuned-safe"].replace(heading_room_gradient=
 # and they drove x_1 onto the obstacle's edge: one of ltv-osqp's two collision episodes
 # in 2000 crn episodes under tuned-gradient (seed 11023, with rti-clarabel and
 # ltv-clarabel), and the one of sqp-osqp and sqp-clarabel in 1000 (seed 10960). The NLP's
-# rows are exact, so for it "tuned" is "tuned-gradient" and "tuned-safe" (README, "Safety").
+# rows are exact, so for it "tuned" is "tuned-gradient" and "tuned-safe" (docs/safety.md).
 PRESETS["tuned"] = PRESETS["tuned-gradient"].replace(first_stage_entry=True)
 DEFAULT_PRESET = SHARED_DEFAULT_PRESET
 

@@ -106,6 +106,7 @@ from mpc_zoo.model import (
 )
 from mpc_zoo.presets import COST_WEIGHTS, DEFAULT_PRESET, resolve_preset
 from mpc_zoo.risk import risk_quantile, stage_margins
+from mpc_zoo.validation import MAX_HORIZON, describe, integer, real
 
 CACHE_VERSION = "gpi-2"
 """Bumped whenever the table or solution format or meaning changes."""
@@ -115,6 +116,15 @@ COLLISION_RULES = ("cost", "forbid")
 MARGIN_RULES = ("fixed", "risk")
 ALGORITHMS = ("policy_iteration", "value_iteration")
 SPACINGS = ("tanh", "uniform")
+
+MAX_GRID_STATES = 20_000_000
+"""Most points of the state grid, time included (the fine preset has 2.0 million): the
+value function, the policy and every sweep scale with it."""
+MAX_GRID_CONTROLS = 4096
+"""Most grid controls n_v * n_omega (the fine preset has 231): each backup minimises over
+all of them at every state."""
+MAX_GPI_ITERATIONS = 10_000
+"""Most improvement steps, value-iteration sweeps or evaluation sweeps of one solve."""
 
 T = TypeVar("T")
 IndexArray = NDArray[np.uint16]
@@ -196,16 +206,19 @@ class GPISettings:
         if self.n_t is not None:
             _check_int(self, "n_t", 1)
         for name in ("n_x", "n_y", "n_theta", "n_v", "n_omega"):
-            _check_int(self, name, 2, 65535)
+            _check_int(self, name, 2, 65535)  # grid indices are stored as uint16
+        # The grid's size, not one axis, is what fills the memory and the time of a sweep.
+        check_grid_size(self.n_t, self.n_x, self.n_y, self.n_theta)
+        controls = self.n_v * self.n_omega
+        if controls > MAX_GRID_CONTROLS:
+            raise ValueError(
+                f"GPI control grid n_v * n_omega = {self.n_v} * {self.n_omega} = {controls} "
+                f"controls; at most {MAX_GRID_CONTROLS}"
+            )
         for name in ("position_range", "position_concentration", "theta_concentration"):
             if getattr(self, name) is None and name == "position_range":
                 continue
-            try:
-                value = float(getattr(self, name))
-            except (TypeError, ValueError):
-                raise ValueError(f"{name} must be a number, got {getattr(self, name)!r}") from None
-            if not math.isfinite(value) or value <= 0.0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+            value = real(getattr(self, name), name, 0.0, low_open=True)
             object.__setattr__(self, name, value)
         _check_choice(self, "spacing", SPACINGS)
         _check_choice(self, "kernel", KERNELS)
@@ -217,23 +230,23 @@ class GPISettings:
             raise ValueError(f"stencil must be three integers, got {self.stencil!r}") from exc
         if len(stencil) != 3 or any(k != s for k, s in zip(stencil, self.stencil, strict=True)):
             raise ValueError(f"stencil must be three integers, got {self.stencil!r}")
+        if any(isinstance(k, bool | np.bool_) for k in self.stencil):
+            raise ValueError(f"stencil must be three integers, got {self.stencil!r}")
         for k, n, axis in zip(stencil, (self.n_x, self.n_y, self.n_theta), "xyt", strict=True):
             if not 1 <= k <= n:
                 raise ValueError(f"stencil entries must be in [1, grid size], got {k} for {axis}")
         object.__setattr__(self, "stencil", stencil)
-        margin = float(self.collision_margin)
-        if not math.isfinite(margin) or margin < 0.0:
-            raise ValueError(f"collision_margin must be >= 0, got {self.collision_margin!r}")
+        margin = real(self.collision_margin, "collision_margin", 0.0)
         object.__setattr__(self, "collision_margin", margin)
         _check_choice(self, "margin_rule", MARGIN_RULES)
+        real(self.collision_risk, "collision_risk", 0.0, 0.5, low_open=True, high_open=True)
         risk_quantile(self.collision_risk)  # a ValueError naming collision_risk if bad
-        _check_int(self, "margin_growth_steps", 1)
-        cost = float(self.collision_cost)
-        if not math.isfinite(cost) or cost < 0.0:
-            raise ValueError(f"collision_cost must be >= 0, got {self.collision_cost!r}")
+        # The risk margin sums this many steps of noise: the CEC horizon's bound.
+        _check_int(self, "margin_growth_steps", 1, MAX_HORIZON)
+        cost = real(self.collision_cost, "collision_cost", 0.0)
         object.__setattr__(self, "collision_cost", cost)
         if self.gamma is not None:
-            gamma = float(self.gamma)
+            gamma = real(self.gamma, "gamma")
             if not 0.0 < gamma < 1.0:
                 raise ValueError(f"gamma must be in (0, 1) for GPI, got {self.gamma!r}")
             object.__setattr__(self, "gamma", gamma)
@@ -241,17 +254,12 @@ class GPISettings:
             if getattr(self, name) is not None:
                 object.__setattr__(self, name, _as_matrix(getattr(self, name), 2, name))
         if self.q is not None:
-            q = float(self.q)
-            if not math.isfinite(q) or q <= 0.0:
-                raise ValueError(f"q must be > 0, got {self.q!r}")
-            object.__setattr__(self, "q", q)
+            object.__setattr__(self, "q", real(self.q, "q", 0.0, low_open=True))
         for name in ("tol", "eval_tol"):
-            value = float(getattr(self, name))
-            if not math.isfinite(value) or value <= 0.0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-            object.__setattr__(self, name, value)
-        _check_int(self, "max_iterations", 1)
-        _check_int(self, "max_eval_sweeps", 1)
+            object.__setattr__(self, name, real(getattr(self, name), name, 0.0, low_open=True))
+        # Each iteration is a sweep over the whole grid: the caps bound the solve's time.
+        _check_int(self, "max_iterations", 1, MAX_GPI_ITERATIONS)
+        _check_int(self, "max_eval_sweeps", 1, MAX_GPI_ITERATIONS)
 
     @property
     def n_states(self) -> int:
@@ -261,12 +269,24 @@ class GPISettings:
 
 def _check_int(settings: GPISettings, name: str, low: int, high: int | None = None) -> None:
     value = getattr(settings, name)
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise ValueError(f"{name} must be an integer, got {value!r}")
-    if value < low or (high is not None and value > high):
-        bound = f">= {low}" if high is None else f"in [{low}, {high}]"
-        raise ValueError(f"{name} must be {bound}, got {value!r}")
-    object.__setattr__(settings, name, int(value))
+    # Counts are integers proper here: a whole float (5.0) is refused too.
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
+        raise ValueError(f"{name} must be an integer, got {describe(value)}")
+    object.__setattr__(settings, name, integer(value, name, low, high))
+
+
+def check_grid_size(n_t: int | None, n_x: int, n_y: int, n_theta: int) -> None:
+    """A ValueError unless the state grid (``n_t`` time points, None: one, until the
+    reference's period is known) has at most :data:`MAX_GRID_STATES` points."""
+    slices = n_x * n_y * n_theta
+    states = slices * (n_t if n_t is not None else 1)
+    if states > MAX_GRID_STATES:
+        product = f"{n_x} * {n_y} * {n_theta}"
+        product = product if n_t is None else f"{n_t} * {product}"
+        names = "n_x * n_y * n_theta" if n_t is None else "n_t * n_x * n_y * n_theta"
+        raise ValueError(
+            f"GPI state grid {names} = {product} = {states} states; at most {MAX_GRID_STATES}"
+        )
 
 
 def _check_choice(settings: GPISettings, name: str, choices: tuple[str, ...]) -> None:
@@ -338,6 +358,8 @@ def bind(problem: Problem, settings: GPISettings) -> tuple[Problem, GPISettings]
     n_t = settings.n_t if settings.n_t is not None else period
     if n_t % period != 0:
         raise ValueError(f"n_t must be a multiple of the reference period {period}, got {n_t}")
+    # A long periodic reference makes a long time axis: the grid's bound holds with it.
+    check_grid_size(n_t, settings.n_x, settings.n_y, settings.n_theta)
     costs = {
         name: getattr(settings, name)
         for name in ("Q", "R", "q", "gamma")

@@ -7,6 +7,7 @@ depends on the model alone (``simulate`` imports it, never the other way round).
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -51,41 +52,156 @@ class Episode(Protocol):
     def n_steps(self) -> int: ...
 
 
-METRIC_COLUMNS: dict[str, str] = {
-    "course_error_trans": "float64",
-    "course_error_rot": "float64",
-    "aligned_error_trans": "float64",
-    "aligned_error_rot": "float64",
-    "rms_pos_error": "float64",
-    "max_pos_error": "float64",
-    "discounted_cost": "float64",
-    "collision_steps": "int64",
-    "max_penetration": "float64",
-    "min_clearance": "float64",
-    "expected_collision_steps": "float64",
-    "outside_map_steps": "int64",
-    "impossible_state_steps": "int64",
-    "controls_outside_u": "int64",
-    "n_ok": "int64",
-    "n_fallback": "int64",
-    "n_failed": "int64",
-    "step_time_first": "float64",
-    "step_time_median": "float64",
-    "step_time_p95": "float64",
-    "step_time_max": "float64",
-    "step_time_mean": "float64",
-    "solve_time_median": "float64",
-    "solve_time_p95": "float64",
-    "solve_time_max": "float64",
-    "solver_reported_time_median": "float64",
-    "build_time_median": "float64",
-    "build_time_total": "float64",
-    "iterations_mean": "float64",
-    "iterations_max": "int64",
-    "setup_time": "float64",
-    "peak_memory_mb": "float64",
-    "noise_floor": "float64",
+@dataclass(frozen=True)
+class Column:
+    """One column of a table: its dtype, its unit and what it means.
+
+    ``unit`` is a physical unit ("m", "rad", "s", "m/s", "rad/s", "MB") or a word for
+    what is counted or held: "steps", "runs", "iterations", "1" (a number without a unit:
+    a ratio, a weight, a cost), "flag" (true or false), "label" (a name or key), "text".
+    """
+
+    dtype: str
+    unit: str
+    description: str
+
+
+def _time(what: str) -> str:
+    return f"{what}, in seconds (the report shows milliseconds)"
+
+
+METRICS: dict[str, Column] = {
+    "course_error_trans": Column(
+        "float64",
+        "m",
+        "sum over the steps of |p_{t+1} - r_t|, the position of x_{t+1} against the reference "
+        "of step t: the translational error the public course loop reports",
+    ),
+    "course_error_rot": Column(
+        "float64",
+        "rad",
+        "sum over the steps of |wrap(theta_{t+1} - alpha_t)|: the course loop's rotational error",
+    ),
+    "aligned_error_trans": Column(
+        "float64",
+        "m",
+        "sum over the steps of |p_{t+1} - r_{t+1}|, position and reference at the same time: "
+        "the tracking error",
+    ),
+    "aligned_error_rot": Column(
+        "float64", "rad", "sum over the steps of |wrap(theta_{t+1} - alpha_{t+1})|"
+    ),
+    "rms_pos_error": Column(
+        "float64", "m", "root mean square over the steps of |p_{t+1} - r_{t+1}|"
+    ),
+    "max_pos_error": Column("float64", "m", "largest |p_{t+1} - r_{t+1}| of the run"),
+    "discounted_cost": Column(
+        "float64",
+        "1",
+        "sum over the steps of gamma^t times the stage cost of (e_t, u_t) with the problem's "
+        "weights Q, q and R (docs/problem.md)",
+    ),
+    "collision_steps": Column(
+        "int64", "steps", "steps whose next state x_{t+1} lies inside an obstacle"
+    ),
+    "max_penetration": Column(
+        "float64", "m", "deepest reach of x_{t+1} into an obstacle (0 without a collision)"
+    ),
+    "min_clearance": Column(
+        "float64",
+        "m",
+        "smallest signed distance of x_{t+1} to an obstacle's edge (negative: inside)",
+    ),
+    "expected_collision_steps": Column(
+        "float64",
+        "steps",
+        "sum over the steps of the exact probability that the noise puts x_{t+1} inside an "
+        "obstacle given x_t and u_t (NaN where the position noise is not isotropic, 0 "
+        "without noise)",
+    ),
+    "outside_map_steps": Column("int64", "steps", "steps whose x_{t+1} lies outside the map"),
+    "impossible_state_steps": Column(
+        "int64",
+        "steps",
+        "steps whose current state x_t the controller flagged as impossible (inside an "
+        "obstacle or outside the map)",
+    ),
+    "controls_outside_u": Column(
+        "int64",
+        "steps",
+        "steps whose control the interface changed: clipped into U (the status is kept, "
+        "it is no fallback) or, non-finite or malformed, replaced by the safe control "
+        "(a failed step)",
+    ),
+    "n_ok": Column(
+        "int64",
+        "steps",
+        "steps with status ok: the solver's control applied (clipped where needed)",
+    ),
+    "n_fallback": Column(
+        "int64", "steps", "steps with status fallback: the solver failed, its previous plan applied"
+    ),
+    "n_failed": Column(
+        "int64",
+        "steps",
+        "steps with status failed: the safe control applied, because the step raised an "
+        "exception or returned a non-finite or malformed control",
+    ),
+    "exception_steps": Column(
+        "int64", "steps", "steps that raised an exception inside the controller, each a failed step"
+    ),
+    "step_time_first": Column(
+        "float64", "s", _time("wall time of the first (cold) step's whole step call")
+    ),
+    "step_time_median": Column("float64", "s", _time("median step time over every step")),
+    "step_time_p95": Column("float64", "s", _time("95th percentile of the step time")),
+    "step_time_max": Column("float64", "s", _time("largest step time")),
+    "step_time_mean": Column("float64", "s", _time("mean step time")),
+    "solve_time_median": Column(
+        "float64", "s", _time("median time inside the numerical solver per step")
+    ),
+    "solve_time_p95": Column("float64", "s", _time("95th percentile of the solve time")),
+    "solve_time_max": Column("float64", "s", _time("largest solve time")),
+    "solver_reported_time_median": Column(
+        "float64",
+        "s",
+        _time("median of the solver's own account of its time, on its own clock (NaN: none)"),
+    ),
+    "build_time_median": Column(
+        "float64", "s", _time("median time per step building or filling the problem")
+    ),
+    "build_time_total": Column("float64", "s", _time("build time summed over the steps")),
+    "iterations_mean": Column(
+        "float64",
+        "iterations",
+        "mean solver iterations per step, over the steps that report them (NaN: none does)",
+    ),
+    "iterations_max": Column(
+        "int64", "iterations", "most solver iterations of a step (-1: no step reports them)"
+    ),
+    "setup_time": Column(
+        "float64",
+        "s",
+        "the controller's one-off setup as it reported it (building an NLP, compiling, solving "
+        "or loading an MDP); 0 where it reports none",
+    ),
+    "peak_memory_mb": Column(
+        "float64",
+        "MB",
+        "peak memory of the one-off setup as the controller reported it, in 2^20 bytes; 0 "
+        "where it reports none",
+    ),
+    "noise_floor": Column(
+        "float64",
+        "m",
+        "aligned translational error the motion noise alone causes over this run's length "
+        "(docs/problem.md); 0 without noise",
+    ),
 }
+"""Every metric :func:`rollout_metrics` returns: dtype, unit and meaning. p_t is the
+position of x_t, r_t = (rx, ry, alpha) the reference at step t."""
+
+METRIC_COLUMNS: dict[str, str] = {name: column.dtype for name, column in METRICS.items()}
 """Every metric :func:`rollout_metrics` returns, with its dtype (the study schema)."""
 
 
@@ -95,7 +211,10 @@ def rollout_metrics(rollout: Episode) -> dict[str, float]:
     ``impossible_state_steps`` counts the steps whose current state the controller
     flagged (inside an obstacle or outside the map); ``solver_reported_time_median`` is
     the median of the solver's own reported times (NaN when it reports none), kept apart
-    from the measured spans. ``noise_floor`` is the floor for this run's own length.
+    from the measured spans. ``exception_steps`` counts the steps that raised inside the
+    controller and ``controls_outside_u`` those whose control was clipped or replaced
+    (a clipped control keeps its status: it is no fallback). ``noise_floor`` is the floor
+    for this run's own length.
     ``expected_collision_steps`` sums, over the steps, the exact probability that the
     plant's noise puts x_{t+1} inside an obstacle given x_t and u_t
     (:func:`mpc_zoo.risk.step_collision_probability`): the same expectation as
@@ -151,6 +270,7 @@ def rollout_metrics(rollout: Episode) -> dict[str, float]:
         "n_ok": int(sum(s == Status.OK for s in statuses)),
         "n_fallback": int(sum(s == Status.FALLBACK for s in statuses)),
         "n_failed": int(sum(s == Status.FAILED for s in statuses)),
+        "exception_steps": int(sum(bool(getattr(r, "exception", "")) for r in rollout.results)),
         "step_time_first": float(step_times[0]),
         "step_time_median": float(np.median(step_times)),
         "step_time_p95": float(np.percentile(step_times, 95)),

@@ -30,6 +30,7 @@ from mpc_zoo.references import (
     as_reference,
     steps_array,
 )
+from mpc_zoo.validation import MAX_EPISODE_STEPS, integer, real
 
 __all__ = [
     "CONTROL_DIM",
@@ -83,13 +84,23 @@ class Obstacle:
     def __post_init__(self) -> None:
         center = _as_tuple(self.center, 2, "obstacle.center")
         object.__setattr__(self, "center", center)
-        radius = float(self.radius)
-        if not math.isfinite(radius) or radius <= 0.0:
-            raise ValueError(f"obstacle.radius must be > 0, got {self.radius!r}")
+        radius = real(self.radius, "obstacle.radius", 0.0, low_open=True)
         object.__setattr__(self, "radius", radius)
 
 
+def _refuse_booleans(value: Any, name: str, what: str) -> None:
+    """A ValueError for ``True``/``False`` (or an array of them) where numbers belong:
+    numpy would read them as 1 and 0."""
+    try:
+        kind = np.asarray(value).dtype.kind
+    except (TypeError, ValueError):
+        return  # not array-like at all: the caller's conversion names it
+    if kind == "b":
+        raise ValueError(f"{name} must be {what}, got booleans {value!r}")
+
+
 def _as_tuple(value: Any, length: int, name: str) -> tuple[float, ...]:
+    _refuse_booleans(value, name, f"{length} numbers")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -102,6 +113,7 @@ def _as_tuple(value: Any, length: int, name: str) -> tuple[float, ...]:
 
 
 def _as_matrix(value: Any, n: int, name: str) -> tuple[tuple[float, ...], ...]:
+    _refuse_booleans(value, name, f"a {n}x{n} matrix")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -148,9 +160,7 @@ class Problem:
     reference: Reference = field(default_factory=Lissajous)
 
     def __post_init__(self) -> None:
-        dt = float(self.dt)
-        if not math.isfinite(dt) or dt <= 0.0:
-            raise ValueError(f"dt must be > 0, got {self.dt!r}")
+        dt = real(self.dt, "dt", 0.0, low_open=True)
         object.__setattr__(self, "dt", dt)
         sigma = _as_tuple(self.sigma, STATE_DIM, "sigma")
         if min(sigma) < 0.0:
@@ -184,19 +194,12 @@ class Problem:
                 obstacles.append(Obstacle(center, radius))
         object.__setattr__(self, "obstacles", tuple(obstacles))
         object.__setattr__(self, "x0", _as_tuple(self.x0, STATE_DIM, "x0"))
-        if int(self.n_steps) != self.n_steps or self.n_steps <= 0:
-            raise ValueError(f"n_steps must be a positive integer, got {self.n_steps!r}")
-        object.__setattr__(self, "n_steps", int(self.n_steps))
+        # A rollout keeps every step: the bound keeps a slip from exhausting the memory.
+        object.__setattr__(self, "n_steps", integer(self.n_steps, "n_steps", 1, MAX_EPISODE_STEPS))
         object.__setattr__(self, "Q", _as_matrix(self.Q, 2, "Q"))
         object.__setattr__(self, "R", _as_matrix(self.R, 2, "R"))
-        q = float(self.q)
-        if not math.isfinite(q) or q <= 0.0:
-            raise ValueError(f"q must be > 0, got {self.q!r}")
-        object.__setattr__(self, "q", q)
-        gamma = float(self.gamma)
-        if not 0.0 < gamma <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
-        object.__setattr__(self, "gamma", gamma)
+        object.__setattr__(self, "q", real(self.q, "q", 0.0, low_open=True))
+        object.__setattr__(self, "gamma", real(self.gamma, "gamma", 0.0, 1.0, low_open=True))
         object.__setattr__(self, "reference", _reference_field(self.reference, dt))
 
     # -- array views -----------------------------------------------------------------
@@ -236,6 +239,12 @@ class Problem:
     def safe_control(self) -> FloatArray:
         """The control used when a controller has nothing better: stand still."""
         return np.clip(np.zeros(CONTROL_DIM), self.u_lower, self.u_upper)
+
+    def obstacles_at_start(self) -> tuple[int, ...]:
+        """The indices of the obstacles whose interior holds the start position ``x0``
+        (the collision test of :func:`in_collision`: the boundary itself is free)."""
+        distances = obstacle_distances(self, self.x0_array)
+        return tuple(int(i) for i in np.flatnonzero(distances < 0.0))
 
     @cached_property
     def reference_period(self) -> int | None:

@@ -9,13 +9,38 @@ default preset is ``"tuned"``, except the peer toolkits', ``"tuned-sigma"``
 (``mpc_zoo.controllers.peers.common.PEER_DEFAULT_PRESET``): the CEC default has rows no
 peer writes. The cost weights behind ``seed`` and ``tuned`` are not
 repeated per family: they live once, here, in :data:`COST_WEIGHTS`.
+
+Which weights a controller plans with
+-------------------------------------
+Each cost weight (``Q``, ``R``, ``q``, ``gamma``) that a controller plans with is the
+first of these that sets it:
+
+1. an explicit setting: a keyword of ``controllers.make(name, Q=...)`` or of the
+   settings' ``replace``, a study's ``--set NAME:Q=...``, a sweep's ``--grid Q=...``;
+2. the preset (``tuned``, the default, sets ``Q``, ``R`` and ``q`` and leaves ``gamma``
+   to the problem; ``seed`` sets none of them);
+3. the problem (:class:`mpc_zoo.model.Problem`, which a scenario's ``[problem]`` table
+   fills).
+
+An explicit ``None`` (``--set NAME:Q=None``) takes the problem's value whatever the
+preset says. The problem's weights always define the evaluation cost (the ``cost``
+metric) of every run, whoever plans with which. A problem weight that differs from the
+course's while the preset replaces it is therefore ignored by the controller, and
+:func:`warn_ignored_weights` (called by ``controllers.make``) says so with an
+:class:`IgnoredWeightsWarning` naming the fields and how to make them count.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import inspect
+import warnings
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, fields, replace
 from typing import Any, TypeVar
+
+import numpy as np
+
+from mpc_zoo.model import Problem
 
 SettingsT = TypeVar("SettingsT")
 
@@ -53,7 +78,7 @@ COST_WEIGHTS: dict[str, CostWeights] = {
     # The seed report's values: the problem's Q = R = I, q = 1, gamma = 0.95, no terminal
     # cost.
     "seed": CostWeights(),
-    # Tuned (README, "Tuned weights"): position error weighs 200x the control effort, so
+    # Tuned (docs/presets.md): position error weighs 200x the control effort, so
     # the robot keeps pace with the reference instead of trading lag for speed cost; the
     # terminal weight stands in for the cost-to-go beyond a finite horizon. Chosen with
     # nlp-fatrop on held-out seeds 100-139 in both noise modes.
@@ -89,3 +114,78 @@ def resolve_preset(
             f"unknown {label} setting(s) {sorted(unknown)}; settings: {', '.join(sorted(known))}"
         )
     return replace(base, **overrides) if overrides else base  # type: ignore[type-var]
+
+
+WEIGHT_FIELDS: tuple[str, ...] = ("Q", "R", "q", "gamma")
+"""The cost weights that a problem and a family's settings both hold."""
+
+
+class IgnoredWeightsWarning(UserWarning):
+    """A problem's cost weight differs from the course's, and the controller plans with
+    its preset's value instead (see "Which weights a controller plans with")."""
+
+
+def ignored_problem_weights(
+    problem: Problem, settings: Any, explicit: Collection[str] = ()
+) -> tuple[str, ...]:
+    """The weights of ``problem`` that a controller with ``settings`` ignores because its
+    preset replaces them: those the problem sets away from the course's value, that the
+    settings replace by another value, and that were not set explicitly (an explicit
+    value is the user's own choice, not a silent one)."""
+    course = {f.name: f.default for f in fields(Problem)}
+    ignored = []
+    for name in WEIGHT_FIELDS:
+        own = getattr(problem, name)
+        planned = getattr(settings, name, None)
+        if name in explicit or planned is None or _same(own, course[name]):
+            continue
+        if not _same(planned, own):
+            ignored.append(name)
+    return tuple(ignored)
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Whether two weights (numbers or 2x2 matrices, as tuples or arrays) are equal."""
+    try:
+        return bool(np.array_equal(np.asarray(a, dtype=float), np.asarray(b, dtype=float)))
+    except (TypeError, ValueError):
+        return bool(a == b)
+
+
+def warn_ignored_weights(
+    controller: str,
+    problem: Problem | None,
+    settings: Any,
+    given: Mapping[str, Any] | None = None,
+    factory: Callable[..., Any] | None = None,
+) -> tuple[str, ...]:
+    """Warn (:class:`IgnoredWeightsWarning`) when ``controller``, built with the keyword
+    arguments ``given`` into ``settings``, ignores weights of ``problem``
+    (:func:`ignored_problem_weights`); the fields warned about. The preset the message
+    names is ``given``'s, else the default of ``factory``'s ``preset`` parameter."""
+    if problem is None or settings is None:
+        return ()
+    given = dict(given or {})
+    ignored = ignored_problem_weights(problem, settings, given)
+    if not ignored:
+        return ()
+    preset = given.get("preset")
+    if preset is None and factory is not None:
+        try:
+            parameter = inspect.signature(factory).parameters.get("preset")
+        except (TypeError, ValueError):  # a callable without a signature
+            parameter = None
+        preset = None if parameter is None else parameter.default
+    names = ", ".join(ignored)
+    source = f"its preset {preset!r}" if isinstance(preset, str) else "its preset"
+    nones = ", ".join(f"{name}=None" for name in ignored)
+    warnings.warn(
+        f"{controller} ignores the problem's {names}: {source} sets its own, and a "
+        "preset's weights come before the problem's (an explicit setting before both; "
+        "the problem's still define the evaluation cost). To plan with the problem's, "
+        f"pass {nones} (--set {controller}:{ignored[0]}=None); to keep the preset's and "
+        "silence this, pass them explicitly",
+        IgnoredWeightsWarning,
+        stacklevel=3,
+    )
+    return ignored

@@ -42,6 +42,9 @@ _PERIOD_TOLERANCE = 1e-9
 
 
 def _finite(value: Any, name: str) -> float:
+    # float() would read True as 1.0 and "2" as 2.0: neither is a number here.
+    if isinstance(value, bool | np.bool_ | str | bytes):
+        raise ValueError(f"reference.{name} must be a number, got {type(value).__name__} {value!r}")
     try:
         number = float(value)
     except (TypeError, ValueError) as exc:
@@ -110,6 +113,9 @@ class Reference:
     """The interface every reference kind implements."""
 
     kind: ClassVar[str]
+    required: ClassVar[dict[str, str]] = {}
+    """The fields without a default, each with what to give (for the message that says
+    it is missing)."""
 
     def evaluate(self, t: NDArray[np.integer[Any]], dt: float) -> FloatArray:
         """``(r_x, r_y, alpha)`` at integer steps ``t`` (any shape); shape ``t.shape + (3,)``."""
@@ -199,8 +205,10 @@ class Waypoints(Reference):
     """
 
     kind: ClassVar[str] = "waypoints"
+    required: ClassVar[dict[str, str]] = {"points": "the path's rows of [x, y]"}
 
-    points: tuple[tuple[float, float], ...] = ((-2.0, -1.0), (2.0, -1.0), (2.0, 1.0), (-2.0, 1.0))
+    # No default path: one taken silently would track a path the user never gave.
+    points: tuple[tuple[float, float], ...]
     speed: float = 0.4
     closed: bool = True
 
@@ -295,14 +303,25 @@ class Samples(Reference):
     """
 
     kind: ClassVar[str] = "samples"
+    required: ClassVar[dict[str, str]] = {
+        "points": "rows of [x, y] or [x, y, heading], one per step"
+    }
 
-    points: tuple[tuple[float, ...], ...] = ()
+    points: tuple[tuple[float, ...], ...]
     periodic: bool = False
 
     def __post_init__(self) -> None:
         points = _table(self.points, "points", (2, 3))
         if len(points) < 2:
             raise ValueError(f"reference.points must hold at least 2 samples, got {len(points)}")
+        # Without a heading column the heading is the direction of motion, which a table
+        # that never moves does not have: refused here, not at the first step.
+        arr = np.asarray(points)
+        if arr.shape[1] == 2 and np.all(arr == arr[0]):
+            raise ValueError(
+                f"reference.points are all one point {points[0]}; give a heading column "
+                "(rows of [x, y, heading])"
+            )
         object.__setattr__(self, "points", points)
         object.__setattr__(self, "periodic", _flag(self.periodic, "periodic"))
 
@@ -357,6 +376,9 @@ def reference_from_dict(data: Mapping[str, Any]) -> Reference:
         raise ValueError(
             f"unknown reference field(s) {unknown} for kind {kind!r}; fields: {sorted(known)}"
         )
+    for name, what in cls.required.items():
+        if name not in values:
+            raise ValueError(f"reference.{name} is required for kind {kind!r}: give {what}")
     return cls(**values)
 
 

@@ -81,9 +81,15 @@ class Rollout:
     def to_frame(self) -> pd.DataFrame:
         """One row per step ``t``: the state x_t, the control u_t, what the controller said.
 
-        ``state_flag`` is the controller's verdict on x_t ("" when possible, else
-        "in_obstacle" or "outside_map"); ``solver_reported_time`` is the solver's own
-        account of its time, on its own clock (NaN where it reports none).
+        Row t holds what step t saw and what it led to: ``x``, ``y``, ``theta`` are x_t
+        and ``ref_x``, ``ref_y``, ``ref_theta`` are r_t, while ``next_*`` are x_{t+1} and
+        ``pos_error``, ``rot_error`` and ``clearance`` are measured at x_{t+1}, the errors
+        against r_{t+1} (the aligned error). Times are in seconds. ``state_flag`` is the
+        controller's verdict on x_t ("" when possible, else "in_obstacle" or
+        "outside_map"); ``solver_reported_time`` is the solver's own account of its time,
+        on its own clock (NaN where it reports none); ``exception`` is the exception the
+        step raised ("Type: message (at file:line)", "" when none).
+        ``docs/columns.md`` gives every column's unit and meaning.
         """
         import pandas as pd
 
@@ -124,6 +130,7 @@ class Rollout:
                     [getattr(r, "solver_reported_time", np.nan) for r in self.results],
                     dtype=np.float64,
                 ),
+                "exception": [getattr(r, "exception", "") for r in self.results],
             }
         )
         return frame
@@ -143,8 +150,10 @@ def simulate(
 ) -> Rollout:
     """Run one episode of ``controller`` and return the :class:`Rollout`.
 
-    The controller is reset first. Exceptions it raises (bad settings, a broken
-    controller) propagate: a study turns them into a failed row.
+    The controller is reset first. An exception raised inside a step is that step's
+    ``failed`` status (:meth:`~mpc_zoo.controllers.base.Controller.step`); the others
+    (bad settings, a :class:`~mpc_zoo.controllers.base.ControllerError`) propagate: a
+    study turns them into a failed row.
     """
     problem = problem if problem is not None else controller.problem
     n = problem.n_steps if n_steps is None else int(n_steps)

@@ -21,6 +21,7 @@ from typing import Any, NoReturn
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
+from mpc_zoo.validation import MAX_EPISODE_STEPS, MAX_EPISODES
 from studies.runner import (
     DASK_INSTALL_HINT,
     DEFAULT_OUT_ROOT,
@@ -41,6 +42,7 @@ from studies.runner import (
     takes_preset,
 )
 from studies.runner.folder import OLD_SUFFIX, PARTIAL_SUFFIX
+from studies.runner.summary import raised_steps_line
 
 DEFAULT_RUN_TIMEOUT_S = 1800.0
 
@@ -66,9 +68,15 @@ def parse_seeds(text: str) -> list[int]:
             lo, hi = _seed(lo_text), _seed(hi_text)
             if hi < lo:
                 raise ValueError(f"the range {lo}-{hi} is reversed (did you mean {hi}-{lo}?)")
+            # Checked before the list is made: a slip such as 0-1000000000 would fill
+            # the memory first.
+            if len(seeds) + hi - lo + 1 > MAX_EPISODES:
+                raise ValueError(f"at most {MAX_EPISODES} seeds, got {len(seeds) + hi - lo + 1}")
             seeds.extend(range(lo, hi + 1))
         else:
             seeds.append(_seed(part))
+    if len(seeds) > MAX_EPISODES:
+        raise ValueError(f"at most {MAX_EPISODES} seeds, got {len(seeds)}")
     return seeds
 
 
@@ -80,12 +88,18 @@ def seeds_from_arg(text: str) -> list[int]:
         raise UsageError(f"--seeds {text}: {exc}") from None
 
 
+_NON_FINITE = frozenset({"nan", "inf", "infinity"})
+
+
 def parse_value(text: str) -> Any:
     """A command-line setting's value: a Python literal (``10``, ``0.5``, ``[1, 2]``,
-    ``True``) where it reads as one, else the text itself (``osqp``)."""
+    ``True``) where it reads as one, ``nan`` and ``inf`` (any case and sign) as floats,
+    so that the setting's own check names them, else the text itself (``osqp``)."""
     try:
         return ast.literal_eval(text)
     except (ValueError, SyntaxError):
+        if text.strip().lower().lstrip("+-") in _NON_FINITE:
+            return float(text)
         return text
 
 
@@ -118,12 +132,16 @@ def parse_controller_settings(
     return settings
 
 
-def split_names(values: Sequence[str] | None) -> list[str] | None:
-    """``--controllers a b,c`` to ``["a", "b", "c"]``; ``None`` when none was given."""
+def split_names(values: Sequence[str] | None, option: str = "--controllers") -> list[str] | None:
+    """``--controllers a b,c`` to ``["a", "b", "c"]``; ``None`` when the option was not
+    given. Given but naming nothing (``--controllers ""``) is a :class:`UsageError`: an
+    empty selection must not read as "every controller"."""
     if values is None:
         return None
     names = [n.strip() for value in values for n in value.split(",") if n.strip()]
-    return names or None
+    if not names:
+        raise UsageError(f"{option}: empty list")
+    return names
 
 
 def check_controllers(names: Sequence[str]) -> None:
@@ -132,8 +150,11 @@ def check_controllers(names: Sequence[str]) -> None:
     installed = controllers.available(include_benchmark=True)
     unknown = [n for n in names if n not in known]
     if unknown:
+        failures = controllers.plugin_failures()
+        broken = f"; plugin(s) that failed to load: {', '.join(failures)}" if failures else ""
         raise UsageError(
             f"unknown controller(s): {', '.join(unknown)}; available: {', '.join(installed)}"
+            f"{broken} (a controller of your own: --plugin MODULE)"
         )
     missing = [n for n in names if n not in installed]
     if missing:
@@ -142,6 +163,33 @@ def check_controllers(names: Sequence[str]) -> None:
             for n in missing
         ]
         raise UsageError(f"controller(s) not installed here: {'; '.join(hints)}")
+
+
+def add_plugin_argument(parser: argparse.ArgumentParser) -> None:
+    """``--plugin MODULE`` (repeatable), the same on every study that runs controllers."""
+    parser.add_argument(
+        "--plugin",
+        action="append",
+        default=[],
+        metavar="MODULE",
+        help="import MODULE first: a module of yours that registers controllers with "
+        "mpc_zoo.controllers.register (its folder on PYTHONPATH); repeat for several",
+    )
+
+
+def load_plugins(modules: Sequence[str]) -> tuple[str, ...]:
+    """Import each ``--plugin`` module (registering its controllers); the modules, in
+    order and once each, for the study's config. One that cannot be imported is a
+    :class:`UsageError` naming it."""
+    loaded: list[str] = []
+    for module in modules:
+        module = module.strip()
+        try:
+            controllers.load_plugin(module)
+        except controllers.PluginError as exc:
+            raise UsageError(f"--plugin {module}: {exc.reason}") from None
+        loaded.append(module)
+    return tuple(dict.fromkeys(loaded))
 
 
 def resolve_executor(executor: str, jobs: int) -> str:
@@ -162,6 +210,8 @@ def check_numbers(args: argparse.Namespace) -> None:
     steps = getattr(args, "steps", None)
     if steps is not None and steps < 1:
         raise UsageError(f"--steps must be a positive number of steps, got {steps}")
+    if steps is not None and steps > MAX_EPISODE_STEPS:
+        raise UsageError(f"--steps must be at most {MAX_EPISODE_STEPS}, got {steps}")
     timeout = getattr(args, "run_timeout", None)
     if timeout is not None and not timeout > 0:
         raise UsageError(f"--run-timeout must be > 0 seconds, got {timeout:g}")
@@ -222,10 +272,12 @@ class _StderrHandler(logging.Handler):
 
 
 def configure_logging() -> None:
-    """The runner's warnings (damaged files on resume) as one ``warning:`` line each."""
-    logger = logging.getLogger("studies.runner")
-    if not any(isinstance(h, _StderrHandler) for h in logger.handlers):
-        logger.addHandler(_StderrHandler(logging.WARNING))
+    """The runner's warnings (damaged files on resume) and the registry's (a plugin that
+    failed to load) as one ``warning:`` line each."""
+    for name in ("studies.runner", "mpc_zoo.controllers"):
+        logger = logging.getLogger(name)
+        if not any(isinstance(h, _StderrHandler) for h in logger.handlers):
+            logger.addHandler(_StderrHandler(logging.WARNING))
 
 
 def add_folder_arguments(parser: argparse.ArgumentParser, default_name: str) -> None:
@@ -325,7 +377,11 @@ def preset_receivers(names: Sequence[str], preset: str | None) -> list[str]:
 
 
 def failure_verdict(runs: pd.DataFrame) -> int:
-    """Print what failed; the exit status: 1 when every run failed, else 0."""
+    """Print what failed (runs, and steps that raised inside an otherwise successful run);
+    the exit status: 1 when every run failed, else 0."""
+    raised = raised_steps_line(runs)
+    if raised:
+        print(raised, file=sys.stderr)
     failed = runs[runs["status"] == RUN_FAILED]
     if failed.empty:
         return 0

@@ -44,12 +44,14 @@ from studies.cli import (
     UsageError,
     add_execution_arguments,
     add_folder_arguments,
+    add_plugin_argument,
     check_before_running,
     check_controllers,
     check_name,
     configure_logging,
     failure_verdict,
     interrupted,
+    load_plugins,
     open_folder,
     parse_controller_settings,
     parse_value,
@@ -69,6 +71,7 @@ from studies.runner import (
     scenario,
     study_tasks,
 )
+from studies.runner.carry import CarrySourceError, check_source
 
 STUDY_KIND = "safety"
 DEFAULT_CONTROLLERS = ("nlp-ipopt", "nlp-fatrop", "rti-osqp", "ltv-osqp")
@@ -175,6 +178,7 @@ def part_title(label: str) -> str:
 def build_study(args: argparse.Namespace) -> SafetyStudy:
     """The study the arguments describe, every part checked; a :class:`UsageError` for
     any mistake."""
+    plugins = load_plugins(args.plugin)  # first: they register the names checked next
     names = split_names(args.controllers) or list(DEFAULT_CONTROLLERS)
     check_controllers(names)
     if args.episodes < 1:
@@ -231,6 +235,7 @@ def build_study(args: argparse.Namespace) -> SafetyStudy:
                         write_steps=False,
                         run_timeout_s=args.run_timeout,
                         dask_scheduler=args.dask_scheduler,
+                        plugins=plugins,
                     )
                 )
             except ValueError as exc:
@@ -316,9 +321,14 @@ def safety_summary(
 def reused_runs(study: SafetyStudy, folders: Sequence[Path]) -> dict[str, pd.DataFrame]:
     """Per part, the runs of the earlier study folders ``folders`` this study would make,
     each controller's first one rerun and checked (:mod:`studies.runner.carry`)."""
+    names = [part.name for part in study.parts]
     for folder in folders:
         if not folder.is_dir():
             raise UsageError(f"--reuse {folder}: not a folder")
+        try:
+            check_source(folder, STUDY_KIND, names)
+        except CarrySourceError as exc:
+            raise UsageError(str(exc)) from None
     carried: dict[str, pd.DataFrame] = {}
     for part in study.parts:
         sources = [f / part.name for f in folders if (f / part.name).is_dir()]
@@ -332,6 +342,12 @@ def reused_runs(study: SafetyStudy, folders: Sequence[Path]) -> dict[str, pd.Dat
             raise UsageError(str(exc)) from None
         if not table.empty:
             carried[part.name] = table
+    if folders and not carried:  # a safety study, but none of its runs is one of these
+        print(
+            f"note: --reuse {', '.join(map(str, folders))}: no stored run is a run of this "
+            "study (other controllers, seeds, settings or length); nothing carried",
+            file=sys.stderr,
+        )
     return carried
 
 
@@ -347,6 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help=f"controllers (default: {' '.join(DEFAULT_CONTROLLERS)})",
     )
+    add_plugin_argument(parser)
     parser.add_argument(
         "--episodes", type=int, default=DEFAULT_EPISODES, help="episodes per controller and part"
     )

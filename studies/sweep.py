@@ -25,7 +25,9 @@ column per swept setting, appended as runs finish), ``summary.csv`` and the figu
 published only when the sweep has finished; ``--resume`` runs only the missing runs, and
 a folder holding another study is refused unless ``--force``. The executors are the
 shootout's (serial, process, dask; ``--dask-scheduler tcp://host:port`` for an existing
-cluster). Exit codes: 0 done, 1 every run failed, 2 bad arguments, 130 interrupted.
+cluster). ``--plugin MODULE`` imports a module of one's own that registers controllers,
+as on every study. Each controller has its colour of the shootout's figures. Exit codes:
+0 done, 1 every run failed, 2 bad arguments, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ from studies.cli import (
     UsageError,
     add_execution_arguments,
     add_folder_arguments,
+    add_plugin_argument,
     add_scenario_argument,
     check_before_running,
     check_controllers,
@@ -58,6 +61,7 @@ from studies.cli import (
     configure_logging,
     failure_verdict,
     interrupted,
+    load_plugins,
     open_folder,
     parse_controller_settings,
     parse_value,
@@ -182,6 +186,7 @@ def sweep_tasks(
                     n_steps=config.n_steps,
                     tags=tags,
                     with_steps=False,
+                    plugins=config.plugins,
                 )
                 for seed in config.seeds
             )
@@ -192,15 +197,42 @@ def sweep_summary(runs: pd.DataFrame, grid: Mapping[str, Sequence[Any]]) -> pd.D
     return summarise(runs, by=["controller", *grid])
 
 
+def _value_key(value: Any, dtype: str) -> Any:
+    """A swept value as its run-table cell compares: numbers as floats, the rest as the
+    text the column holds (a list such as a weight matrix is stored as its repr)."""
+    cell = _cell(value, dtype)
+    return float(cell) if dtype in ("int64", "float64") else str(cell)
+
+
+def grid_positions(values: Sequence[Any], cells: Sequence[Any]) -> list[int]:
+    """The place in the grid ``values`` of each run-table cell of ``cells``; a cell the
+    grid does not hold (a hand-edited table) goes after them, in order of appearance."""
+    dtype = column_dtype(values)
+    places = {_value_key(v, dtype): i for i, v in enumerate(values)}
+    positions = []
+    for cell in cells:
+        key = float(cell) if dtype in ("int64", "float64") else str(cell)
+        positions.append(places.setdefault(key, len(places)))
+    return positions
+
+
+def line_markers(name: str) -> list[str]:
+    """Markers for the lines of one controller: its own first (the shootout's), then
+    the other shapes, one per combination of the other swept settings."""
+    own = plots.controller_style(name).marker
+    return [own, *(m for m in plots.MARKER_SHAPES if m != own)]
+
+
 def plot_sweep(
     summary: pd.DataFrame, grid: Mapping[str, Sequence[Any]], out_dir: Path, stem: str
 ) -> list[Path]:
     """Per swept setting: aligned error (mean +/- std over seeds) and median step time.
 
-    One line per controller and combination of the other swept settings."""
+    One line per controller and combination of the other swept settings: each
+    controller in its colour of every other figure (:func:`studies.plots.controller_style`),
+    the combinations of one controller told apart by their markers."""
     table = summary.reset_index()
     keys = list(grid)
-    names = list(dict.fromkeys(table["controller"]))
     with plt_context():
         import matplotlib.pyplot as plt
         from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
@@ -208,47 +240,43 @@ def plot_sweep(
         fig, axes = plt.subplots(2, len(keys), figsize=(4.2 * len(keys), 6.0), squeeze=False)
         for column, key in enumerate(keys):
             values = list(grid[key])
-            numeric = all(isinstance(v, int | float) and not isinstance(v, bool) for v in values)
+            numeric = column_dtype(values) in ("int64", "float64")
             others = [k for k in keys if k != key]
-            groups = table.groupby(["controller", *others], sort=False) if others else None
-            iterator = groups if groups is not None else table.groupby("controller", sort=False)
-            cmap = plt.get_cmap("tab10")
-            for index, (group_key, group) in enumerate(iterator):
+            lines_of: dict[str, int] = {}
+            for group_key, group in table.groupby(["controller", *others], sort=False):
                 group_key = group_key if isinstance(group_key, tuple) else (group_key,)
+                name = str(group_key[0])
+                line = lines_of.get(name, 0)
+                lines_of[name] = line + 1
                 if group["aligned_error_trans_mean"].isna().all():
                     continue  # every run of this line failed: the summary CSV says why
-                label = group_key[0] + "".join(
+                label = name + "".join(
                     f", {k}={v}" for k, v in zip(others, group_key[1:], strict=True)
                 )
-                order = [values.index(v) for v in group[key]]
-                group = group.assign(_pos=order).sort_values("_pos")
+                group = group.assign(_pos=grid_positions(values, list(group[key])))
+                group = group.sort_values("_pos")
                 x = group[key].to_numpy(dtype=float) if numeric else group["_pos"].to_numpy()
-                color = cmap(index % cmap.N)
-                marker = "os^Dv<>"[names.index(group_key[0]) % 7]
+                style = plots.controller_style(name)
+                markers = line_markers(name)
+                drawn = {
+                    **style.marker_kwargs(4.0),
+                    "marker": markers[line % len(markers)],
+                    "label": label,
+                }
                 axes[0, column].errorbar(
                     x,
                     group["aligned_error_trans_mean"],
                     yerr=group["aligned_error_trans_std"],
-                    marker=marker,
-                    ms=4,
                     capsize=3,
-                    color=color,
-                    label=label,
+                    **drawn,
                 )
-                axes[1, column].plot(
-                    x,
-                    group["step_time_median"] * 1e3,
-                    marker=marker,
-                    ms=4,
-                    color=color,
-                    label=label,
-                )
+                axes[1, column].plot(x, group["step_time_median"] * 1e3, **drawn)
                 solve = group["solve_time_median"].to_numpy(dtype=float) * 1e3
                 if np.any(solve > plots.TIME_FLOOR_S * 1e3):
-                    axes[1, column].plot(x, solve, ls=":", marker=marker, ms=3, color=color)
+                    axes[1, column].plot(x, solve, **{**drawn, "ls": ":", "ms": 3.0, "label": None})
             for row in range(2):
                 ax = axes[row, column]
-                ax.set_xlabel(axis_label(key))
+                ax.set_xlabel(plots.setting_label(key))
                 if not numeric:
                     ax.set_xticks(range(len(values)), [str(v) for v in values])
             axes[0, column].set_ylabel("aligned position error, sum [m]")
@@ -264,25 +292,6 @@ def plot_sweep(
             axes[0, column].legend(fontsize=7)
         fig.tight_layout()
         return plots.save(fig, out_dir, stem)
-
-
-SETTING_UNITS: dict[str, str] = {
-    "horizon": "steps",
-    "noise_scale": "x the course's sigma",
-    "margin": "m",
-    "map_margin": "m",
-    "margin_sigmas": "sigma",
-    "margin_growth_steps": "steps",
-    "gamma": "1",
-    "terminal_weight": "1",
-    "q": "1",
-}
-"""The unit of a swept setting on the figure's axis (a setting not listed shows none)."""
-
-
-def axis_label(key: str) -> str:
-    unit = SETTING_UNITS.get(key)
-    return f"{key} [{unit}]" if unit else key
 
 
 def plt_context() -> Any:
@@ -304,6 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--controllers", nargs="+", required=True, metavar="NAME", help="controllers to sweep"
     )
+    add_plugin_argument(parser)
     parser.add_argument(
         "--grid",
         action="append",
@@ -335,6 +345,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         check_numbers(args)
+        plugins = load_plugins(args.plugin)  # first: they register the names checked next
         names = split_names(args.controllers) or []
         check_controllers(names)
         grid = parse_grid(args.grid)
@@ -360,6 +371,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             write_steps=False,
             run_timeout_s=args.run_timeout,
             dask_scheduler=args.dask_scheduler,
+            plugins=plugins,
         )
         tasks, tag_schema = sweep_tasks(config, grid)
         check_before_running(config, tasks)

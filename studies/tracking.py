@@ -6,6 +6,7 @@ zero steps inside an obstacle") comes from here::
     python -m studies.tracking nlp-ipopt rti-osqp --seeds 0-19
     python -m studies.tracking gpi-lookahead --seeds 0-19 --set preset=fine
     python -m studies.tracking rti-osqp --scenario my_scenario.toml
+    python -m studies.tracking my-controller --plugin my_controllers   # one of your own
 
 It prints a table and keeps none: nothing is written, so there is nothing to resume.
 Exit codes: 0 done, 1 every run failed, 2 bad arguments, 130 interrupted.
@@ -23,11 +24,13 @@ from mpc_zoo.simulate import NOISE_MODES
 from studies.cli import (
     StudyArgumentParser,
     UsageError,
+    add_plugin_argument,
     add_scenario_argument,
     check_before_running,
     check_controllers,
     failure_verdict,
     interrupted,
+    load_plugins,
     parse_settings,
     resolve_executor,
     seeds_from_arg,
@@ -75,9 +78,11 @@ def tracking_config(
     settings: dict[str, Any] | None = None,
     jobs: int = 1,
     scenario: str = "course",
+    plugins: tuple[str, ...] = (),
 ) -> StudyConfig:
     """The study a tracking check runs: every controller with the same ``settings``; it
-    keeps no tables (``write_steps`` off, and no store)."""
+    keeps no tables (``write_steps`` off, and no store). ``plugins``: modules that
+    register controllers (``--plugin``), imported here and by every worker."""
     return StudyConfig(
         controllers=tuple(names),
         seeds=tuple(seeds),
@@ -89,6 +94,7 @@ def tracking_config(
         name="tracking",
         kind="tracking",
         write_steps=False,
+        plugins=plugins,
     )
 
 
@@ -111,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         epilog="Exit codes: 0 done, 1 every run failed, 2 bad arguments, 130 interrupted.",
     )
     parser.add_argument("controllers", nargs="+")
+    add_plugin_argument(parser)
     parser.add_argument("--seeds", default="0-19")
     parser.add_argument("--noise", default="crn", choices=NOISE_MODES)
     add_scenario_argument(parser)
@@ -120,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=1)
     args = parser.parse_args(argv)
     try:
-        names = split_names(args.controllers) or []
+        plugins = load_plugins(args.plugin)  # first: they register the names checked next
+        names = split_names(args.controllers, option="controllers") or []
         check_controllers(names)
         seeds = seeds_from_arg(args.seeds)
         try:
@@ -129,7 +137,9 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(str(exc)) from None
         resolve_executor("auto", args.jobs)
         try:
-            config = tracking_config(names, seeds, args.noise, settings, args.jobs, args.scenario)
+            config = tracking_config(
+                names, seeds, args.noise, settings, args.jobs, args.scenario, plugins
+            )
         except (ScenarioError, ValueError) as exc:
             raise UsageError(str(exc)) from None
         check_before_running(config, study_tasks(config), writes=False)

@@ -113,7 +113,7 @@ def failing() -> Iterator[str]:
         (
             "solver_shootout",
             ["--controllers", "rti-osqp", "--set", "rti-osqp:horizon=0"],
-            "horizon must be a positive integer, got 0",
+            "horizon must be an integer in [1, 200], got 0",
         ),
         (
             "solver_shootout",

@@ -22,7 +22,8 @@ distributed = pytest.importorskip("distributed")
 dask = pytest.importorskip("dask")
 
 BASE = {"seeds": (0, 1, 2), "n_steps": 20}
-DETERMINISTIC = [c for c in RUN_SCHEMA if "time" not in c and c != "attempts"]
+# attempts, cold and the times say how a run went on its machine, not what it computed
+DETERMINISTIC = [c for c in RUN_SCHEMA if "time" not in c and c not in ("attempts", "cold")]
 
 
 @pytest.fixture(scope="module")

@@ -256,3 +256,42 @@ def test_reuse_of_a_missing_folder_is_one_line(
         _baseline_study(tmp_path, "x", 2, "--reuse", str(tmp_path / "nosuch"))
     assert exit_info.value.code == 2
     assert "--reuse" in capsys.readouterr().err and not list(tmp_path.rglob("*.csv"))
+
+
+def test_reuse_of_a_folder_that_is_not_a_safety_study_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from studies import solver_shootout
+
+    tiny = ["--controllers", "baseline-p", "--seeds", "0", "--steps", "5", "--jobs", "1"]
+    assert solver_shootout.main([*tiny, "--no-plots", "--out", str(tmp_path)]) == 0
+    shootout = tmp_path / "solver_shootout-course"
+    capsys.readouterr()
+    error = _refused_reuse(tmp_path, shootout, capsys)
+    assert f"--reuse {shootout}: not a safety study; it holds a solver_shootout study" in error
+    assert "baseline-p" in error
+    # a part folder of a safety study (a run table, no manifest) points to its study
+    assert _baseline_study(tmp_path, "small", 1) == 0
+    capsys.readouterr()
+    error = _refused_reuse(tmp_path, tmp_path / "small" / "course-course-noise", capsys)
+    assert (
+        "a part of a study" in error and f"give the study's folder, {tmp_path / 'small'}" in error
+    )
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert "it holds nothing (an empty folder)" in _refused_reuse(tmp_path, empty, capsys)
+    # a safety study none of whose parts this one has
+    assert _baseline_study(tmp_path, "crn", 1, "--noise", "crn") == 0
+    capsys.readouterr()
+    error = _refused_reuse(tmp_path, tmp_path / "crn", capsys)
+    assert "part(s) course-crn-noise, none of this study's (course-course-noise)" in error
+    assert not list((tmp_path / "refused").rglob("*.csv"))  # nothing run, nothing written
+    # the right study but none of its runs (other seeds): it runs, and says so in a line
+    assert (
+        _baseline_study(
+            tmp_path, "later", 1, "--first-seed", "90", "--reuse", str(tmp_path / "small")
+        )
+        == 0
+    )
+    err = capsys.readouterr().err
+    assert "no stored run is a run of this study" in err and "nothing carried" in err

@@ -149,7 +149,8 @@ def test_process_pool_matches_serial_and_survives_a_killed_worker(
     )
     runs = run_study(config, store=RunStore(tmp_path / "crash")).runs
     assert len(runs) == 6  # nothing lost
-    deterministic = [c for c in RUN_SCHEMA if "time" not in c and c != "attempts"]
+    # attempts, cold and the times say how a run went on its machine, not what it computed
+    deterministic = [c for c in RUN_SCHEMA if "time" not in c and c not in ("attempts", "cold")]
     pd.testing.assert_frame_equal(
         runs[runs["controller"] == "baseline-p"][deterministic].reset_index(drop=True),
         serial[deterministic],
@@ -248,7 +249,7 @@ def test_cli_writes_tables_report_and_plots(tmp_path: Path) -> None:
     assert len(runs) == 2
     manifest = json.loads((study / "manifest.json").read_text())
     assert manifest["study"]["controllers"] == ["baseline-p"]
-    assert manifest["study"]["seeds"] == [0, 1] and manifest["study"]["n_steps"] == 20
+    assert manifest["study"]["seeds"] == "0-1" and manifest["study"]["n_steps"] == 20
 
 
 def test_cli_resume_completes_an_interrupted_study(

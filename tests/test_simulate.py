@@ -85,9 +85,12 @@ def test_nan_control_is_replaced_and_flagged():
 def test_out_of_bounds_control_is_clipped_and_flagged():
     r = _Wild().step(0, Problem().x0)
     np.testing.assert_array_equal(r.control, [1.0, -1.0])
-    assert r.clipped and r.status == Status.FALLBACK
+    # clipping is counted apart: the solver's control, clipped, is no fallback
+    assert r.clipped and r.status == Status.OK
     rollout = simulate(_Wild(), n_steps=5)
-    assert rollout.metrics()["controls_outside_u"] == 5
+    metrics = rollout.metrics()
+    assert metrics["controls_outside_u"] == 5
+    assert metrics["n_ok"] == 5 and metrics["n_fallback"] == 0
 
 
 def test_crashing_step_becomes_failed_not_exception():

@@ -5,11 +5,13 @@ from __future__ import annotations
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 import pytest
 
-from studies import sweep
+import mpc_zoo.controllers as controllers
+from studies import plots, sweep
 from studies.runner import RunStore, check_schema, run_schema
 
 
@@ -110,3 +112,80 @@ def test_help_documents_the_grid() -> None:
     )
     assert done.returncode == 0
     assert "--grid" in done.stdout and "noise_scale" in done.stdout and "dask" in done.stdout
+
+
+def test_a_sweep_over_weight_matrices_finishes_and_plots(tmp_path: Path) -> None:
+    """The form ``--help`` shows: list-valued settings are text cells in the table, and
+    the figure places them by the grid's order."""
+    if "rti-osqp" not in controllers.available():
+        pytest.skip("rti-osqp is not installed here")
+    argv = ["--controllers", "rti-osqp", "--grid", "Q=[[1,0],[0,1]],[[10,0],[0,10]]"]
+    argv += ["--seeds", "0", "--steps", "20", "--jobs", "1", "--out", str(tmp_path)]
+    assert sweep.main(argv) == 0
+    study = tmp_path / "sweep-rti-osqp_Q-course"
+    assert not list(tmp_path.glob("*.partial"))  # published
+    summary = pd.read_csv(study / "summary.csv")
+    assert list(summary["Q"]) == ["[[1, 0], [0, 1]]", "[[10, 0], [0, 10]]"]
+    assert summary["aligned_error_trans_mean"].nunique() == 2  # the weights reach the QP
+    for suffix in ("png", "pdf"):
+        assert (study / f"sweep.{suffix}").stat().st_size > 1000
+    assert sweep.main([*argv, "--resume"]) == 0  # plotted again from the table read back
+
+
+def test_grid_positions_match_cells_as_the_table_holds_them() -> None:
+    matrices = [[[1, 0], [0, 1]], [[10, 0], [0, 10]]]
+    assert sweep.grid_positions(matrices, ["[[10, 0], [0, 10]]", "[[1, 0], [0, 1]]"]) == [1, 0]
+    assert sweep.grid_positions([5, 10], [10.0, 5]) == [1, 0]  # ints read back as floats
+    assert sweep.grid_positions([True, False], ["False", "True"]) == [1, 0]
+    assert sweep.grid_positions(["seed", "tuned"], ["tuned", "edited"]) == [1, 2]
+
+
+def test_the_sweep_draws_each_controller_in_its_shootout_colour(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_hex
+
+    figures: list[Any] = []
+
+    def keep(fig: Any, out_dir: Path, stem: str, *_: Any, **__: Any) -> list[Path]:
+        figures.append(fig)
+        return [out_dir / f"{stem}.png"]
+
+    monkeypatch.setattr(plots, "save", keep)
+    names = ["rti-osqp", "baseline-p"]  # not in registry order: the colour must not care
+    grid: dict[str, list[Any]] = {"horizon": [5, 10], "preset": ["seed", "tuned"]}
+    rows = [
+        {
+            "controller": name,
+            "horizon": horizon,
+            "preset": preset,
+            "aligned_error_trans_mean": 3.0 + horizon / 10,
+            "aligned_error_trans_std": 0.1,
+            "step_time_median": 1e-3,
+            "solve_time_median": 5e-4,
+        }
+        for name in names
+        for horizon in grid["horizon"]
+        for preset in grid["preset"]
+    ]
+    summary = pd.DataFrame(rows).set_index(["controller", "horizon", "preset"])
+    sweep.plot_sweep(summary, grid, tmp_path, "sweep")
+    (fig,) = figures
+    try:
+        expected = {name: plots.controller_style(name).color for name in names}
+        seen: dict[str, set[str]] = {}
+        for ax in fig.axes:
+            for line in ax.get_lines():
+                assert to_hex(line.get_color()) in expected.values()
+                label = str(line.get_label())
+                if not label.startswith("_"):
+                    name = label.split(",")[0]
+                    assert to_hex(line.get_color()) == expected[name], label
+                    seen.setdefault(name, set()).add(str(line.get_marker()))
+        assert set(seen) == set(names)
+        # one controller's lines for the other setting's values differ in their markers
+        assert all(len(markers) == 2 for markers in seen.values())
+        assert plots.controller_style("rti-osqp").marker in seen["rti-osqp"]
+    finally:
+        plt.close(fig)

@@ -16,11 +16,15 @@ from mpc_zoo.controllers.base import (
 )
 from mpc_zoo.controllers.catalog import register_builtin
 from mpc_zoo.controllers.registry import (
+    ENTRY_POINT_GROUP,
     ControllerNotAvailable,
     ControllerSpec,
+    PluginError,
     UnknownControllerError,
     available,
+    load_plugin,
     make,
+    plugin_failures,
     register,
     registered,
     spec,
@@ -30,15 +34,19 @@ from mpc_zoo.controllers.registry import (
 register_builtin()
 
 __all__ = [
+    "ENTRY_POINT_GROUP",
     "Controller",
     "ControllerError",
     "ControllerNotAvailable",
     "ControllerSpec",
+    "PluginError",
     "Status",
     "StepResult",
     "UnknownControllerError",
     "available",
+    "load_plugin",
     "make",
+    "plugin_failures",
     "register",
     "registered",
     "shifted_plan",

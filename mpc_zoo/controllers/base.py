@@ -2,18 +2,23 @@
 
 A controller is built for one :class:`~mpc_zoo.model.Problem`; ``step(t, x)`` returns a
 :class:`StepResult`. The base class owns what must hold for every method: the input
-is checked, the wall time of the step is measured, a state that cannot occur (inside an
-obstacle, outside the map) is flagged, and the returned control is never NaN nor outside
-U (it is replaced or clipped, and the result says so).
+is checked (``t`` an integer step index, ``x`` a finite state of shape (3,)), the wall
+time of the step is measured, an exception raised while computing the step becomes a
+``failed`` step that keeps the exception's type and message, a state that cannot occur
+(inside an obstacle, outside the map) is flagged, and the returned control is never NaN
+nor outside U (it is replaced or clipped, and the result says so).
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 import time
+import traceback
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from enum import StrEnum
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
@@ -30,16 +35,24 @@ from mpc_zoo.model import (
 CLIP_TOLERANCE = 1e-6
 """Controls this far outside U (solver round-off) are clipped without being flagged."""
 
+MAX_STEP_INDEX = 10_000_000
+"""The largest step index ``step`` accepts. Ten million steps (about 58 days at dt = 0.5 s)
+are far beyond any episode; a larger ``t`` is taken to be a mistake (a time in seconds
+or a timestamp passed as a step) rather than evaluated."""
+
 
 class Status(StrEnum):
     """Outcome of one control step."""
 
     OK = "ok"
-    """The solver converged and its first control is applied."""
+    """The solver converged and its first control is applied (clipped into U where it lay
+    outside: :attr:`StepResult.clipped` says so, the status stays ``ok``)."""
     FALLBACK = "fallback"
-    """The solver failed; the shifted previous plan (or a clipped control) is applied."""
+    """The solver failed; the shifted previous plan is applied."""
     FAILED = "failed"
-    """Nothing usable: the problem's safe control is applied."""
+    """Nothing usable: the problem's safe control is applied. The step raised an exception
+    (:attr:`StepResult.exception` holds it) or returned a non-finite or malformed
+    control."""
 
 
 @dataclass
@@ -57,6 +70,12 @@ class StepResult:
     ``state_flag`` says that the measured state cannot occur in the problem: "in_obstacle"
     (inside an obstacle) or "outside_map"; "" for a possible state. The controller still
     returns a control for it.
+
+    ``clipped`` says that the interface changed the control: clipped into U (the status is
+    kept) or, when non-finite or malformed, replaced by the safe control (status
+    ``failed``). ``exception`` is ``"Type: message (at file:line)"`` of an exception
+    raised while computing the step ("" when none); such a step is ``failed``.
+    ``message`` explains any status other than ``ok`` and any clipping, in words.
     """
 
     control: FloatArray
@@ -73,6 +92,7 @@ class StepResult:
     info: dict[str, float] = field(default_factory=dict)
     solver_reported_time: float = math.nan
     state_flag: str = ""
+    exception: str = ""
 
 
 STATE_FLAGS: tuple[str, ...] = ("", "in_obstacle", "outside_map")
@@ -90,6 +110,42 @@ def state_flag(problem: Problem, x: FloatArray) -> str:
 
 class ControllerError(RuntimeError):
     """A controller could not be built or used (bad settings, missing solver, ...)."""
+
+
+def describe_exception(exc: BaseException) -> str:
+    """``"Type: message (at file:line)"``, the line being where the exception was raised."""
+    text = f"{type(exc).__name__}: {exc}"
+    frames = traceback.extract_tb(exc.__traceback__)
+    if frames:
+        text += f" (at {Path(frames[-1].filename).name}:{frames[-1].lineno})"
+    return text
+
+
+def check_step_index(t: Any) -> int:
+    """``t`` as an int, or a :class:`ValueError` naming ``t``: a step index is an integer
+    (a bool, a float, even a whole one, is not) in ``0 .. MAX_STEP_INDEX``."""
+    if isinstance(t, bool) or not isinstance(t, numbers.Integral):
+        raise ValueError(f"t must be an integer step index >= 0, got {t!r} ({type(t).__name__})")
+    index = int(t)
+    if not 0 <= index <= MAX_STEP_INDEX:
+        raise ValueError(f"t must be in 0 .. {MAX_STEP_INDEX}, got {index}")
+    return index
+
+
+def check_vector(value: Any, field: str) -> FloatArray:
+    """``value`` as a finite float array of shape (3,), or a :class:`ValueError` naming
+    ``field``. Only that shape is taken: a column (3, 1) or a nested list is refused rather
+    than flattened, as is a single number."""
+    shape = np.shape(value)
+    if shape != (STATE_DIM,):
+        raise ValueError(f"{field} must have shape ({STATE_DIM},), got shape {shape}")
+    array = np.asarray(value)
+    if array.dtype.kind not in "iuf":
+        raise ValueError(f"{field} must hold real numbers, got dtype {array.dtype}")
+    array = array.astype(float, copy=False)
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{field} must be finite, got {array}")
+    return array
 
 
 class Controller(ABC):
@@ -135,22 +191,27 @@ class Controller(ABC):
         self.problem = problem
 
     def step(self, t: int, x: Any) -> StepResult:
-        """One control step with the guarantees of the interface."""
-        state = np.asarray(x, dtype=float).reshape(-1)
-        if state.shape != (STATE_DIM,):
-            raise ValueError(f"state must have shape (3,), got {np.shape(x)}")
-        if not np.all(np.isfinite(state)):
-            raise ValueError(f"state must be finite, got {state}")
+        """One control step with the guarantees of the interface.
+
+        Bad arguments raise :class:`ValueError` naming ``t`` or ``state``: they are the
+        caller's mistake, not the controller's. A :class:`ControllerError` raised inside
+        the step propagates (the controller cannot be used); any other exception becomes
+        a ``failed`` step applying the safe control, its type and message kept in
+        :attr:`StepResult.exception`."""
+        step_index = check_step_index(t)
+        state = check_vector(x, "state")
         start = time.perf_counter()
         try:
-            result = self.compute(int(t), state)
+            result = self.compute(step_index, state)
         except ControllerError:
             raise
         except Exception as exc:  # a solver crash in one step must not end the episode
+            text = describe_exception(exc)
             result = StepResult(
                 control=self.problem.safe_control,
                 status=Status.FAILED,
-                message=f"{type(exc).__name__}: {exc}",
+                message=text,
+                exception=text,
             )
         result.step_time = time.perf_counter() - start
         # Outside the timed span: the check is the interface's work, not the controller's.
@@ -160,9 +221,12 @@ class Controller(ABC):
     def __call__(self, t: int, cur_state: Any, cur_ref: Any = None) -> FloatArray:
         """The public course loop's signature: ``control = controller(t, state, ref)``.
 
-        ``cur_ref`` is accepted and ignored: every controller reads the reference (over its
-        whole horizon) from the shared model, which is what the course loop passes anyway.
+        ``cur_ref`` is checked (shape (3,), finite) and otherwise ignored: every controller
+        reads the reference (over its whole horizon) from the shared model, which is what
+        the course loop passes anyway.
         """
+        if cur_ref is not None:
+            check_vector(cur_ref, "cur_ref")
         return self.step(t, cur_state).control
 
     # -- helpers -----------------------------------------------------------------------
@@ -179,9 +243,9 @@ class Controller(ABC):
             return result
         clipped = np.clip(u, lo, hi)
         if np.any(np.abs(clipped - u) > CLIP_TOLERANCE):
+            # Counted apart (StepResult.clipped): the solver's answer is still applied,
+            # so the status it gave stands.
             result.clipped = True
-            if result.status == Status.OK:
-                result.status = Status.FALLBACK
             result.message = (result.message + "; " if result.message else "") + (
                 f"control {u} outside U clipped to {clipped}"
             )

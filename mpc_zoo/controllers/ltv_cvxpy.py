@@ -63,6 +63,7 @@ from mpc_zoo.controllers import qp_fill
 from mpc_zoo.controllers.base import Status, StepResult
 from mpc_zoo.controllers.planning import PlanningController, StepTimes
 from mpc_zoo.model import FloatArray, Problem
+from mpc_zoo.validation import MAX_QP_ITERATIONS, integer
 
 # Solvers cvxpy can hand this QP to but that are not meant for it: ECOS_BB is the
 # branch-and-bound wrapper of ECOS for integer programs.
@@ -406,6 +407,11 @@ class LTVController(PlanningController):
         self.solver = check_solver(solver)
         if solver_options is not None and not isinstance(solver_options, dict):
             raise ValueError(f"solver_options must be a dict or None, got {solver_options!r}")
+        # The solvers' iteration caps (OSQP's max_iter, SCS's and ECOS' max_iters) bound one
+        # step's time: held to the QP controllers' bound (mpc_zoo.validation).
+        for key in ("max_iter", "max_iters"):
+            if solver_options is not None and key in solver_options:
+                integer(solver_options[key], f"solver_options[{key!r}]", 1, MAX_QP_ITERATIONS)
         self.solver_options: dict[str, Any] = {
             **_DEFAULT_SOLVER_OPTIONS.get(self.solver, {}),
             **(solver_options or {}),

@@ -46,6 +46,7 @@ from mpc_zoo.controllers import nlp_codegen
 from mpc_zoo.controllers.base import Status, StepResult, stage_shift_index
 from mpc_zoo.controllers.planning import PlanningController, StepTimes
 from mpc_zoo.model import CONTROL_DIM, STATE_DIM, FloatArray, Problem
+from mpc_zoo.validation import MAX_SOLVER_ITERATIONS, flag, integer
 
 SOLVERS: tuple[str, ...] = ("ipopt", "fatrop")
 
@@ -418,15 +419,20 @@ class NLPController(PlanningController):
         super().__init__(problem, preset, cec_overrides)
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
-        if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1:
-            raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+        # The iteration cap bounds one step's time (mpc_zoo.validation); the solver's own
+        # max_iter option, which overrides it, is held to the same bound.
+        max_iter = integer(max_iter, "max_iter", 1, MAX_SOLVER_ITERATIONS)
         if solver_options is not None and not isinstance(solver_options, dict):
             raise ValueError(f"solver_options must be a dict, got {type(solver_options).__name__}")
+        if solver_options is not None and "max_iter" in solver_options:
+            integer(
+                solver_options["max_iter"], "solver_options['max_iter']", 1, MAX_SOLVER_ITERATIONS
+            )
         if not (isinstance(jit, bool) or jit == "auto"):
             raise ValueError(f"jit must be True, False or 'auto', got {jit!r}")
         self.solver_name = solver
-        self.rebuild_each_step = bool(rebuild_each_step)
-        self.max_iter = int(max_iter)
+        self.rebuild_each_step = flag(rebuild_each_step, "rebuild_each_step")
+        self.max_iter = max_iter
         self.jit = jit
         self._compiler = self._choose_compiler()
         self.solver_options = dict(solver_options or {})

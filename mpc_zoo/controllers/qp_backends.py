@@ -33,6 +33,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from mpc_zoo.validation import MAX_QP_ITERATIONS, integer, real
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
@@ -222,13 +224,10 @@ class QPBackend(ABC):
     name: str = "backend"
 
     def __init__(self, structure: QPStructure, tol: float, max_iter: int) -> None:
-        if not math.isfinite(tol) or tol <= 0:
-            raise ValueError(f"qp_tol must be > 0, got {tol!r}")
-        if int(max_iter) != max_iter or max_iter < 1:
-            raise ValueError(f"qp_max_iter must be a positive integer, got {max_iter!r}")
+        # Named as the controllers' settings name them (SQPController's qp_tol, qp_max_iter).
+        self.tol = real(tol, "qp_tol", 0.0, low_open=True)
+        self.max_iter = integer(max_iter, "qp_max_iter", 1, MAX_QP_ITERATIONS)
         self.structure = structure
-        self.tol = float(tol)
-        self.max_iter = int(max_iter)
         self.warm_x: FloatArray | None = None
         self.warm_y: FloatArray | None = None
 

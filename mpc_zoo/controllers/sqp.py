@@ -69,6 +69,7 @@ from mpc_zoo.controllers.qp_backends import (
 )
 from mpc_zoo.controllers.qp_fill import CompiledFill, compiled_fill
 from mpc_zoo.model import FloatArray, Problem
+from mpc_zoo.validation import MAX_QP_ITERATIONS, MAX_SOLVER_ITERATIONS, integer, real
 
 MODES: tuple[str, ...] = ("rti", "sqp")
 FILLS: tuple[str, ...] = ("auto", "compiled", "numpy")
@@ -380,19 +381,20 @@ class SQPController(PlanningController):
             raise ValueError(
                 f"unknown or uninstalled QP backend {backend!r}; installed: {', '.join(installed)}"
             )
-        if not isinstance(tol, int | float) or not math.isfinite(tol) or tol <= 0:
-            raise ValueError(f"tol must be > 0, got {tol!r}")
-        if int(max_sqp_iter) != max_sqp_iter or max_sqp_iter < 1:
-            raise ValueError(f"max_sqp_iter must be a positive integer, got {max_sqp_iter!r}")
-        if qp_tol is not None and (not math.isfinite(qp_tol) or qp_tol <= 0):
-            raise ValueError(f"qp_tol must be > 0 or None, got {qp_tol!r}")
+        tol = real(tol, "tol", 0.0, low_open=True)
+        # The caps bound one step's time (mpc_zoo.validation); checked before the QP is built.
+        max_sqp_iter = integer(max_sqp_iter, "max_sqp_iter", 1, MAX_SOLVER_ITERATIONS)
+        if qp_tol is not None:
+            qp_tol = real(qp_tol, "qp_tol", 0.0, low_open=True)
+        if qp_max_iter is not None:
+            qp_max_iter = integer(qp_max_iter, "qp_max_iter", 1, MAX_QP_ITERATIONS)
         if fill not in FILLS:
             raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
         self.fill = fill
         self.mode = mode
         self.backend_name = backend
-        self.tol = float(tol)
-        self.max_sqp_iter = int(max_sqp_iter)
+        self.tol = tol
+        self.max_sqp_iter = max_sqp_iter
         if qp_tol is None:
             qp_tol = DEFAULT_QP_TOL.get((mode, backend), DEFAULT_QP_TOL_OTHER[mode])
         self.qp_tol = float(qp_tol)

@@ -20,11 +20,18 @@ A ``samples`` reference may give ``points_file = "table.csv"`` (relative to the 
 file; columns ``x, y`` and optionally ``heading``, one row per step, an optional header)
 instead of inline ``points``. ``noise_scale`` scales the plant noise only (the
 controllers still plan with ``problem.sigma``: a model mismatch); to scale the noise the
-controllers know of, scale ``problem.sigma`` itself.
+controllers know of, scale ``problem.sigma`` itself. Likewise ``[problem]``'s cost
+weights (``Q``, ``R``, ``q``, ``gamma``) define every run's evaluation cost, but a
+controller plans with them only where its preset leaves them unset (the default preset
+sets ``Q``, ``R`` and ``q``): :mod:`mpc_zoo.presets` gives the precedence, and building a
+controller warns where a weight of the problem is ignored.
 
 Built-in scenarios live in suites, one folder of TOML files each (``standard`` is this
 package's ``standard/`` folder); :func:`load_scenario` finds one by name or reads a path.
 A bad file raises :class:`ScenarioError`, one line naming the file, the key and the fault.
+Besides each field's own checks, a scenario is refused when its start ``x0`` lies inside
+an obstacle (every episode would begin in collision), and a ``waypoints`` or ``samples``
+reference needs its ``points`` (or ``points_file``): neither has a default path.
 """
 
 from __future__ import annotations
@@ -80,6 +87,16 @@ class Scenario:
             raise ScenarioError(f"description must be a string, got {self.description!r}")
         if not isinstance(self.problem, Problem):
             raise ScenarioError(f"problem must be a Problem, got {self.problem!r}")
+        covering = self.problem.obstacles_at_start()
+        if covering:
+            # Every episode would start in collision: a slip in the file, not a scenario.
+            index = covering[0]
+            obstacle = self.problem.obstacles[index]
+            raise ScenarioError(
+                f"problem.x0 {self.problem.x0[:2]} lies inside problem.obstacles[{index}] "
+                f"(center {obstacle.center}, radius {obstacle.radius:g}); move the start or "
+                "the obstacle"
+            )
         scale = self.noise_scale
         if isinstance(scale, bool) or not isinstance(scale, int | float):
             raise ScenarioError(f"noise_scale must be a number, got {scale!r}")

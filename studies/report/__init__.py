@@ -4,14 +4,19 @@ The header states what made the numbers (mpc_zoo version, git commit, the comman
 and where (date, machine, Python, every solver library's version); then the settings, the
 accuracy table with the noise floor of ``docs/problem.md`` as a reference line and the
 baseline's course-error reproduction check, compute (with where each step's time goes and
-each controller's one-off setup), reliability and the figures. Each section is one
-function; :func:`write_report` joins them.
+each controller's one-off setup), reliability, the peer toolkits each beside its project
+counterpart on the same preset (in a section of their own, never in the main tables)
+and the figures. Each section is one function; :func:`write_report` joins them.
+
+Every table is also written as CSV and as a LaTeX ``booktabs`` table into ``tables/``
+beside the report (``<name>.csv``, ``<name>.tex``), linked under the table.
 
 A value that was not measured (no peak memory recorded, no solver iterations, a single
 seed's spread) is a dash, never 0.
 
 - :mod:`studies.report.provenance`: what made the study and where it ran;
-- :mod:`studies.report.tables`: the summary tables and how numbers are written;
+- :mod:`studies.report.tables`: the summary tables, how numbers are written, and each
+  table's CSV and LaTeX files;
 - :mod:`studies.report.sections`: one function per section.
 """
 
@@ -42,6 +47,9 @@ from studies.report.sections import (
     COURSE_REFERENCE,
     NOISE_MODE_SENTENCES,
     PROBLEM_DOC,
+    VERSUS_HEADING,
+    PeerPair,
+    Versus,
     accuracy_section,
     breakdown_lines,
     breakdown_table,
@@ -51,13 +59,18 @@ from studies.report.sections import (
     noise_mode_sentence,
     reliability_section,
     settings_section,
+    versus_section,
 )
 from studies.report.tables import (
     NOT_MEASURED,
+    TABLES_DIR,
+    ReportTable,
+    TableExports,
     accuracy_table,
     compute_table,
     markdown_table,
     reliability_table,
+    table_lines,
 )
 
 __all__ = [
@@ -67,7 +80,13 @@ __all__ = [
     "NOISE_MODE_SENTENCES",
     "NOT_MEASURED",
     "PROBLEM_DOC",
+    "TABLES_DIR",
+    "VERSUS_HEADING",
+    "PeerPair",
     "Provenance",
+    "ReportTable",
+    "TableExports",
+    "Versus",
     "accuracy_section",
     "accuracy_table",
     "breakdown_lines",
@@ -89,6 +108,8 @@ __all__ = [
     "reliability_section",
     "reliability_table",
     "settings_section",
+    "table_lines",
+    "versus_section",
     "write_report",
 ]
 
@@ -110,25 +131,35 @@ def write_report(
     command_line: Sequence[str] | None = None,
     noise_mode: str | None = None,
     made_by: Provenance | None = None,
+    versus: Versus | None = None,
 ) -> Path:
-    """Write the Markdown report; figures are linked relative to the report's folder.
+    """Write the Markdown report and its tables' CSV and LaTeX files (``tables/``);
+    figures are linked relative to the report's folder.
 
-    ``command_line`` is the ``sys.argv`` that started the study; ``noise_mode`` the mode
-    the runs used (its meaning becomes the first settings line); ``made_by`` overrides the
-    provenance found from ``command_line`` and the checkout (tests pass a fixed one). A
-    figure captioned :data:`BREAKDOWN_FIGURE` is shown in the compute section, beside the
-    time breakdown's table; the others under Figures."""
+    ``summary`` and ``runs`` are the main tables' rows; ``versus`` the peer toolkits and
+    their counterparts, shown in a section of their own. ``command_line`` is the
+    ``sys.argv`` that started the study; ``noise_mode`` the mode the runs used (its
+    meaning becomes the first settings line); ``made_by`` overrides the provenance found
+    from ``command_line`` and the checkout (tests pass a fixed one). A figure captioned
+    :data:`BREAKDOWN_FIGURE` is shown in the compute section, beside the time
+    breakdown's table; the others under Figures."""
     env = dict(env or environment())
     made_by = made_by or provenance(command_line)
     floor = 0.0 if noise_off or noise_mode == "off" else noise_floor(problem) * noise_scale
+    exports = TableExports(path)
+    breakdown = figures.get(BREAKDOWN_FIGURE)
+    # the settings list every controller that ran; the results' tables the main rows only
+    main_info = {k: v for k, v in controller_info.items() if k in summary.index}
     lines = [
-        *header_section(title, env, made_by, elapsed_s),
-        *settings_section(config_lines, controller_info, noise_mode),
-        *accuracy_section(summary, problem, floor, reproduction),
-        *compute_section(summary, controller_info, figures.get(BREAKDOWN_FIGURE), path.parent),
-        *reliability_section(summary, runs),
+        *header_section(title, env, made_by, elapsed_s, exports),
+        *settings_section(config_lines, controller_info, noise_mode, exports),
+        *accuracy_section(summary, problem, floor, reproduction, exports),
+        *compute_section(summary, main_info, breakdown, path.parent, runs, exports),
+        *reliability_section(summary, runs, exports),
+        *versus_section(versus, exports),
         *figures_section({k: v for k, v in figures.items() if k != BREAKDOWN_FIGURE}, path.parent),
     ]
+    exports.write()  # first: the report links these files
     with replaced_atomically(path) as tmp:
         tmp.write_text("\n".join(lines), encoding="utf-8")
     return path

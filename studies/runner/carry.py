@@ -20,8 +20,9 @@ from pathlib import Path
 
 import pandas as pd
 
+from studies.runner.folder import StudyFolder
 from studies.runner.schema import RUN_KEY, RUN_OK, coerce, empty_table, run_schema
-from studies.runner.store import RunStore
+from studies.runner.store import RUNS_FILE, RunStore
 from studies.runner.study import comparable_runs
 from studies.runner.tasks import RunTask, run_one
 
@@ -43,6 +44,46 @@ class CarriedRunsDiffer(ValueError):
     """A carried run does not reproduce with this code (a user's mistake: one line)."""
 
 
+class CarrySourceError(ValueError):
+    """A folder to carry runs from that holds no study of the kind asked for, or none of
+    its parts (a user's mistake: one line naming the folder and what it holds)."""
+
+
+def _held(folder: Path) -> str:
+    """What a folder without a study manifest holds, in words."""
+    if (folder / RUNS_FILE).is_file():
+        return (
+            "a run table but no manifest.json: a part of a study, not a study "
+            f"(give the study's folder, {folder.parent})"
+        )
+    if not any(folder.iterdir()):
+        return "nothing (an empty folder)"
+    return "files that are not a study (no readable manifest.json)"
+
+
+def check_source(folder: Path, kind: str, parts: Sequence[str], option: str = "--reuse") -> None:
+    """A :class:`CarrySourceError` unless ``folder`` holds a study of ``kind`` with at
+    least one of the part folders ``parts``: without this, a folder holding something
+    else would carry nothing and say nothing."""
+    study = StudyFolder.read_manifest(folder)
+    if study is None:
+        raise CarrySourceError(f"{option} {folder}: not a {kind} study; it holds {_held(folder)}")
+    held_kind = study.get("kind", "unknown")
+    if held_kind != kind:
+        names = study.get("controllers")
+        what = f"controllers {', '.join(map(str, names))}" if isinstance(names, list) else ""
+        raise CarrySourceError(
+            f"{option} {folder}: not a {kind} study; it holds a {held_kind} study"
+            + (f" ({what})" if what else "")
+        )
+    held_parts = sorted(dict(study.get("parts") or {}))
+    if not set(held_parts) & set(parts):
+        raise CarrySourceError(
+            f"{option} {folder}: its {kind} study has part(s) "
+            f"{', '.join(held_parts) or 'none'}, none of this study's ({', '.join(parts)})"
+        )
+
+
 def carried_runs(sources: Sequence[Path | str], tasks: Sequence[RunTask]) -> pd.DataFrame:
     """The successful runs stored in the part folders ``sources`` that are runs of
     ``tasks`` (same key, settings, length and noise mode); the first folder holding a
@@ -57,6 +98,8 @@ def carried_runs(sources: Sequence[Path | str], tasks: Sequence[RunTask]) -> pd.
             raise CarriedRunsDiffer(f"--reuse {source}: no run table ({store.runs_path.name})")
         table = store.load_runs()
         table = comparable_runs(table[table["status"] == RUN_OK], tasks, key)
+        if table.empty:  # none of this study's runs here; table[[]] would drop the columns
+            continue
         fresh = [k not in seen for k in table[key].itertuples(index=False, name=None)]
         table = table[fresh]
         seen.update(table[key].itertuples(index=False, name=None))

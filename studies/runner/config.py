@@ -81,8 +81,21 @@ class StudyConfig:
     """How often a run whose worker died is tried again before it is recorded failed."""
     dask_scheduler: str | None = None
     """Address of an existing scheduler (``tcp://host:port``); ``None``: a LocalCluster."""
+    plugins: tuple[str, ...] = ()
+    """Modules of the user's that register controllers (``--plugin``), imported when the
+    config is made and by every worker before it builds a controller."""
 
     def __post_init__(self) -> None:
+        plugins = (
+            (self.plugins,) if isinstance(self.plugins, str) else tuple(map(str, self.plugins))
+        )
+        for module in plugins:
+            try:
+                controllers.load_plugin(module)
+            except controllers.PluginError as exc:
+                # A ValueError like every other bad field; the message names the module.
+                raise ValueError(str(exc)) from None
+        object.__setattr__(self, "plugins", tuple(dict.fromkeys(plugins)))
         if self.controllers is not None:
             names = (
                 (self.controllers,)
@@ -153,8 +166,9 @@ class StudyConfig:
 
     def identity(self) -> dict[str, Any]:
         """What makes two studies the same study (the manifest compares it): not how or
-        where they execute."""
-        return {
+        where they execute. The plugin modules are part of it only when there are any,
+        so that the manifests of studies without plugins keep their form."""
+        identity: dict[str, Any] = {
             "kind": self.kind,
             "controllers": self.controller_names(),
             "seeds": list(self.seeds),
@@ -164,6 +178,9 @@ class StudyConfig:
             "settings": {n: self.controller_settings(n) for n in self.controller_names()},
             "write_steps": self.write_steps,
         }
+        if self.plugins:
+            identity["plugins"] = list(self.plugins)
+        return identity
 
     def execution(self) -> dict[str, Any]:
         """How the study executes (recorded in the manifest, never compared)."""

@@ -7,15 +7,30 @@ never raises, so any error from a future means the worker was lost.
 * ``"serial"``: in this process;
 * ``"process"``: a spawn-context process pool, restarted after a worker crash;
 * ``"dask"``: a ``dask.distributed`` client on a ``LocalCluster`` or an existing scheduler.
+
+Before the first run, a pool or cluster of more than one worker builds each distinct
+controller configuration once (:func:`prepare_controller`, spread over the workers):
+what a build compiles or stores goes into the mpc_zoo cache then, so that no two
+workers compile the same code and no run's time holds a compiler's. Each row records
+whether its run was *cold* (:func:`run_marked`): the first run of its controller in the
+process that ran it, whose time holds that process's one-off costs (imports, loading
+compiled code, a solver's first calls).
+
+Pool workers die with the study's process: on Linux through the parent-death signal,
+elsewhere through a thread that watches the parent, so a study killed with ``kill -9``
+leaves no worker running (nor the multiprocessing resource tracker, which exits once
+the last process holding its pipe has).
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import logging
 import multiprocessing
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -23,6 +38,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
+import mpc_zoo.controllers as controllers
 from studies.runner.checks import SchedulerUnreachable
 from studies.runner.config import DASK_INSTALL_HINT, EXECUTORS
 from studies.runner.tasks import RunOutcome, RunTask, failed_outcome, run_one
@@ -37,9 +53,61 @@ def _lost_message(task: RunTask, attempts: int, why: str) -> str:
     return f"WorkerLost: {why} running {task.label()} ({attempts} attempt(s))"
 
 
+_RAN_HERE: set[str] = set()
+"""The controllers that have run in this process (what :func:`run_marked` reads)."""
+
+PARENT_POLL_S = 1.0
+"""How often a worker without the parent-death signal checks that its parent lives."""
+
+_PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
+
+
+def run_marked(task: RunTask) -> RunOutcome:
+    """:func:`~studies.runner.tasks.run_one`, with the row's ``cold`` flag: whether this
+    is the first run of its controller in this process (a worker's first runs pay the
+    imports and first calls that later runs find done)."""
+    cold = task.controller not in _RAN_HERE
+    outcome = run_one(task)
+    _RAN_HERE.add(task.controller)
+    outcome.row["cold"] = cold
+    return outcome
+
+
+def _configuration(task: RunTask) -> tuple[str, str, int]:
+    """What makes two tasks build the same controller (their seeds aside)."""
+    return (task.controller, repr(task.settings), id(task.problem))
+
+
+def distinct_configurations(tasks: Sequence[RunTask]) -> list[RunTask]:
+    """One task per distinct (controller, settings, problem) of ``tasks``, in order."""
+    first: dict[tuple[str, str, int], RunTask] = {}
+    for task in tasks:
+        first.setdefault(_configuration(task), task)
+    return list(first.values())
+
+
+def prepare_controller(task: RunTask) -> None:
+    """Build ``task``'s controller and drop it, so that what the build compiles or stores
+    (a compiled NLP, the compiled QP fill) is in the cache before the runs start.
+
+    Never raises: a controller that cannot be built fails each of its runs with its own
+    message; a build compiles under the cache's lock, so workers preparing the same
+    artefact compile it once."""
+    try:
+        for module in task.plugins:
+            controllers.load_plugin(module)
+        if task.controller not in controllers.registered() or (
+            controllers.spec(task.controller) != task.spec
+        ):
+            controllers.register(task.spec, overwrite=True)
+        controllers.make(task.controller, problem=task.problem, **dict(task.settings))
+    except BaseException:
+        pass  # each run of this controller fails with the message, in its own row
+
+
 def execute_serial(tasks: Sequence[RunTask], on_outcome: OutcomeCallback) -> None:
     for task in tasks:
-        on_outcome(run_one(task))
+        on_outcome(run_marked(task))
 
 
 def _ignore_interrupts() -> None:
@@ -48,13 +116,45 @@ def _ignore_interrupts() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+def _parent_death_signal() -> bool:
+    """Ask Linux to SIGKILL this process when its parent dies; whether it took."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return bool(libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0)
+    except (OSError, AttributeError):
+        return False
+
+
+def _watch_parent(parent_pid: int) -> None:
+    """Exit this process as soon as ``parent_pid`` is no longer its parent."""
+    while os.getppid() == parent_pid:
+        time.sleep(PARENT_POLL_S)
+    os._exit(1)
+
+
+def _init_worker(parent_pid: int) -> None:
+    """A pool worker's set-up: Ctrl-C left to the parent, and death with the parent.
+
+    The parent-death signal follows the thread that started the worker: the one running
+    :func:`execute_process`, which outlives its pool. A parent that died before the
+    signal was set is seen by the check after it (the worker has been re-parented)."""
+    _ignore_interrupts()
+    if not _parent_death_signal():
+        threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
 def _process_pool(jobs: int) -> ProcessPoolExecutor:
     # spawn: workers start clean (no forked solver or thread state) and see only what the
     # task carries, the same contract as dask workers.
     return ProcessPoolExecutor(
         max_workers=jobs,
         mp_context=multiprocessing.get_context("spawn"),
-        initializer=_ignore_interrupts,
+        initializer=_init_worker,
+        initargs=(os.getpid(),),
     )
 
 
@@ -73,7 +173,7 @@ def _run_isolated(task: RunTask, attempts: int, retries: int) -> RunOutcome:
     for attempt in range(attempts + 1, attempts + retries + 1):
         pool = _process_pool(1)
         try:
-            outcome = pool.submit(run_one, task).result()
+            outcome = pool.submit(run_marked, task).result()
         except BrokenProcessPool:
             attempts = attempt
             pool.shutdown(wait=True, cancel_futures=True)
@@ -84,11 +184,34 @@ def _run_isolated(task: RunTask, attempts: int, retries: int) -> RunOutcome:
         pool.shutdown(wait=True)
         outcome.row["attempts"] = attempt
         return outcome
-    return failed_outcome(
-        task,
-        _lost_message(task, attempts, "the worker process died (BrokenProcessPool)"),
-        attempts=attempts,
+    return _lost(
+        task, _lost_message(task, attempts, "the worker process died (BrokenProcessPool)"), attempts
     )
+
+
+def _lost(
+    task: RunTask, message: str, attempts: int, wall_time: float = float("nan")
+) -> RunOutcome:
+    """The failed row of a run whose worker never returned it (not cold: it never ran)."""
+    outcome = failed_outcome(task, message, wall_time, attempts=attempts)
+    outcome.row["cold"] = False
+    return outcome
+
+
+def _prepare_in_pool(
+    pool: ProcessPoolExecutor, tasks: Sequence[RunTask], jobs: int
+) -> ProcessPoolExecutor:
+    """Build each distinct controller configuration of ``tasks`` once, spread over the
+    pool's workers, and wait for all; the pool to run on (a fresh one if a build killed
+    its worker: the runs find such a controller out by themselves)."""
+    if jobs < 2:
+        return pool  # one worker compiles nothing twice: its first run builds it
+    futures = [pool.submit(prepare_controller, t) for t in distinct_configurations(tasks)]
+    wait(futures)
+    if any(f.exception() is not None for f in futures) or getattr(pool, "_broken", False):
+        pool.shutdown(wait=True, cancel_futures=True)
+        return _process_pool(jobs)
+    return pool
 
 
 def execute_process(
@@ -103,11 +226,12 @@ def execute_process(
     pool = _process_pool(jobs)
     in_flight: dict[Future[RunOutcome], RunTask] = {}
     try:
+        pool = _prepare_in_pool(pool, tasks, jobs)
         while queue or in_flight:
             while queue and len(in_flight) < jobs:
                 task = queue.pop()
                 try:
-                    in_flight[pool.submit(run_one, task)] = task
+                    in_flight[pool.submit(run_marked, task)] = task
                 except BrokenProcessPool:
                     queue.append(task)
                     break
@@ -128,11 +252,7 @@ def execute_process(
                         on_outcome(_run_isolated(task, 1, retries))
                     else:
                         on_outcome(
-                            failed_outcome(
-                                task,
-                                _lost_message(task, 1, "the worker process died"),
-                                attempts=1,
-                            )
+                            _lost(task, _lost_message(task, 1, "the worker process died"), 1)
                         )
                 pool = _process_pool(jobs)
     except BaseException:  # KeyboardInterrupt, or on_outcome failing: no run is waited for
@@ -248,6 +368,24 @@ def _kill_local_workers(cluster: Any) -> None:
                 os.kill(pid, signal.SIGKILL)
 
 
+def _prepare_on_cluster(
+    client: Any, tasks: Sequence[RunTask], slots: int, timeout_s: float | None
+) -> None:
+    """:func:`prepare_controller` for each distinct configuration of ``tasks`` on the
+    cluster's workers, waited for (at most ``timeout_s``: a build that hangs is the runs'
+    to time out); a worker lost meanwhile is the runs' to find out."""
+    if slots < 2:
+        return
+    distributed = import_distributed()
+    futures = [
+        client.submit(prepare_controller, t, pure=False) for t in distinct_configurations(tasks)
+    ]
+    with contextlib.suppress(Exception):  # a timeout, a lost worker: no run depends on it
+        distributed.wait(futures, timeout=timeout_s)
+    for future in futures:
+        future.cancel()
+
+
 def execute_dask(
     tasks: Sequence[RunTask],
     on_outcome: OutcomeCallback,
@@ -273,9 +411,11 @@ def execute_dask(
     index = 0
     pending_index: list[tuple[int, RunTask]] = []
 
+    _prepare_on_cluster(client, tasks, slots, run_timeout_s)
+
     def submit(position: int, task: RunTask) -> None:
         attempts[position] = attempts.get(position, 0) + 1
-        future = client.submit(run_one, task, pure=False)
+        future = client.submit(run_marked, task, pure=False)
         owner[future] = (position, task)
         submitted_at[future] = time.monotonic()
         completed.add(future)
@@ -284,11 +424,8 @@ def execute_dask(
         if attempts[position] <= retries:
             pending_index.append((position, task))
         else:
-            on_outcome(
-                failed_outcome(
-                    task, _lost_message(task, attempts[position], why), attempts=attempts[position]
-                )
-            )
+            message = _lost_message(task, attempts[position], why)
+            on_outcome(_lost(task, message, attempts[position]))
 
     while queue or pending_index or owner:
         if pending_index:
@@ -310,14 +447,8 @@ def execute_dask(
                     submitted_at.pop(future)
                     future.cancel()
                     # a timed-out run is not retried: it would most likely time out again
-                    on_outcome(
-                        failed_outcome(
-                            task,
-                            f"Timeout: {task.label()} ran longer than {run_timeout_s:g} s",
-                            run_timeout_s,
-                            attempts=attempts[position],
-                        )
-                    )
+                    message = f"Timeout: {task.label()} ran longer than {run_timeout_s:g} s"
+                    on_outcome(_lost(task, message, attempts[position], run_timeout_s))
             time.sleep(poll_s)
             continue
         for future in batch:

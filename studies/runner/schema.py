@@ -1,12 +1,16 @@
 """The declared schemas of a study's two tables, and the casts and checks that hold them.
 
-* the per-run table (:data:`RUN_SCHEMA`): one row per (controller, scenario, seed) with
-  the run's status, error message, wall time and every metric of
-  :data:`mpc_zoo.metrics.METRIC_COLUMNS`;
-* the per-step table (:data:`STEP_SCHEMA`): ``Rollout.to_frame()`` plus the run keys.
+* the per-run table (:data:`RUN_COLUMNS`, written as ``runs.csv``): one row per
+  (controller, scenario, seed) with the run's status, error message, wall time and every
+  metric of :data:`mpc_zoo.metrics.METRICS`;
+* the per-step table (:data:`STEP_COLUMNS`, ``steps.parquet``): ``Rollout.to_frame()``
+  plus the run keys, for the successful runs.
 
-Every write and every read goes through :func:`coerce` / :func:`check_schema`, so a table
-on disk always has the declared columns and dtypes.
+Each column is declared with its dtype, unit and meaning (:class:`Column`);
+``docs/columns.md`` is generated from these declarations (``python -m studies.columns``).
+:data:`RUN_SCHEMA` and :data:`STEP_SCHEMA` are the same tables as name -> dtype. Every
+write and every read goes through :func:`coerce` / :func:`check_schema`, so a table on
+disk always has the declared columns and dtypes.
 """
 
 from __future__ import annotations
@@ -16,10 +20,32 @@ from collections.abc import Mapping
 import pandas as pd
 
 from mpc_zoo.controllers.base import Status
-from mpc_zoo.metrics import METRIC_COLUMNS
+from mpc_zoo.metrics import METRICS, Column
 
 RUN_OK = "ok"
 RUN_FAILED = "failed"
+
+__all__ = [
+    "KEY_COLUMNS",
+    "OPTIONAL_RUN_COLUMNS",
+    "OPTIONAL_STEP_COLUMNS",
+    "RUN_COLUMNS",
+    "RUN_FAILED",
+    "RUN_KEY",
+    "RUN_OK",
+    "RUN_SCHEMA",
+    "STATUS_CATEGORIES",
+    "STEP_COLUMNS",
+    "STEP_SCHEMA",
+    "Column",
+    "SchemaError",
+    "check_schema",
+    "coerce",
+    "dtypes",
+    "empty_table",
+    "run_schema",
+    "step_schema",
+]
 
 
 class SchemaError(ValueError):
@@ -31,65 +57,161 @@ def _nullable(dtype: str) -> str:
     return "Int64" if dtype == "int64" else dtype
 
 
+def dtypes(columns: Mapping[str, Column]) -> dict[str, str]:
+    """A table's declaration as name -> dtype (what :func:`coerce` takes)."""
+    return {name: column.dtype for name, column in columns.items()}
+
+
 RUN_KEY = ("controller", "scenario", "seed")
 """The columns that identify one run of a study."""
 
-RUN_SCHEMA: dict[str, str] = {
-    "controller": "str",
-    "scenario": "str",
-    "seed": "int64",
-    "noise_mode": "str",
-    "noise_scale": "float64",
-    "n_steps": "int64",
-    "status": "str",
-    "error": "str",
-    "wall_time": "float64",
-    "attempts": "int64",
-    "settings": "str",
-    "settings_digest": "str",
-    **{name: _nullable(dtype) for name, dtype in METRIC_COLUMNS.items()},
+KEY_COLUMNS: dict[str, Column] = {
+    "controller": Column("str", "label", "the controller's registry name"),
+    "scenario": Column("str", "label", "the scenario's name (`--list` shows them)"),
+    "seed": Column("int64", "label", "the noise seed of the episode"),
 }
-"""Per-run table: keys, run bookkeeping, then every core metric (ints nullable).
-``settings`` are the overrides the study asked for; ``settings_digest`` identifies the
-settings the controller resolved them to (a preset's meaning can change between
-versions), "" where it keeps none or the run failed."""
+"""The run keys, first in both tables."""
+
+RUN_COLUMNS: dict[str, Column] = {
+    **KEY_COLUMNS,
+    "noise_mode": Column(
+        "str", "label", "how the motion noise was drawn: crn, course or off (mpc_zoo.simulate)"
+    ),
+    "noise_scale": Column(
+        "float64", "1", "the scenario's factor on the problem's noise standard deviations"
+    ),
+    "n_steps": Column("int64", "steps", "the episode's length"),
+    "status": Column(
+        "str",
+        "label",
+        "ok, or failed: the run produced nothing of the controller's own (an exception "
+        "outside a step, which leaves the metrics empty, or every step failed)",
+    ),
+    "error": Column(
+        "str", "text", "why the run failed, with where it was raised (empty for an ok run)"
+    ),
+    "first_exception": Column(
+        "str",
+        "text",
+        "the first step that raised inside the controller, as 'step t: Type: message (at "
+        "file:line)'; empty when none did (`exception_steps` counts them)",
+    ),
+    "wall_time": Column(
+        "float64", "s", "wall time of the whole run: building the controller and the episode"
+    ),
+    "attempts": Column(
+        "int64", "runs", "how many times the run was started (a retry after a dead worker)"
+    ),
+    "cold": Column(
+        "bool",
+        "flag",
+        "the first run of its controller in the process that ran it: its times hold that "
+        "process's one-off costs (imports, loading compiled code, a solver's first calls)",
+    ),
+    "settings": Column(
+        "str", "text", "the settings the study passed the controller, as JSON ({} for none)"
+    ),
+    "settings_digest": Column(
+        "str",
+        "label",
+        "fingerprint of the settings the controller resolved them to (a preset's meaning "
+        "can change between versions); empty where it keeps none or was never built",
+    ),
+    **{
+        name: Column(_nullable(metric.dtype), metric.unit, metric.description)
+        for name, metric in METRICS.items()
+    },
+}
+"""Per-run table: keys, run bookkeeping, then every core metric (ints nullable: a run that
+ended before its episode has no metrics)."""
+
+RUN_SCHEMA: dict[str, str] = dtypes(RUN_COLUMNS)
+""":data:`RUN_COLUMNS` as name -> dtype."""
 
 STATUS_CATEGORIES = [s.value for s in Status]
 
-STEP_SCHEMA: dict[str, str] = {
-    "controller": "str",
-    "scenario": "str",
-    "seed": "int64",
-    "t": "int64",
-    "x": "float64",
-    "y": "float64",
-    "theta": "float64",
-    "ref_x": "float64",
-    "ref_y": "float64",
-    "ref_theta": "float64",
-    "v": "float64",
-    "omega": "float64",
-    "next_x": "float64",
-    "next_y": "float64",
-    "next_theta": "float64",
-    "pos_error": "float64",
-    "rot_error": "float64",
-    "clearance": "float64",
-    "status": "category",
-    "solve_time": "float64",
-    "build_time": "float64",
-    "step_time": "float64",
-    "iterations": "int64",
-    "clipped": "bool",
-    "solver_status": "str",
-    "solver_reported_time": "float64",
-    "state_flag": "str",
+
+def _step_time(what: str) -> str:
+    return f"{what}, in seconds (the report shows milliseconds)"
+
+
+STEP_COLUMNS: dict[str, Column] = {
+    **KEY_COLUMNS,
+    "t": Column("int64", "steps", "the step index t, from 0"),
+    "x": Column("float64", "m", "x position of the state x_t the step measured"),
+    "y": Column("float64", "m", "y position of x_t"),
+    "theta": Column("float64", "rad", "heading of x_t"),
+    "ref_x": Column("float64", "m", "x position of the reference r_t of step t"),
+    "ref_y": Column("float64", "m", "y position of r_t"),
+    "ref_theta": Column("float64", "rad", "heading of r_t"),
+    "v": Column("float64", "m/s", "linear speed of the applied control u_t"),
+    "omega": Column("float64", "rad/s", "turn rate of the applied control u_t"),
+    "next_x": Column("float64", "m", "x position of the next state x_{t+1}, noise included"),
+    "next_y": Column("float64", "m", "y position of x_{t+1}"),
+    "next_theta": Column("float64", "rad", "heading of x_{t+1}"),
+    "pos_error": Column(
+        "float64",
+        "m",
+        "|p_{t+1} - r_{t+1}|: the next position against the next reference (the aligned "
+        "error; the row's ref_x, ref_y are r_t, one step earlier)",
+    ),
+    "rot_error": Column("float64", "rad", "|wrap(theta_{t+1} - alpha_{t+1})|"),
+    "clearance": Column(
+        "float64", "m", "signed distance of x_{t+1} to the nearest obstacle's edge (< 0: inside)"
+    ),
+    "status": Column(
+        "category",
+        "label",
+        "ok (the solver's control, clipped into U where needed), fallback (the solver failed, "
+        "its previous plan applied) or failed (the safe control applied)",
+    ),
+    "solve_time": Column("float64", "s", _step_time("time inside the numerical solver")),
+    "build_time": Column(
+        "float64", "s", _step_time("time building or filling the problem in this step")
+    ),
+    "step_time": Column(
+        "float64",
+        "s",
+        _step_time("wall time of the whole step call (holds build_time and solve_time)"),
+    ),
+    "iterations": Column(
+        "int64", "iterations", "solver iterations of the step (-1: the solver reports none)"
+    ),
+    "clipped": Column(
+        "bool",
+        "flag",
+        "the interface changed the control: clipped into U (status kept) or, non-finite or "
+        "malformed, replaced by the safe control (status failed)",
+    ),
+    "solver_status": Column("str", "text", "the solver's own word for its outcome"),
+    "solver_reported_time": Column(
+        "float64",
+        "s",
+        _step_time("the solver's own account of its time, on its own clock (NaN: none)"),
+    ),
+    "state_flag": Column(
+        "str",
+        "label",
+        "the controller's verdict on x_t: in_obstacle, outside_map, or empty for a possible state",
+    ),
+    "exception": Column(
+        "str",
+        "text",
+        "the exception the step raised inside the controller, as 'Type: message (at "
+        "file:line)' (the step is failed); empty when none",
+    ),
 }
-"""Per-step table: the run keys and ``Rollout.to_frame()``'s columns."""
+"""Per-step table: the run keys and ``Rollout.to_frame()``'s columns. Row t holds x_t, r_t
+and u_t, and what they led to: x_{t+1} and the errors and clearance measured there.
+Positions are p_t = (x, y) of x_t, r_t = (rx, ry, alpha)."""
+
+STEP_SCHEMA: dict[str, str] = dtypes(STEP_COLUMNS)
+""":data:`STEP_COLUMNS` as name -> dtype."""
 
 OPTIONAL_STEP_COLUMNS: dict[str, object] = {
     "solver_reported_time": float("nan"),
     "state_flag": "",
+    "exception": "",
 }
 """Step columns a table may lack, with the value that stands for "not recorded": step
 tables written before the rollout recorded them (a resumed study, an older results
@@ -97,7 +219,12 @@ folder) and rollouts of a version without them read back as not measured, not as
 error."""
 
 
-OPTIONAL_RUN_COLUMNS: dict[str, object] = {"settings_digest": ""}
+OPTIONAL_RUN_COLUMNS: dict[str, object] = {
+    "settings_digest": "",
+    "first_exception": "",
+    "exception_steps": pd.NA,
+    "cold": False,
+}
 """Run columns a table may lack (tables written before they were recorded)."""
 
 

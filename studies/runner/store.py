@@ -143,6 +143,10 @@ class RunStore:
             value = row[column]
             if dtype == "str":
                 continue
+            if dtype == "bool":  # as pandas writes it
+                if value not in ("True", "False"):
+                    return f"{column}={value[:20]!r}"
+                continue
             if value == "":
                 if dtype == "int64":  # keys and bookkeeping are never missing
                     return f"{column} empty"

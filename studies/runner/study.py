@@ -115,6 +115,8 @@ def run_tasks(
         bar = tqdm(total=len(todo), desc=config.name, unit="run", dynamic_ncols=True)
 
     def on_outcome(outcome: RunOutcome) -> None:
+        # Executors mark each run cold or not; a row from elsewhere never ran here.
+        outcome.row.setdefault("cold", False)
         rows.append(outcome.row)
         if outcome.steps is not None and config.write_steps:
             step_frames.append(outcome.steps)

@@ -9,56 +9,121 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from studies.runner.schema import RUN_FAILED, RUN_KEY, RUN_OK
+from mpc_zoo.metrics import METRICS
+from studies.runner.schema import RUN_FAILED, RUN_KEY, RUN_OK, Column, dtypes
 
-SUMMARY_COLUMNS: dict[str, str] = {
-    "runs": "int64",
-    "failed_runs": "int64",
-    "failure_rate": "float64",
-    "step_failure_rate": "float64",
-    "course_error_trans_mean": "float64",
-    "course_error_trans_std": "float64",
-    "course_error_rot_mean": "float64",
-    "course_error_rot_std": "float64",
-    "aligned_error_trans_mean": "float64",
-    "aligned_error_trans_std": "float64",
-    "aligned_error_rot_mean": "float64",
-    "aligned_error_rot_std": "float64",
-    "rms_pos_error_mean": "float64",
-    "rms_pos_error_std": "float64",
-    "discounted_cost_mean": "float64",
-    "discounted_cost_std": "float64",
-    "collision_steps_total": "int64",
-    "max_penetration": "float64",
-    "min_clearance": "float64",
-    "outside_map_steps_total": "int64",
+
+def _over_runs(metric: str, how: str) -> str:
+    """A summary column's meaning from the per-run metric it condenses."""
+    return f"{how} over the successful runs of the per-run {metric}: {METRICS[metric].description}"
+
+
+def _pooled_time(what: str) -> str:
+    return (
+        f"{what} pooled over every warm step (t >= 1) of the successful runs (without the "
+        "steps table: the per-run figures' median), in seconds (the report shows milliseconds)"
+    )
+
+
+def _spread(metric: str, unit: str | None = None) -> dict[str, Column]:
+    unit = unit or METRICS[metric].unit
+    return {
+        f"{metric}_mean": Column("float64", unit, _over_runs(metric, "mean")),
+        f"{metric}_std": Column(
+            "float64",
+            unit,
+            f"sample standard deviation (ddof 1) of {metric} over the successful runs; NaN "
+            "with fewer than two",
+        ),
+    }
+
+
+SUMMARY_TABLE: dict[str, Column] = {
+    "runs": Column("int64", "runs", "runs of the controller in the study"),
+    "failed_runs": Column("int64", "runs", "runs with status failed"),
+    "failure_rate": Column("float64", "1", "failed_runs / runs"),
+    "step_failure_rate": Column(
+        "float64",
+        "1",
+        "fallback and failed steps over all steps of the successful runs (a clipped control "
+        "is neither)",
+    ),
+    **_spread("course_error_trans"),
+    **_spread("course_error_rot"),
+    **_spread("aligned_error_trans"),
+    **_spread("aligned_error_rot"),
+    **_spread("rms_pos_error"),
+    **_spread("discounted_cost"),
+    "collision_steps_total": Column("int64", "steps", _over_runs("collision_steps", "sum")),
+    "max_penetration": Column("float64", "m", _over_runs("max_penetration", "largest")),
+    "min_clearance": Column("float64", "m", _over_runs("min_clearance", "smallest")),
+    "outside_map_steps_total": Column("int64", "steps", _over_runs("outside_map_steps", "sum")),
     # float: NaN where no run recorded it (a run table from before the column existed)
-    "impossible_state_steps_total": "float64",
-    "step_time_first_median": "float64",
-    "step_time_median": "float64",
-    "step_time_p95": "float64",
-    "step_time_max": "float64",
-    "solve_time_median": "float64",
-    "solve_time_p95": "float64",
-    "solve_time_max": "float64",
-    "solver_reported_time_median": "float64",
-    "build_time_median": "float64",
+    "impossible_state_steps_total": Column(
+        "float64", "steps", _over_runs("impossible_state_steps", "sum") + " (NaN: not recorded)"
+    ),
+    "controls_outside_u_total": Column(
+        "float64", "steps", _over_runs("controls_outside_u", "sum") + " (NaN: not recorded)"
+    ),
+    "exception_steps_total": Column(
+        "float64", "steps", _over_runs("exception_steps", "sum") + " (NaN: not recorded)"
+    ),
+    "step_time_first_median": Column("float64", "s", _over_runs("step_time_first", "median")),
+    "step_time_median": Column("float64", "s", _pooled_time("median step time")),
+    "step_time_p95": Column("float64", "s", _pooled_time("95th percentile of the step time")),
+    "step_time_max": Column("float64", "s", _pooled_time("largest step time")),
+    "solve_time_median": Column("float64", "s", _pooled_time("median solve time")),
+    "solve_time_p95": Column("float64", "s", _pooled_time("95th percentile of the solve time")),
+    "solve_time_max": Column("float64", "s", _pooled_time("largest solve time")),
+    "solver_reported_time_median": Column(
+        "float64",
+        "s",
+        _over_runs("solver_reported_time_median", "median") + " (NaN: the solver reports none)",
+    ),
+    "build_time_median": Column("float64", "s", _over_runs("build_time_median", "median")),
     # where a warm step's time goes (pooled medians, see step_breakdown)
-    "breakdown_solve_median": "float64",
-    "breakdown_build_median": "float64",
-    "breakdown_rest_median": "float64",
-    "breakdown_negative_rest_steps": "float64",
-    "iterations_mean": "float64",
-    "iterations_std": "float64",
-    "setup_time_mean": "float64",
-    "setup_time_std": "float64",
-    "peak_memory_mb_max": "float64",
-    "wall_time_mean": "float64",
-    "wall_time_std": "float64",
+    "breakdown_solve_median": Column(
+        "float64", "s", "median solve time over the warm steps (t >= 1) of the successful runs"
+    ),
+    "breakdown_build_median": Column(
+        "float64", "s", "median build (fill/update) time over the same warm steps"
+    ),
+    "breakdown_rest_median": Column(
+        "float64",
+        "s",
+        "median of step - solve - build over the same warm steps (Python overhead), each "
+        "clipped at 0",
+    ),
+    "breakdown_negative_rest_steps": Column(
+        "float64",
+        "steps",
+        "warm steps whose solve and build exceed the step beyond rounding (a timing bug); NaN "
+        "without the steps table",
+    ),
+    "iterations_mean": Column("float64", "iterations", _over_runs("iterations_mean", "mean")),
+    "iterations_std": Column(
+        "float64",
+        "iterations",
+        "sample standard deviation (ddof 1) of iterations_mean over the successful runs",
+    ),
+    "setup_time_mean": Column("float64", "s", _over_runs("setup_time", "mean")),
+    "setup_time_std": Column(
+        "float64", "s", "sample standard deviation (ddof 1) of setup_time over the successful runs"
+    ),
+    "peak_memory_mb_max": Column("float64", "MB", _over_runs("peak_memory_mb", "largest")),
+    "wall_time_mean": Column(
+        "float64", "s", "mean over the successful runs of the run's wall time (build and episode)"
+    ),
+    "wall_time_std": Column(
+        "float64", "s", "sample standard deviation (ddof 1) of wall_time over the successful runs"
+    ),
 }
-"""One row per controller (index), over the seeds of a study. Every ``_mean`` column has
-its ``_std`` beside it: the sample standard deviation (ddof 1) over the successful runs,
-NaN (not measured) with fewer than two."""
+"""One row per controller (index), over the seeds of a study: dtype, unit and meaning.
+Every ``_mean`` column has its ``_std`` beside it: the sample standard deviation (ddof 1)
+over the successful runs, NaN (not measured) with fewer than two."""
+
+SUMMARY_COLUMNS: dict[str, str] = dtypes(SUMMARY_TABLE)
+""":data:`SUMMARY_TABLE` as name -> dtype."""
 
 MEAN_COLUMNS: tuple[str, ...] = (
     "course_error_trans",
@@ -178,6 +243,8 @@ def summarise(
         row["min_clearance"] = stat("min_clearance", "min")
         row["outside_map_steps_total"] = int(ok["outside_map_steps"].astype(float).sum())
         row["impossible_state_steps_total"] = _total_if_recorded(ok, "impossible_state_steps")
+        row["controls_outside_u_total"] = _total_if_recorded(ok, "controls_outside_u")
+        row["exception_steps_total"] = _total_if_recorded(ok, "exception_steps")
         row["step_time_first_median"] = stat("step_time_first", "median")
         mine = None
         if steps is not None and not steps.empty:
@@ -263,3 +330,21 @@ def time_breakdown(summary: pd.DataFrame, order: Sequence[str] | None = None) ->
         "negative_rest_steps",
     ]
     return pd.DataFrame(rows, columns=columns).set_index("controller")
+
+
+def raised_steps_line(runs: pd.DataFrame) -> str:
+    """One console line on the successful runs in which some steps raised inside the
+    controller (how many steps, the first message), or "" when none did. Failed runs
+    have their own line, with their error."""
+    if "exception_steps" not in runs or "first_exception" not in runs:
+        return ""  # a run table from before the counts were recorded
+    counts = pd.to_numeric(runs["exception_steps"], errors="coerce").fillna(0)
+    raised = runs[(counts > 0).to_numpy() & (runs["status"] == RUN_OK).to_numpy()]
+    if raised.empty:
+        return ""
+    first = raised.iloc[0]
+    total = int(counts[raised.index].sum())
+    return (
+        f"{total} step(s) raised inside the controller in {len(raised)} successful run(s), "
+        f"first: {first['controller']} seed {first['seed']}: {first['first_exception']}"
+    )

@@ -3,6 +3,20 @@
 Tasks are stateless and picklable: a worker receives the controller's registry entry,
 its settings, the problem and the seed, nothing else. :func:`run_one` never raises: a
 controller that raises becomes a ``failed`` row carrying the message.
+
+A run is ``failed`` when it produced nothing of the controller's own:
+
+* an exception outside a step (building the controller, a
+  :class:`~mpc_zoo.controllers.base.ControllerError`, a dead worker) ends the run, and
+  its row has the message in ``error`` and no metrics;
+* a run whose every step failed (each raised inside the controller, or returned a
+  non-finite or malformed control, and got the safe control) ran its episode: its row
+  keeps the metrics of that episode, ``error`` says so with the first step's message,
+  and its steps are left out of the steps table, which holds successful runs only.
+
+A run in which only some steps raised is ``ok``; its row counts them
+(``exception_steps``) and keeps the first one's message (``first_exception``), and its
+steps table has each step's in ``exception``.
 """
 
 from __future__ import annotations
@@ -10,18 +24,17 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import time
-import traceback
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
+from mpc_zoo.controllers.base import Status, describe_exception
 from mpc_zoo.metrics import METRIC_COLUMNS
 from mpc_zoo.model import Problem
-from mpc_zoo.simulate import simulate
+from mpc_zoo.simulate import Rollout, simulate
 from studies.runner.config import StudyConfig, freeze_settings, scenario, settings_json
 from studies.runner.schema import RUN_FAILED, RUN_OK
 
@@ -41,6 +54,9 @@ class RunTask:
     tags: tuple[tuple[str, Any], ...] = ()
     """Extra key columns of the row (a sweep's variant and settings)."""
     with_steps: bool = True
+    plugins: tuple[str, ...] = ()
+    """The study's plugin modules (``StudyConfig.plugins``): a fresh worker imports them
+    before it builds the controller, so whatever they set up on import is there too."""
 
     @property
     def controller(self) -> str:
@@ -88,7 +104,13 @@ def failed_outcome(
 ) -> RunOutcome:
     """The row of a run that produced nothing usable: metrics missing, message kept."""
     row = _base_row(task)
-    row.update(status=RUN_FAILED, error=message, wall_time=wall_time, attempts=attempts)
+    row.update(
+        status=RUN_FAILED,
+        error=message,
+        first_exception="",
+        wall_time=wall_time,
+        attempts=attempts,
+    )
     row.update(
         {name: (pd.NA if dtype == "int64" else np.nan) for name, dtype in METRIC_COLUMNS.items()}
     )
@@ -111,10 +133,30 @@ def settings_digest(resolved: dict[str, Any]) -> str:
     return hashlib.sha256(settings_json(resolved).encode()).hexdigest()[:16]
 
 
+def first_exception(rollout: Rollout) -> str:
+    """``"step t: Type: message (at file:line)"`` of the first step that raised, or ""."""
+    for t, result in enumerate(rollout.results):
+        text = getattr(result, "exception", "")
+        if text:
+            return f"step {t}: {text}"
+    return ""
+
+
+def every_step_failed(rollout: Rollout) -> str:
+    """The run's error when every step failed (see the module's docstring), else ""."""
+    results = rollout.results
+    if not results or any(r.status != Status.FAILED for r in results):
+        return ""
+    first = first_exception(rollout) or f"step 0: {results[0].message}"
+    return f"every step failed ({len(results)} of {len(results)}); first, {first}"
+
+
 def run_one(task: RunTask) -> RunOutcome:
     """Execute one run; never raises (a failure is a failed row with its message)."""
     start = time.perf_counter()
     try:
+        for module in task.plugins:  # a no-op where the module is imported already
+            controllers.load_plugin(module)
         registered = task.spec.name in controllers.registered()
         if not registered or controllers.spec(task.spec.name) != task.spec:
             # A fresh worker knows only the built-in catalog; the task carries its entry.
@@ -142,16 +184,18 @@ def run_one(task: RunTask) -> RunOutcome:
     except BaseException as exc:
         if isinstance(exc, KeyboardInterrupt):
             raise
-        message = f"{type(exc).__name__}: {exc}"
-        tb = traceback.extract_tb(exc.__traceback__)
-        if tb:
-            frame = tb[-1]
-            message += f" (at {Path(frame.filename).name}:{frame.lineno})"
-        return failed_outcome(task, message, time.perf_counter() - start)
+        return failed_outcome(task, describe_exception(exc), time.perf_counter() - start)
+    error = every_step_failed(rollout)
     row = _base_row(task)
-    row.update(status=RUN_OK, error="", wall_time=time.perf_counter() - start, **metrics)
+    row.update(
+        status=RUN_FAILED if error else RUN_OK,
+        error=error,
+        first_exception=first_exception(rollout),
+        wall_time=time.perf_counter() - start,
+        **metrics,
+    )
     row["settings_digest"] = settings_digest(info["controller_settings"])
-    return RunOutcome(row=row, steps=steps, info=info)
+    return RunOutcome(row=row, steps=None if error else steps, info=info)
 
 
 def study_tasks(config: StudyConfig) -> list[RunTask]:
@@ -169,6 +213,7 @@ def study_tasks(config: StudyConfig) -> list[RunTask]:
             seed=seed,
             n_steps=config.n_steps,
             with_steps=config.write_steps,
+            plugins=config.plugins,
         )
         for name in config.controller_names()
         for seed in config.seeds

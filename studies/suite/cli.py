@@ -4,6 +4,7 @@ folder."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from collections.abc import Sequence
@@ -24,12 +25,14 @@ from studies.cli import (
     UsageError,
     add_execution_arguments,
     add_folder_arguments,
+    add_plugin_argument,
     check_before_running,
     check_controllers,
     check_name,
     configure_logging,
     failure_verdict,
     interrupted,
+    load_plugins,
     open_folder,
     parse_controller_settings,
     preset_receivers,
@@ -74,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="controllers (space or comma separated; default: every available one but the "
         "peer toolkits, see --with-peers)",
     )
+    add_plugin_argument(parser)
     parser.add_argument(
         "--with-peers",
         action="store_true",
@@ -132,6 +136,7 @@ def plan_from_args(args: argparse.Namespace) -> SuitePlan:
     if args.suite not in suites():
         raise UsageError(f"--suite {args.suite!r}: suites: {', '.join(suites())}")
     scenarios = selected_scenarios(args)
+    plugins = load_plugins(args.plugin)  # first: they register the names checked next
     names = split_names(args.controllers)
     if names is not None:
         check_controllers(names)
@@ -166,10 +171,14 @@ def plan_from_args(args: argparse.Namespace) -> SuitePlan:
             kind=KIND,
             run_timeout_s=args.run_timeout,
             dask_scheduler=args.dask_scheduler,
+            plugins=plugins,
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    return plan_suite(config, scenarios, args.suite if not args.scenarios else "custom")
+    plan = plan_suite(config, scenarios, args.suite if not args.scenarios else "custom")
+    # every task names the plugins, for the workers to import before building
+    tasks = tuple(dataclasses.replace(task, plugins=config.plugins) for task in plan.tasks)
+    return dataclasses.replace(plan, tasks=tasks)
 
 
 def listing(suite: str) -> str:
