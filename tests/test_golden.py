@@ -49,7 +49,6 @@ from tests.golden.open_loop import (
     STATES,
     differences,
     pinned_controllers,
-    run_all,
     solve_cases,
 )
 

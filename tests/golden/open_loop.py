@@ -208,7 +208,8 @@ def main() -> int:
     degenerate = table[table["degenerate"]]
     print(f"wrote {len(table)} rows to {OPEN_LOOP_FILE}; {len(degenerate)} degenerate cases")
     for _, row in degenerate.iterrows():
-        print(f"  degenerate: {row['controller']} {row['case']} (probe spread {row['probe_spread']:.3g})")
+        spread = row["probe_spread"]
+        print(f"  degenerate: {row['controller']} {row['case']} (probe spread {spread:.3g})")
     return 0
 
 
