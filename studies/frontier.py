@@ -16,8 +16,8 @@ mode, each setting's risk beside the error it pays::
 - **error**: the mean aligned error, and its change against the ``--reference``
   variant on the same seeds, with the standard error of that paired difference.
 
-It writes ``frontier.csv`` and ``frontier.md`` into each study folder and prints the
-Markdown.
+It writes ``frontier.csv`` and ``frontier.md`` into each study folder (each table of
+the report also as CSV and LaTeX under ``tables/``) and prints the Markdown.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from mpc_zoo.risk import clopper_pearson_upper
+from studies.report.tables import ReportTable, TableExports, table_lines
 from studies.runner import RUN_OK
 from studies.safety import base_of, variant_of
 
@@ -148,32 +149,50 @@ def _paired_error(group: pd.DataFrame, reference: pd.DataFrame | None) -> dict[s
     }
 
 
-def frontier_markdown(table: pd.DataFrame, reference: str, target_episodes: int) -> list[str]:
-    """The table as Markdown, one section per part."""
+def frontier_markdown(
+    table: pd.DataFrame,
+    reference: str,
+    target_episodes: int,
+    exports: TableExports | None = None,
+) -> list[str]:
+    """The table as Markdown, one section per part (each table also among ``exports``,
+    as ``frontier-<part>``)."""
     ref = f"`@{reference}`" if reference else "the default"
+    header = [
+        "controller",
+        "episodes",
+        "collision episodes (95 % bound)",
+        "expected collision steps per 1000",
+        "riskiest episode's share",
+        "vs default",
+        f"P(none in {target_episodes})",
+        "aligned error",
+        f"vs {ref} (paired SE)",
+    ]
     lines: list[str] = []
     for part, rows in table.groupby("part", sort=False):
-        lines += [
-            f"### {part}",
-            "",
-            "| controller | episodes | collision episodes (95 % bound) | expected collision "
-            f"steps per 1000 | riskiest episode's share | vs default | P(none in "
-            f"{target_episodes}) | aligned error | vs {ref} (paired SE) |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
-        ]
+        cells: list[list[str]] = []
         for row in rows.itertuples():
             if not row.episodes:
-                lines.append(f"| `{row.controller}` | 0 ({row.failed_runs} failed) |" + " |" * 7)
+                cells.append([f"`{row.controller}`", f"0 ({row.failed_runs} failed)", *[""] * 7])
                 continue
             failed = f" ({row.failed_runs} failed)" if row.failed_runs else ""
-            lines.append(
-                f"| `{row.controller}` | {row.episodes}{failed} | {row.collision_episodes} "
-                f"(<= {100 * row.episode_upper:.3f} %) | {row.expected_per_1000:.3f} | "
-                f"{_fraction(row.largest_episode_share)} | {_ratio(row.risk_vs_default)} | "
-                f"{100 * row.p_none_in_target:.0f} % | {row.aligned_error_mean:.2f} | "
-                f"{_signed(row.error_vs_reference_pct)} ({_plain(row.error_vs_reference_se_pct)}) |"
+            cells.append(
+                [
+                    f"`{row.controller}`",
+                    f"{row.episodes}{failed}",
+                    f"{row.collision_episodes} (<= {100 * row.episode_upper:.3f} %)",
+                    f"{row.expected_per_1000:.3f}",
+                    _fraction(row.largest_episode_share),
+                    _ratio(row.risk_vs_default),
+                    f"{100 * row.p_none_in_target:.0f} %",
+                    f"{row.aligned_error_mean:.2f}",
+                    f"{_signed(row.error_vs_reference_pct)} "
+                    f"({_plain(row.error_vs_reference_se_pct)})",
+                ]
             )
-        lines.append("")
+        frame = ReportTable(f"frontier-{part}", header, cells)
+        lines += [f"### {part}", "", *table_lines(frame, exports), ""]
     lines += [
         "Expected collision steps: the exact probability, given each visited state and "
         "applied control, that the noise takes the next position into an obstacle, summed "
@@ -227,9 +246,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 for part, runs in part_runs(folder).items()
             ]
             table = pd.concat(tables, ignore_index=True)
+            exports = TableExports(folder / "frontier.md")
             lines = [f"# Risk against error: {folder.name}", ""]
-            lines += frontier_markdown(table, args.reference, args.target)
+            lines += frontier_markdown(table, args.reference, args.target, exports)
             table.to_csv(folder / "frontier.csv", index=False)
+            exports.write()  # first: the report links these files
             (folder / "frontier.md").write_text("\n".join(lines))
             print("\n".join(lines))
     except (FrontierError, ValueError) as exc:

@@ -1,5 +1,7 @@
 """The safety study's report and figure: built from its tables only (``studies.safety``
-runs the episodes and calls these)."""
+runs the episodes and calls these). Each part's table is also written as CSV and LaTeX
+under ``tables/`` (:class:`~studies.report.tables.TableExports`); the figure as PNG and
+PDF."""
 
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from studies.report import (
     provenance,
 )
 from studies.report.provenance import NOT_INSTALLED
+from studies.report.tables import ReportTable, TableExports, table_lines
 from studies.runner import RUN_OK, scenario
 from studies.safety import (
     FIGURE_STEM,
@@ -85,7 +88,7 @@ def plot_clearance(
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=min(4, len(labels)), fontsize=8)
     fig.tight_layout(rect=(0, 0.06 + 0.03 * ((len(labels) - 1) // 4), 1, 1))
-    return save(fig, out_dir, FIGURE_STEM, formats=("png",))
+    return save(fig, out_dir, FIGURE_STEM)
 
 
 # -- the report -----------------------------------------------------------------------------
@@ -103,18 +106,32 @@ def percent_text(value: Any, digits: int = 2) -> str:
     return f"{100.0 * value:.{digits}f} %"
 
 
-def summary_markdown(table: pd.DataFrame, confidence: float) -> list[str]:
+SUMMARY_ALIGN = "lrrrrrrrrrlr"
+
+
+def summary_report_table(
+    table: pd.DataFrame, confidence: float, name: str = "safety"
+) -> ReportTable:
+    """One part's risk table, one row per controller."""
     level = f"{100 * confidence:g} %"
-    lines = [
-        f"| controller | episodes | collision steps | episodes with a collision | "
-        f"per-episode risk (≤ {level}) | per-step risk (≤ {level}) | expected collision "
-        "steps / 1000 episodes | smallest clearance [m] | near misses | outside-map steps | "
-        "aligned error | vs base |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
+    header = [
+        "controller",
+        "episodes",
+        "collision steps",
+        "episodes with a collision",
+        f"per-episode risk (≤ {level})",
+        f"per-step risk (≤ {level})",
+        "expected collision steps / 1000 episodes",
+        "smallest clearance [m]",
+        "near misses",
+        "outside-map steps",
+        "aligned error",
+        "vs base",
     ]
+    rows: list[list[str]] = []
     for row in table.itertuples(index=False):
         if not row.episodes:
-            lines.append(f"| `{row.controller}` | 0 | {' | '.join([NOT_MEASURED] * 10)} |")
+            rows.append([f"`{row.controller}`", "0", *([NOT_MEASURED] * 10)])
             continue
         error = f"{row.aligned_error_mean:.2f} ± {_number(row.aligned_error_std, 2)}"
         versus = (
@@ -123,15 +140,28 @@ def summary_markdown(table: pd.DataFrame, confidence: float) -> list[str]:
             else NOT_MEASURED
         )
         failed = f" ({row.failed_runs} failed)" if row.failed_runs else ""
-        lines.append(
-            f"| `{row.controller}` | {row.episodes}{failed} | {row.collision_steps} | "
-            f"{row.collision_episodes} | {percent_text(row.episode_probability)} "
-            f"(≤ {percent_text(row.episode_upper, 3)}) | {row.step_probability:.2e} "
-            f"(≤ {row.step_upper:.2e}) | {_number(row.expected_collision_steps_per_1000)} | "
-            f"{row.min_clearance:.4f} | {row.near_miss_episodes} | {row.outside_map_steps} | "
-            f"{error} | {versus} |"
+        rows.append(
+            [
+                f"`{row.controller}`",
+                f"{row.episodes}{failed}",
+                str(row.collision_steps),
+                str(row.collision_episodes),
+                f"{percent_text(row.episode_probability)} (≤ {percent_text(row.episode_upper, 3)})",
+                f"{row.step_probability:.2e} (≤ {row.step_upper:.2e})",
+                _number(row.expected_collision_steps_per_1000),
+                f"{row.min_clearance:.4f}",
+                str(row.near_miss_episodes),
+                str(row.outside_map_steps),
+                error,
+                versus,
+            ]
         )
-    return lines
+    return ReportTable(name, header, rows, align=SUMMARY_ALIGN)
+
+
+def summary_markdown(table: pd.DataFrame, confidence: float) -> list[str]:
+    """One part's risk table as Markdown lines."""
+    return summary_report_table(table, confidence).markdown().splitlines()
 
 
 def _carried_lines(carried: Mapping[str, int]) -> list[str]:
@@ -172,6 +202,8 @@ def write_report(
     carried: Mapping[str, int] | None = None,
 ) -> Path:
     made = provenance(command_line)
+    path = out_dir / REPORT_FILE
+    exports = TableExports(path)
     first = study.first
     seeds = first.seeds
     names = first.controller_names()
@@ -221,12 +253,16 @@ def write_report(
             + noise_mode_sentence(scenario(part.scenario).noise_for(part.noise_mode))
             + ".",
             "",
-            *summary_markdown(summaries[label], study.confidence),
+            *table_lines(
+                summary_report_table(summaries[label], study.confidence, f"safety-{label}"),
+                exports,
+            ),
             "",
         ]
     if figure:
+        pdf = [f for f in figure if f.suffix == ".pdf"]
         lines += [
-            "## Smallest clearance near zero",
+            "## Smallest clearance near zero" + (f" ([PDF]({pdf[0].name}))" if pdf else ""),
             "",
             f"![smallest clearance per episode]({figure[0].name})",
             "",
@@ -241,7 +277,7 @@ def write_report(
         shown = ", ".join(f"`{k}={v!r}`" for k, v in settings.items()) or "defaults"
         lines.append(f"- `{name}`: {shown}")
     lines.append("")
-    path = out_dir / REPORT_FILE
+    exports.write()  # first: the report links these files
     with replaced_atomically(path) as tmp:
         tmp.write_text("\n".join(lines), encoding="utf-8")
     return path

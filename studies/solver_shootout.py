@@ -187,7 +187,9 @@ def plan_peers(config: StudyConfig) -> PeerPlan:
         for label in labels:
             row, name, settings = counterpart_run(label, preset)
             if name not in installed:
-                hint = controllers.spec(name).install_hint or "a required package is missing"
+                known = name in controllers.registered()
+                hint = controllers.spec(name).install_hint if known else "not registered here"
+                hint = hint or "a package it needs is missing"
                 note = f"its counterpart `{name}` is not installed here ({hint})"
                 pairs.append(PeerPair(peer, preset, None, note))
             elif name in names and config.controller_settings(name) == settings:
@@ -445,7 +447,7 @@ def write_outputs(
             runs, summary, out_dir, floor=floor, stem="error_vs_time"
         )[0]
         if gif is not None:
-            target = gif or order[0]
+            target = gif or (order[0] if order else str(steps["controller"].iloc[0]))
             if target not in set(steps["controller"]):  # a peer may be animated too
                 raise UsageError(f"--gif: no steps of controller {target!r} in this study")
             gif_path = out_dir / f"{target}_seed{seed}.gif"
@@ -501,7 +503,8 @@ def _write_versus_summary(versus: Versus, path: Path) -> Path:
                 {"controller": label, "role": role, "preset": pair.preset, "peer": pair.peer}
                 | versus.summary.loc[label].to_dict()
             )
-    table = pd.DataFrame(rows).drop_duplicates(["controller", "peer"])
+    columns = ["controller", "role", "preset", "peer", *versus.summary.columns]
+    table = pd.DataFrame(rows, columns=columns).drop_duplicates(["controller", "peer"])
     table.to_csv(path, index=False)
     return path
 

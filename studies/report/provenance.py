@@ -41,6 +41,10 @@ LIBRARIES: tuple[str, ...] = (
 )
 """Packages whose versions every report states (solvers first)."""
 NOT_INSTALLED = "not installed"
+GENERATED_PATHS: tuple[str, ...] = ("results/", "docs/results.md", "README.md")
+"""What ``python -m studies.publish`` writes into the checkout (the results, the page
+written from them and the README's headline block): changes there are its output, not
+changes to the code that made it (paths relative to the checkout)."""
 
 
 # -- what made the study -------------------------------------------------------------------
@@ -84,20 +88,71 @@ def _git(root: Path, *args: str) -> str | None:
     return done.stdout if done.returncode == 0 else None
 
 
+def checkout_root() -> Path:
+    """The folder holding the ``mpc_zoo`` package imported here (a git checkout when
+    installed editable)."""
+    return Path(mpc_zoo.__file__).resolve().parents[1]
+
+
+def _status_path(line: str) -> str:
+    """The path of one ``git status --porcelain`` line (the new name of a rename)."""
+    path = line[3:].split(" -> ")[-1]
+    return path[1:-1] if path.startswith('"') and path.endswith('"') else path
+
+
+def uncommitted_changes(
+    root: Path | None = None,
+    ignore: Sequence[str] = GENERATED_PATHS,
+    untracked: bool = True,
+) -> list[str] | None:
+    """The paths that differ from the checkout's commit (``git status --porcelain``),
+    leaving out those under ``ignore``; ``None`` outside a git checkout."""
+    root = checkout_root() if root is None else root
+    if _git(root, "rev-parse", "HEAD") is None:
+        return None
+    args = ["status", "--porcelain"] + ([] if untracked else ["--untracked-files=no"])
+    status = _git(root, *args)
+    if status is None:
+        return None
+    paths = [_status_path(line) for line in status.splitlines() if line.strip()]
+    return [p for p in paths if not any(p == i or p.startswith(i) for i in ignore)]
+
+
 def provenance(command_line: Sequence[str] | None = None, root: Path | None = None) -> Provenance:
     """mpc_zoo's version, the git commit of the checkout it was imported from (``root``),
     whether tracked files were modified, and the command line."""
-    root = Path(mpc_zoo.__file__).resolve().parents[1] if root is None else root
+    root = checkout_root() if root is None else root
     commit = _git(root, "rev-parse", "HEAD")
     # Untracked files are left out: a study writing its outputs inside the checkout would
-    # otherwise make every report say "dirty".
-    status = _git(root, "status", "--porcelain", "--untracked-files=no") if commit else None
+    # otherwise make every report say "dirty". So are the published results (they are
+    # what a study writes, not the code that made them).
+    changes = uncommitted_changes(root, untracked=False) if commit else None
     return Provenance(
         version=mpc_zoo.__version__,
         commit=commit.strip() if commit else None,
-        dirty=None if status is None else bool(status.strip()),
+        dirty=None if changes is None else bool(changes),
         command=command_text(command_line) if command_line is not None else None,
     )
+
+
+def manifest_record(
+    command_line: Sequence[str] | None, dirty: bool | None, root: Path | None = None
+) -> dict[str, Any]:
+    """What a published study folder's manifest states about its making: the commit and
+    whether the tree was ``dirty`` (the caller's verdict), the command line, the numerics
+    platform, Python, mpc_zoo's and every solver library's version, and the date."""
+    made = provenance(command_line, root)
+    return {
+        "commit": made.commit,
+        "dirty": dirty,
+        "command": made.command,
+        "mpc_zoo": made.version,
+        "python": sys.version.split()[0],
+        "numerics": numerics_platform(),
+        "platform": platform.platform(),
+        "libraries": library_versions(),
+        "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
+    }
 
 
 def cpu_model() -> str:

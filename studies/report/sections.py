@@ -550,7 +550,7 @@ class Versus:
 def paired_difference(runs: pd.DataFrame, project: str, peer: str) -> tuple[float, float, int]:
     """Mean and standard error of the project's aligned error minus the peer's over the
     seeds both ran successfully (common random numbers: the same noise per seed), and how
-    many seeds that is; the error NaN with fewer than two."""
+    many seeds that is; the standard error is NaN with fewer than two seeds."""
     ok = runs[runs["status"] == "ok"]
     errors = ok.pivot_table(
         index="seed", columns="controller", values="aligned_error_trans", aggfunc="first"
@@ -573,9 +573,9 @@ def _pair_row(peer: str, project: str, summary: pd.DataFrame, runs: pd.DataFrame
         )
     mean, sem, seeds = paired_difference(runs, project, peer)
     difference = NOT_MEASURED
-    if np.isfinite(mean):
-        sign = "+" if mean > 0 else ""
-        difference = f"{sign}{format_number(mean, 2)} ± {format_number(sem, 2)}"
+    if np.isfinite(mean):  # as peers.versus writes it: signed, to the accuracy table's 0.01
+        spread = f"{sem:.2f}" if np.isfinite(sem) else NOT_MEASURED  # one seed: no spread
+        difference = f"{mean:+.2f} ± {spread}"
     return [f"`{peer}`", f"`{project}`", format_number(ratio, 3), difference, str(seeds)]
 
 

@@ -1,5 +1,6 @@
 """The suite's figures: the controllers-by-scenarios heat map of error ratios and one sheet
-of trajectory thumbnails, one per scenario."""
+of trajectory thumbnails, one per scenario; each written as PNG (at the path given) and
+PDF beside it."""
 
 from __future__ import annotations
 
@@ -78,6 +79,7 @@ def plot_heatmap(per_scenario: pd.DataFrame, order: Sequence[str], path: Path) -
     )
     fig.tight_layout()
     fig.savefig(path, dpi=130)
+    fig.savefig(path.with_suffix(".pdf"))  # the write-up's vector copy
     plt.close(fig)
     return path
 
@@ -145,5 +147,6 @@ def plot_thumbnails(
     fig.suptitle(f"Closed-loop paths, seed {seed} (each panel spans its map)", fontsize=9)
     fig.tight_layout(rect=(0, 0.05, 1, 0.97))
     fig.savefig(path, dpi=120)
+    fig.savefig(path.with_suffix(".pdf"))  # the write-up's vector copy
     plt.close(fig)
     return path

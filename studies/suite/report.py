@@ -1,4 +1,6 @@
-"""The suite's written outputs: the tables as CSV, the figures and the Markdown report."""
+"""The suite's written outputs: the tables as CSV, the figures (PNG and PDF) and the
+Markdown report, whose every table is also written as CSV and LaTeX under ``tables/``
+(:class:`~studies.report.tables.TableExports`)."""
 
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ from typing import Any
 import pandas as pd
 
 from mpc_zoo.fileio import replaced_atomically
+from studies.report.tables import ReportTable, TableExports, table_lines
 from studies.suite.figures import plot_heatmap, plot_thumbnails
 from studies.suite.plan import SuitePlan
 from studies.suite.scoring import (
@@ -37,16 +40,20 @@ def _number(value: Any, digits: int = 2) -> str:
     return str(value)
 
 
-def _markdown(frame: pd.DataFrame, columns: Sequence[tuple[str, str, int]]) -> list[str]:
-    header = "| " + " | ".join(title for _, title, _ in columns) + " |"
-    rule = "| " + " | ".join("---" for _ in columns) + " |"
-    body = [
-        "| "
-        + " | ".join(_number(row[c], d) if d >= 0 else f"`{row[c]}`" for c, _, d in columns)
-        + " |"
+def _table(name: str, frame: pd.DataFrame, columns: Sequence[tuple[str, str, int]]) -> ReportTable:
+    """``frame``'s ``columns`` (column, title, decimals; decimals < 0: a name in code)."""
+    rows = [
+        [_number(row[c], d) if d >= 0 else f"`{row[c]}`" for c, _, d in columns]
         for _, row in frame.iterrows()
     ]
-    return [header, rule, *body]
+    return ReportTable(name, [title for _, title, _ in columns], rows)
+
+
+def _figure_lines(title: str, figure: Path) -> list[str]:
+    """A figure, linked by name (it lies beside the report), with its PDF where written."""
+    pdf = figure.with_suffix(".pdf")
+    extra = f" ([PDF]({pdf.name}))" if pdf.exists() else ""
+    return [f"![{title}]({figure.name}){extra}", ""]
 
 
 AGGREGATE_COLUMNS = (
@@ -83,6 +90,7 @@ def write_report(
     command_line: Sequence[str],
 ) -> Path:
     config = plan.config
+    exports = TableExports(path)
     length = (
         "each scenario's own episode length"
         if config.n_steps is None
@@ -108,11 +116,11 @@ def write_report(
         "which every run of a controller failed counts with the worst ratio seen there; "
         "skipped pairs do not count. Timings are wall-clock on a shared machine.",
         "",
-        *_markdown(aggregate, AGGREGATE_COLUMNS),
+        *table_lines(_table("aggregate", aggregate, AGGREGATE_COLUMNS), exports),
         "",
     ]
     for title, figure in figures.items():
-        lines += [f"![{title}]({figure.name})", ""]
+        lines += _figure_lines(title, figure)
     if plan.skipped:
         lines += ["## Skipped (by design, not failures)", ""]
         lines += [f"- `{s.controller}` on `{s.scenario}`: {s.reason}" for s in plan.skipped]
@@ -128,7 +136,7 @@ def write_report(
             f"{len(info.problem.obstacles)} obstacle(s), dt {info.problem.dt:g} s, "
             f"plant noise x{info.noise_scale:g}).",
             "",
-            *_markdown(table, SCENARIO_COLUMNS),
+            *table_lines(_table(f"scenario-{scen}", table, SCENARIO_COLUMNS), exports),
             "",
         ]
         failed = table[table["first_error"] != ""]
@@ -137,6 +145,7 @@ def write_report(
         ]
         if not failed.empty:
             lines.append("")
+    exports.write()  # first: the report links these files
     with replaced_atomically(path) as tmp:
         tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path
