@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import warnings
 from pathlib import Path
 
 import pandas as pd
@@ -19,7 +20,7 @@ import pytest
 import mpc_zoo.controllers as controllers
 from mpc_zoo import cec
 from studies.publish import by_name, stale_folders
-from studies.publish.currency import folder_problems
+from studies.publish.currency import folder_problems, unpublished
 from studies.publish.digests import entry_digest
 from studies.publish.manifest import CONTROLLERS_KEY, PROFILE_KEY, controller_records, table_rows
 from studies.publish.reference import Made, ReferenceStudy
@@ -30,8 +31,21 @@ RESULTS = checkout_root() / "results"
 
 
 def test_the_committed_reference_folders_are_current() -> None:
-    stale = stale_folders(RESULTS)
+    # Every committed folder must describe today's code. A reference study with no folder
+    # yet is not a stale one: docs/results.md says "not yet published" for it, and
+    # `python -m studies.publish --check` lists it.
+    stale = stale_folders(RESULTS, require_all=False)
     assert not stale, "stale published results:\n" + "\n".join(stale)
+    missing = unpublished(RESULTS)
+    if missing:
+        warnings.warn(f"reference studies not yet published: {missing}", stacklevel=1)
+
+
+def test_a_missing_reference_folder_is_stale_only_where_every_study_is_required(
+    tmp_path: Path,
+) -> None:
+    assert stale_folders(tmp_path, require_all=False) == []
+    assert len(stale_folders(tmp_path)) == len(unpublished(tmp_path)) == 5
 
 
 def table_path(folder: Path, study: ReferenceStudy) -> Path:

@@ -111,15 +111,27 @@ def _is_study_folder(path: Path) -> bool:
     return path.is_dir() and not hidden and not in_progress
 
 
-def stale_folders(
+def unpublished(
     results_dir: Path, studies: Sequence[ReferenceStudy] = REFERENCE_STUDIES
 ) -> list[str]:
+    """The reference studies that have no folder under ``results_dir``."""
+    return [s.name for s in studies if not (results_dir / s.name).is_dir()]
+
+
+def stale_folders(
+    results_dir: Path,
+    studies: Sequence[ReferenceStudy] = REFERENCE_STUDIES,
+    require_all: bool = True,
+) -> list[str]:
     """One line per stale folder under ``results_dir``: the folder, what is stale (the
-    controllers by name) and the command that regenerates it. Every one of ``studies``
-    must be there; a folder that is none of them is stale as well."""
+    controllers by name) and the command that regenerates it. With ``require_all`` every
+    one of ``studies`` must be there (a missing one is a line too); a folder that is none
+    of them is stale as well."""
     lines = []
     for study in studies:
         folder = results_dir / study.name
+        if not folder.is_dir() and not require_all:
+            continue
         problems = folder_problems(folder, study) if folder.is_dir() else ["missing"]
         if problems:
             lines.append(f"{folder}: {'; '.join(problems)}; regenerate with `{study.command}`")
