@@ -4,7 +4,7 @@ obstacle, for a robot already inside that obstacle's margin.
 x_1 can only move along that ray (``p_1 = p_0 + v_0 dt h_0``), and before the entry point
 the margin's violation only grows with ``v_0``. The rows must say so, and be exact at the
 entry point, where the bound on ``v_0`` stops x_1; a row taken at a nominal x_1 beyond the
-entry can say the opposite (the ``ltv-osqp`` collision of seed 11023, README "Safety").
+entry can say the opposite (the ``ltv-osqp`` collision of seed 11023, docs/safety.md).
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ def test_rows_of_an_obstacle_the_ray_misses_or_the_robot_is_outside_of_are_uncha
 
 
 def test_the_recorded_collision_is_gone() -> None:
-    # rti-clarabel drives ltv-osqp's path on crn seed 11023 (README, "Safety"): into C2
+    # rti-clarabel drives ltv-osqp's path on crn seed 11023 (docs/safety.md): into C2
     # with the nominal's rows (the previous default), past it with the entry rows
     old = simulate(make("rti-clarabel", preset="tuned-gradient"), seed=11023, noise="crn")
     new = simulate(make("rti-clarabel"), seed=11023, noise="crn")

@@ -145,7 +145,7 @@ def test_slack_keeps_the_problem_feasible_inside_the_margin():
     x = np.array([center[0] + radius + 0.05, center[1], np.pi])
     # the plain margin: from this cold start the default's hard and heading-aware rows
     # take IPOPT past its 100 iterations (a FAILED step with the safe stop; warm-started
-    # closed loops had none in 4000 episodes, README "Safety")
+    # closed loops had none in 4000 episodes, docs/safety.md)
     ctrl = NLPController(problem, solver="ipopt", preset=PLAIN)
     result = ctrl.step(0, x)
     assert result.status == Status.OK
