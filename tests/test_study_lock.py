@@ -18,7 +18,9 @@ from studies.runner import StudyFolder, StudyFolderError
 from studies.runner.folder import StudyFolderBusy
 
 REPO = Path(__file__).resolve().parents[1]
-QUICK = ["--quick", "--controllers", "rti-osqp", "--no-plots"]
+QUICK = ["--quick", "--controllers", "rti-osqp", "--seeds", "0-3", "--no-plots"]
+"""Four short runs: the lock is held for several seconds, longer than a second study
+takes to start and reach it."""
 FOLDER = "solver_shootout-course-quick"
 
 # A process that holds a study's lock the way a study does, until it is told to stop.
@@ -69,7 +71,11 @@ def test_two_concurrent_identical_studies_one_runs_one_is_refused(tmp_path: Path
     shared, alone = tmp_path / "shared", tmp_path / "alone"
     single = _shootout(alone)  # the reference: the same study, on its own
     first = _shootout(shared)
-    time.sleep(1.5)
+    lock = shared / f".{FOLDER}.lock"
+    deadline = time.monotonic() + 300
+    while not lock.exists():  # the second starts once the first holds the folder
+        assert first.poll() is None and time.monotonic() < deadline, "the first never locked"
+        time.sleep(0.02)
     second = _shootout(shared)
     results = {}
     for name, child in (("first", first), ("second", second), ("single", single)):
