@@ -23,17 +23,8 @@ from studies.report.tables import (
 )
 from studies.runner.summary import SUMMARY_COLUMNS
 from studies.safety import main as safety_main
+from tests.test_report import ENV
 
-ENV: dict[str, Any] = {
-    "date": "2026-01-01 00:00:00 UTC",
-    "cpu": "test cpu",
-    "cores": 2,
-    "usable_cores": 2,
-    "platform": "test",
-    "python": "3.11",
-    "libraries": {"numpy": "2.0"},
-    "qpsolvers_backends": [],
-}
 MADE_BY = report.Provenance(version="9.9.9", commit="a" * 40, dirty=False, command="x --y")
 LINK = re.compile(r"^Table `([^`]+)` as \[CSV\]\(([^)]+)\) and \[LaTeX\]\(([^)]+)\)\.$")
 UNESCAPED = re.compile(r"(?<!\\)[_%#$]")

@@ -49,6 +49,7 @@ from tests.golden.open_loop import (
     STATES,
     differences,
     pinned_controllers,
+    run_all,
     solve_cases,
 )
 
@@ -142,21 +143,9 @@ def test_degenerate_cases_are_recorded_with_their_envelope(open_loop_record: pd.
 
 @pytest.mark.slow
 def test_open_loop_replay_equals_the_record(open_loop_record: pd.DataFrame) -> None:
-    replayed = run_all_without_probes()
+    replayed = run_all(probes_per_case=0)
     lines = differences(open_loop_record, replayed)
     assert not lines, "\n".join([f"{len(lines)} open-loop values moved:", *lines[:30]])
-
-
-def run_all_without_probes() -> pd.DataFrame:
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(max_workers=2) as pool:
-        rows = [r for rs in pool.map(_solve_without_probes, pinned_controllers()) for r in rs]
-    return pd.DataFrame(rows)
-
-
-def _solve_without_probes(name: str) -> list[dict[str, object]]:
-    return solve_cases(name, probes_per_case=0)
 
 
 # -- mutations: the open-loop check bites ------------------------------------------------

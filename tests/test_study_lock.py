@@ -99,16 +99,23 @@ def test_two_concurrent_identical_studies_one_runs_one_is_refused(tmp_path: Path
     assert sorted(p.name for p in shared.iterdir()) == [FOLDER]
 
 
-def test_a_folder_locked_by_another_process_is_refused_naming_it(tmp_path: Path) -> None:
-    folder = StudyFolder(tmp_path, "study")
+def _hold(folder: StudyFolder) -> subprocess.Popen[str]:
+    """Another process holding ``folder``'s lock, once this returns; it lets go when its
+    stdin is closed (``holder.communicate("")``)."""
     holder = subprocess.Popen(
         [sys.executable, "-c", HOLDER, str(folder.lock_path)],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,
     )
+    assert holder.stdout is not None and holder.stdout.readline().strip() == "locked"
+    return holder
+
+
+def test_a_folder_locked_by_another_process_is_refused_naming_it(tmp_path: Path) -> None:
+    folder = StudyFolder(tmp_path, "study")
+    holder = _hold(folder)
     try:
-        assert holder.stdout is not None and holder.stdout.readline().strip() == "locked"
         with pytest.raises(StudyFolderBusy) as info:
             folder.open({"kind": "x"})
         message = str(info.value)
@@ -152,14 +159,8 @@ def test_the_cli_refuses_a_busy_folder_with_exit_2(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     folder = StudyFolder(tmp_path, "busy")
-    holder = subprocess.Popen(
-        [sys.executable, "-c", HOLDER, str(folder.lock_path)],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-    )
+    holder = _hold(folder)
     try:
-        assert holder.stdout is not None and holder.stdout.readline().strip() == "locked"
         argv = ["--controllers", "baseline-p", "--seeds", "0", "--steps", "5", "--jobs", "1"]
         with pytest.raises(SystemExit) as info:
             solver_shootout.main([*argv, "--no-plots", "--out", str(tmp_path), "--name", "busy"])

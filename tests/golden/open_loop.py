@@ -29,6 +29,7 @@ import math
 import sys
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -155,10 +156,15 @@ def solve_cases(
     return rows
 
 
-def run_all(names: list[str] | None = None, jobs: int = 2) -> pd.DataFrame:
+def run_all(
+    names: list[str] | None = None, jobs: int = 2, probes_per_case: int = PROBE_COUNT
+) -> pd.DataFrame:
+    """Every case of ``names`` (default: every pinned controller); a replay needs no
+    probes (``probes_per_case=0``), the record does."""
     names = names if names is not None else pinned_controllers()
+    solve = partial(solve_cases, probes_per_case=probes_per_case)
     with ProcessPoolExecutor(max_workers=jobs) as pool:
-        rows = [row for rows in pool.map(solve_cases, names) for row in rows]
+        rows = [row for rows in pool.map(solve, names) for row in rows]
     return pd.DataFrame(rows, columns=list(COLUMNS))
 
 
