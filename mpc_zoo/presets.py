@@ -5,10 +5,15 @@ table of its own (``mpc_zoo.cec.PRESETS``, ``mpc_zoo.gpi.PRESETS``), because gri
 horizons only mean something to their own family; every controller class that accepts
 ``preset=`` lists its family's names in ``preset_names``, and a study passes its
 ``--preset`` only to controllers whose ``preset_names`` contain it. Every family's
-default preset is ``"tuned"``, except the peer toolkits', ``"tuned-sigma"``
+default preset is ``"tuned"``, except the peer toolkits', ``"sigma-margin"``
 (``mpc_zoo.controllers.peers.common.PEER_DEFAULT_PRESET``): the CEC default has rows no
 peer writes. The cost weights behind ``seed`` and ``tuned`` are not
 repeated per family: they live once, here, in :data:`COST_WEIGHTS`.
+
+A preset is named by what it is (``sigma-margin``, ``risk-hard``); the names that
+committed results, golden records and command lines already use answer too, through the
+one table :data:`PRESET_ALIASES`, which every family's resolver
+(:func:`resolve_preset`) and every ``preset_names`` (:func:`accepted_names`) read.
 
 Which weights a controller plans with
 -------------------------------------
@@ -34,7 +39,7 @@ from __future__ import annotations
 
 import inspect
 import warnings
-from collections.abc import Callable, Collection, Mapping
+from collections.abc import Callable, Collection, Iterable, Mapping
 from dataclasses import dataclass, fields, replace
 from typing import Any, TypeVar
 
@@ -91,6 +96,42 @@ COST_WEIGHTS: dict[str, CostWeights] = {
 }
 
 
+PRESET_ALIASES: dict[str, str] = {
+    "tuned-sigma": "sigma-margin",
+    "tuned-risk": "risk-margin",
+    "tuned-safe": "risk-hard",
+    "tuned-gradient": "risk-hard-gradient",
+}
+"""Other names of presets, each to the canonical name it stands for. Committed results,
+golden records, docs/safety.md and command lines name the CEC presets by these, so they
+resolve to the very same settings (``mpc_zoo.cec.PRESETS``, docs/presets.md)."""
+
+
+def canonical_preset(name: str) -> str:
+    """The canonical name of preset ``name`` (itself unless it is an alias)."""
+    return PRESET_ALIASES.get(name, name)
+
+
+def accepted_names(presets: Iterable[str]) -> tuple[str, ...]:
+    """Every name that selects one of ``presets`` (canonical names): the names, then the
+    aliases of any of them, for a controller class's ``preset_names``."""
+    names = tuple(presets)
+    return names + tuple(alias for alias, name in PRESET_ALIASES.items() if name in names)
+
+
+def describe_presets(names: Iterable[str]) -> str:
+    """``names`` for a message: the canonical ones, each with the aliases among ``names``
+    or of it (``"risk-hard (alias tuned-safe)"``), and any alias whose preset is absent."""
+    names = list(dict.fromkeys(names))
+    canonical = [n for n in names if n not in PRESET_ALIASES]
+    parts = []
+    for name in canonical:
+        aliases = [a for a, target in PRESET_ALIASES.items() if target == name]
+        parts.append(f"{name} (alias {', '.join(aliases)})" if aliases else name)
+    parts += [a for a in names if a in PRESET_ALIASES and PRESET_ALIASES[a] not in canonical]
+    return ", ".join(parts)
+
+
 def resolve_preset(
     kind: type[SettingsT],
     presets: Mapping[str, SettingsT],
@@ -98,15 +139,15 @@ def resolve_preset(
     overrides: Mapping[str, Any],
     label: str,
 ) -> SettingsT:
-    """``preset`` (a name in ``presets`` or an instance of ``kind``) with the field
-    ``overrides`` applied; an unknown preset or field is a ValueError naming it."""
+    """``preset`` (a name in ``presets``, an alias of one, or an instance of ``kind``) with
+    the field ``overrides`` applied; an unknown preset or field is a ValueError naming it
+    and the known ones."""
     if isinstance(preset, kind):
         base = preset
+    elif isinstance(preset, str) and canonical_preset(preset) in presets:
+        base = presets[canonical_preset(preset)]
     else:
-        try:
-            base = presets[preset]  # type: ignore[index]
-        except (KeyError, TypeError):
-            raise ValueError(f"unknown preset {preset!r}; presets: {', '.join(presets)}") from None
+        raise ValueError(f"unknown preset {preset!r}; {label} presets: {describe_presets(presets)}")
     known = {f.name for f in fields(kind)}  # type: ignore[arg-type]
     unknown = set(overrides) - known
     if unknown:

@@ -19,7 +19,7 @@ targets are the issue's, set on the course problem.
 Build and solve: every preset and repeat runs in a fresh process without the cache, so
 each figure is a cold build and solve (``gpi.load_or_solve(cache=False)``), and the
 process's peak resident memory belongs to that run alone. The baseline is the previous
-solver (:func:`mpc_zoo.gpi_reference.solve`) on the same tables, run alternately with
+solver (:func:`mpc_zoo.gpi.reference_solver.solve`) on the same tables, run alternately with
 the fast one so that the machine's slow spells hit both alike; the two policies are
 compared action by action. Times are wall-clock (the targets' measure); the process's
 CPU time is printed beside them, since on a shared machine the wall clock also counts
@@ -28,7 +28,7 @@ threads).
 
 Per step: ``gpi-lookahead`` episodes (seed 10, crn noise, every step after the first),
 alternating with the same controller running the previous per-candidate lookahead
-(:func:`mpc_zoo.gpi_reference.per_candidate_lookahead`); their controls are compared.
+(:func:`mpc_zoo.gpi.reference_solver.per_candidate_lookahead`); their controls are compared.
 
 Targets (issue 17, on the project's 2-core machine): build + solve of the seed grid
 (100x21x21x10 states, 6x11 controls) <= 2 s cold, with the same policy as the previous
@@ -47,8 +47,9 @@ from typing import Any
 
 import numpy as np
 
-from mpc_zoo import gpi, gpi_reference
+from mpc_zoo import gpi
 from mpc_zoo.controllers.gpi import GPIController
+from mpc_zoo.gpi import reference_solver
 from mpc_zoo.model import FloatArray, Problem
 from mpc_zoo.scenarios import Scenario, builtin_names, load_scenario
 from studies.cli import StudyArgumentParser, parse_settings
@@ -96,7 +97,7 @@ def run_preset(
         cost_problem, bound = gpi.bind(problem, settings)
         tables = gpi.build_tables(cost_problem, bound, progress=progress)
         build_peak = trace.phase_peak()
-        solution = gpi_reference.solve(tables, bound)
+        solution = reference_solver.solve(tables, bound)
         traced_peak = max(build_peak, trace.phase_peak())
         build_s, solve_s = tables.build_time, solution.solve_time
     total = time.perf_counter() - start
@@ -130,7 +131,7 @@ class PerCandidateLookahead(GPIController):
     """``gpi-lookahead`` with the previous lookahead: the baseline of the per-step rows."""
 
     def _lookahead(self, t: int, e: FloatArray) -> tuple[FloatArray, float]:
-        best, q = gpi_reference.per_candidate_lookahead(
+        best, q = reference_solver.per_candidate_lookahead(
             self.mdp, self.problem, self._candidates, self._candidate_cost, t, e
         )
         return self._candidates[best].copy(), q

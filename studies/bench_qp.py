@@ -43,9 +43,9 @@ TARGETS: dict[str, dict[str, float]] = {
     "rti-osqp": {"median": 0.4, "p95": 0.8},
     "rti-clarabel": {"median": 1.2},
 }
-# Issue 17's targets (compiled fill), judged against the same-run baseline row of the
-# same controller with ``fill="numpy"`` (the numpy fill and the backend's own gathers).
-TARGETS_17: dict[str, dict[str, float]] = {
+# The compiled fill's targets (ms, whole step), judged against the same-run baseline row
+# of the same controller with ``fill="numpy"`` (the numpy fill and the backend's own gathers).
+COMPILED_FILL_TARGETS: dict[str, dict[str, float]] = {
     "rti-osqp": {"median": 0.15, "p95": 0.3},
     "rti-clarabel": {"median": 0.5},
 }
@@ -115,7 +115,7 @@ def _verdict(row: pd.Series) -> str:
 def target_lines_17(table: pd.DataFrame) -> list[str]:
     """Issue 17's targets, each with met or MISSED and the same-run baseline row."""
     lines = []
-    for name, target in TARGETS_17.items():
+    for name, target in COMPILED_FILL_TARGETS.items():
         if name not in table.index:
             continue
         row = table.loc[name]
@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--also-preset: {exc}")
         runs += [(name, {"preset": preset}) for name in names]
     if not args.no_baseline:
-        runs += [(name, {"fill": "numpy"}) for name in names if name in TARGETS_17]
+        runs += [(name, {"fill": "numpy"}) for name in names if name in COMPILED_FILL_TARGETS]
     rows = []
     for index, (name, settings) in enumerate(runs, start=1):
         rows.append(bench(name, args.seed, scen, **settings))

@@ -21,6 +21,7 @@ from typing import Any, NoReturn
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
+from mpc_zoo.presets import describe_presets
 from mpc_zoo.validation import MAX_EPISODE_STEPS, MAX_EPISODES
 from studies.runner import (
     DASK_INSTALL_HINT,
@@ -304,6 +305,33 @@ def add_folder_arguments(parser: argparse.ArgumentParser, default_name: str) -> 
     )
 
 
+SHARED_CONFIG_OPTIONS: dict[str, str] = {
+    "preset": "preset",
+    "jobs": "jobs",
+    "out": "out_dir",
+    "run_timeout": "run_timeout_s",
+    "dask_scheduler": "dask_scheduler",
+}
+"""The options every study shares (``--preset``, ``--jobs``, ``--out``, ``--run-timeout``,
+``--dask-scheduler``), by their argument name, and the :class:`StudyConfig` field each
+sets."""
+
+
+def study_config(args: argparse.Namespace, **fields: Any) -> StudyConfig:
+    """A :class:`StudyConfig` of ``fields``, with each shared option the study has read from
+    ``args`` (:data:`SHARED_CONFIG_OPTIONS`) unless ``fields`` names it; a value the config
+    refuses is a :class:`UsageError`."""
+    shared = {
+        field: getattr(args, option)
+        for option, field in SHARED_CONFIG_OPTIONS.items()
+        if hasattr(args, option)
+    }
+    try:
+        return StudyConfig(**{**shared, **fields})
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def check_name(name: str) -> str:
     """A study's folder name, checked: one path component, and not one of the names
     the folder's own work-in-progress and swap siblings take."""
@@ -366,7 +394,7 @@ def preset_receivers(names: Sequence[str], preset: str | None) -> list[str]:
         known = sorted({p for n in names for p in (preset_names(n) or ())})
         raise UsageError(
             f"--preset {preset!r}: no controller of this study knows it"
-            + (f"; presets: {', '.join(known)}" if known else "")
+            + (f"; presets: {describe_presets(known)}" if known else "")
         )
     if len(receivers) < len(names):
         print(

@@ -33,9 +33,10 @@ import numpy as np
 import pandas as pd
 
 from mpc_zoo.risk import clopper_pearson_upper
+from studies import catalog
 from studies.report.tables import ReportTable, TableExports, table_lines
 from studies.runner import RUN_OK
-from studies.safety import base_of, variant_of
+from studies.variants import base_of, variant_of
 
 FRONTIER_COLUMNS: dict[str, str] = {
     "part": "scenario and noise mode",
@@ -220,10 +221,8 @@ def _plain(value: float) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m studies.frontier",
-        description="Collision risk against tracking error across a safety study's variants.",
-    )
+    entry = catalog.entry("studies.frontier")
+    parser = argparse.ArgumentParser(prog=entry.command, description=__doc__.splitlines()[0])
     parser.add_argument("folders", nargs="+", type=Path, help="finished safety study folders")
     parser.add_argument(
         "--reference",

@@ -17,14 +17,14 @@ interrupted study leaves the previous results whole, and ``--resume`` continues 
 folder holding a different study is refused unless ``--force``.
 
 The peer toolkits (registry family ``peer``) run on a preset of their own
-(``tuned-sigma``: :data:`~mpc_zoo.controllers.peers.common.PEER_DEFAULT_PRESET`), the
+(``sigma-margin``: :data:`~mpc_zoo.controllers.peers.common.PEER_DEFAULT_PRESET`), the
 project's controllers on theirs, so their rows solve different problems and never share
 a table. ``summary.csv``, the main tables and the figures hold the project's controllers;
 each peer in the study also brings its project counterpart
-(:data:`mpc_zoo.controllers.peers.versus.PAIRS`) built with the peer's preset, run as
-``NAME@PRESET`` on the same seeds (unless the study runs that controller on that preset
-already), and the report's "Versus the toolkits" section and ``versus_summary.csv`` set
-the two side by side.
+(:data:`studies.peers.versus.PAIRS`) built with the peer's preset, run as ``NAME@PRESET``
+on the same seeds (unless the study runs that controller on that preset already), and
+the report's "Versus the toolkits" section and ``versus_summary.csv`` set the two side by
+side (:mod:`studies.peers.counterparts`).
 
 ``--plugin MODULE`` imports a module of one's own that registers controllers
 (``mpc_zoo.controllers.register``) before anything else, here and in every worker; the
@@ -38,47 +38,28 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
-import sys
-import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import pandas as pd
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers.peers.common import PEER_DEFAULT_PRESET
 from mpc_zoo.model import noise_floor
 from mpc_zoo.simulate import NOISE_MODES
-from studies import plots
-from studies.cli import (
-    StudyArgumentParser,
-    UsageError,
-    add_execution_arguments,
-    add_folder_arguments,
-    add_plugin_argument,
-    add_scenario_argument,
-    check_before_running,
-    check_controllers,
-    check_name,
-    check_numbers,
-    configure_logging,
-    failure_verdict,
-    interrupted,
-    load_plugins,
-    open_folder,
-    parse_controller_settings,
-    parse_value,
-    preset_receivers,
-    resolve_executor,
-    seeds_from_arg,
-    split_names,
+from studies import catalog, cli, plots
+from studies.cli import UsageError
+from studies.peers.counterparts import (
+    PEER_FAMILY,
+    PeerPlan,
+    counterpart_run,
+    counterparts_of,
+    is_peer,
+    peer_preset,
+    plan_peers,
+    ran_here,
+    with_counterparts,
+    write_versus_summary,
 )
 from studies.report import (
     BREAKDOWN_FIGURE,
-    PeerPair,
     Versus,
     course_reproduction,
     environment,
@@ -86,138 +67,144 @@ from studies.report import (
 )
 from studies.runner import (
     SCENARIOS,
-    RunStore,
-    StoreIntegrityError,
     StudyConfig,
     StudyResult,
     default_study_name,
-    run_study,
     scenario,
     study_tasks,
 )
-from studies.safety import VARIANT_SEPARATOR, Variant, register_variant
+from studies.study import Invocation, RunPlan, Study, run_cli
 
+__all__ = [
+    "PEER_FAMILY",
+    "PeerPlan",
+    "ShootoutStudy",
+    "build_parser",
+    "config_from_args",
+    "counterpart_run",
+    "counterparts_of",
+    "is_peer",
+    "listing",
+    "main",
+    "peer_preset",
+    "plan_peers",
+    "with_counterparts",
+    "write_outputs",
+]
+
+KIND = "solver_shootout"
 QUICK_SEEDS = (0, 1)
 QUICK_STEPS = 40
-COMMAND = ("python", "-m", "studies.solver_shootout")
 SUMMARY_FILE = "summary.csv"
 VERSUS_SUMMARY_FILE = "versus_summary.csv"
 REPORT_FILE = "report.md"
-PEER_FAMILY = "peer"
-"""The registry family of the peer toolkits (mpc_zoo.controllers.peers)."""
 
 
-# -- the peer toolkits, each beside its project counterpart on its own preset ---------------
-def is_peer(name: str) -> bool:
-    """Whether ``name`` is a peer toolkit's (a name no longer registered is not)."""
-    try:
-        return controllers.spec(name).family == PEER_FAMILY
-    except controllers.UnknownControllerError:
-        return False
+class ShootoutStudy(Study[RunPlan, StudyResult]):
+    """Every controller on the same seeds of one scenario; the peers beside their
+    counterparts."""
 
+    entry = catalog.entry("studies.solver_shootout")
+    description = (
+        "Run every controller on the same seeds and write tables, figures and a Markdown report."
+    )
 
-def counterparts_of(peer: str) -> list[str]:
-    """The project rows ``peers.versus`` compares ``peer`` with, as its labels: a
-    registered name, then ``key=value`` settings (``"rti-osqp qp_tol=1e-7"``)."""
-    from mpc_zoo.controllers.peers import versus  # the table only: no toolkit is imported
+    def __init__(self) -> None:
+        self.registered: list[str] = []
+        """The peers' counterpart rows registered for this study, removed at the end."""
 
-    return list(dict.fromkeys(project for name, project, _ in versus.PAIRS if name == peer))
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument(
+            "--controllers",
+            nargs="+",
+            metavar="NAME",
+            help="controllers to run (space or comma separated; default: every available one)",
+        )
+        cli.add_plugin_argument(parser)
+        parser.add_argument("--seeds", default=None, help="seeds, e.g. 0-9 or 3,5,8 (default 0-9)")
+        cli.add_scenario_argument(parser)
+        parser.add_argument("--noise", default="crn", choices=NOISE_MODES, help="noise mode")
+        parser.add_argument("--steps", type=int, default=None, help="episode length (default 240)")
+        cli.add_folder_arguments(parser, default_name="solver_shootout-<scenario>")
+        cli.add_execution_arguments(parser)
+        parser.add_argument(
+            "--quick",
+            action="store_true",
+            help=f"smoke run: seeds {QUICK_SEEDS[0]}-{QUICK_SEEDS[-1]}, {QUICK_STEPS} steps, "
+            "in its own folder (<name>-quick)",
+        )
+        parser.add_argument(
+            "--retry-failed", action="store_true", help="with --resume: rerun failed runs too"
+        )
+        parser.add_argument("--list", action="store_true", help="list controllers and scenarios")
+        parser.add_argument(
+            "--set",
+            nargs="+",
+            default=[],
+            metavar="CONTROLLER:KEY=VALUE",
+            help="controller settings, e.g. rti-osqp:horizon=10",
+        )
+        parser.add_argument(
+            "--preset",
+            default=None,
+            help="settings preset (e.g. seed or tuned) for every controller whose family knows it",
+        )
+        parser.add_argument(
+            "--plot-seed", type=int, default=None, help="seed of the trajectory plot"
+        )
+        parser.add_argument(
+            "--gif",
+            nargs="?",
+            const="",
+            default=None,
+            metavar="CONTROLLER",
+            help="also write a GIF of one rollout (default: the first controller)",
+        )
+        parser.add_argument("--no-plots", action="store_true", help="tables and report only")
 
+    def answer(self, args: argparse.Namespace) -> str | None:
+        if not args.list:
+            return None
+        cli.load_plugins(args.plugin)  # their controllers belong in the listing
+        return listing()
 
-def counterpart_run(label: str, preset: str) -> tuple[str, str, dict[str, Any]]:
-    """A counterpart label built with ``preset``: its row label (``nlp-ipopt@tuned-sigma``,
-    ``rti-osqp@tuned-sigma+qp_tol=1e-7``), the registered controller and its settings."""
-    name, *assignments = label.split()
-    settings: dict[str, Any] = {"preset": preset}
-    for assignment in assignments:
-        key, _, text = assignment.partition("=")
-        settings[key] = parse_value(text)
-    row = f"{name}{VARIANT_SEPARATOR}{preset}" + "".join(f"+{a}" for a in assignments)
-    return row, name, settings
-
-
-def peer_preset(config: StudyConfig, peer: str) -> str:
-    """The preset ``peer`` is built with in ``config``: the study's (``--preset``,
-    ``--set``), else its registry entry's, else its factory's default."""
-    given = config.controller_settings(peer).get("preset")
-    given = given if given is not None else controllers.spec(peer).settings.get("preset")
-    if given is None:
+    def plan(self, args: argparse.Namespace) -> RunPlan:
+        config = config_from_args(args)
         try:
-            default = inspect.signature(controllers.spec(peer).load()).parameters["preset"]
-            given = default.default
-        except Exception:  # not importable here, or no preset: the peers' own default
-            given = PEER_DEFAULT_PRESET
-    return str(given if isinstance(given, str) else PEER_DEFAULT_PRESET)
+            config = with_counterparts(config, self.registered)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        return RunPlan(config, tuple(study_tasks(config)))
+
+    def write(self, plan: RunPlan, result: StudyResult, call: Invocation) -> dict[str, Path]:
+        args = call.args
+        return write_outputs(
+            result,
+            call.work,
+            make_plots=not args.no_plots,
+            plot_seed=args.plot_seed,
+            gif=args.gif,
+            command_line=call.command_line,
+        )
+
+    def finish(
+        self, plan: RunPlan, result: StudyResult, call: Invocation, written: Mapping[str, Path]
+    ) -> None:
+        failed = int((result.runs["status"] == "failed").sum())
+        print(
+            f"{len(result.runs)} runs ({result.new_runs} new, {failed} failed) in "
+            f"{call.elapsed():.1f} s; study folder {written['folder']}; "
+            f"report {written['report']}"
+        )
+
+    def cleanup(self) -> None:
+        for name in self.registered:
+            controllers.unregister(name, missing_ok=True)
+        self.registered.clear()
 
 
-@dataclass(frozen=True)
-class PeerPlan:
-    """The peers of a study, each with its counterparts, and the counterpart rows that
-    run for the comparison only."""
-
-    pairs: tuple[PeerPair, ...] = ()
-    extra: Mapping[str, tuple[str, dict[str, Any]]] = field(default_factory=dict)
-    """Row label -> (registered controller, settings) of each counterpart that runs
-    under a label of its own (``NAME@PRESET``)."""
-
-    @property
-    def peers(self) -> list[str]:
-        return list(dict.fromkeys(p.peer for p in self.pairs))
-
-    def labels(self) -> list[str]:
-        """Every row of the comparison, peers and counterparts, in the pairs' order."""
-        rows = [label for p in self.pairs for label in (p.peer, p.project) if label]
-        return list(dict.fromkeys(rows))
-
-
-def plan_peers(config: StudyConfig) -> PeerPlan:
-    """Each peer of ``config`` with its counterparts on the peer's preset. A counterpart
-    that the study runs with exactly those settings already is that row; another runs as
-    ``NAME@PRESET``; one not installed here is named with its install hint."""
-    names = config.controller_names()
-    installed = set(controllers.available(include_benchmark=True))
-    pairs: list[PeerPair] = []
-    extra: dict[str, tuple[str, dict[str, Any]]] = {}
-    for peer in (n for n in names if is_peer(n)):
-        preset = peer_preset(config, peer)
-        labels = counterparts_of(peer)
-        if not labels:
-            note = "no project counterpart is recorded for it (`peers.versus.PAIRS`)"
-            pairs.append(PeerPair(peer, preset, None, note))
-        for label in labels:
-            row, name, settings = counterpart_run(label, preset)
-            if name not in installed:
-                known = name in controllers.registered()
-                hint = controllers.spec(name).install_hint if known else "not registered here"
-                hint = hint or "a package it needs is missing"
-                note = f"its counterpart `{name}` is not installed here ({hint})"
-                pairs.append(PeerPair(peer, preset, None, note))
-            elif name in names and config.controller_settings(name) == settings:
-                pairs.append(PeerPair(peer, preset, name))
-            else:
-                pairs.append(PeerPair(peer, preset, row))
-                extra[row] = (name, settings)
-    return PeerPlan(tuple(pairs), extra)
-
-
-def with_counterparts(config: StudyConfig, registered: list[str] | None = None) -> StudyConfig:
-    """``config`` with the counterpart rows its peers need (:func:`plan_peers`), each
-    registered as a variant of its controller (the study's settings record its preset).
-    The names registered now are appended to ``registered``, for the caller to remove
-    once the study is written (so that a later study in the process never lists them)."""
-    names = config.controller_names()
-    plan = plan_peers(config)
-    rows = [row for row in plan.extra if row not in names]
-    if not rows:
-        return config
-    for row in rows:
-        name, settings = plan.extra[row]
-        known = row in controllers.registered()
-        register_variant(name, Variant(row.partition(VARIANT_SEPARATOR)[2], settings))
-        if registered is not None and not known:
-            registered.append(row)
-    settings = {**config.settings, **{row: plan.extra[row][1] for row in rows}}
-    return dataclasses.replace(config, controllers=(*names, *rows), settings=settings)
+def build_parser() -> argparse.ArgumentParser:
+    return ShootoutStudy().parser()
 
 
 def listing() -> str:
@@ -237,71 +224,15 @@ def listing() -> str:
     return "\n".join(lines)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = StudyArgumentParser(
-        prog="python -m studies.solver_shootout",
-        description="Run every controller on the same seeds and write tables, figures and a "
-        "Markdown report.",
-        epilog="Exit codes: 0 done, 1 every run failed, 2 bad arguments, 130 interrupted.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument(
-        "--controllers",
-        nargs="+",
-        metavar="NAME",
-        help="controllers to run (space or comma separated; default: every available one)",
-    )
-    add_plugin_argument(parser)
-    parser.add_argument("--seeds", default=None, help="seeds, e.g. 0-9 or 3,5,8 (default 0-9)")
-    add_scenario_argument(parser)
-    parser.add_argument("--noise", default="crn", choices=NOISE_MODES, help="noise mode")
-    parser.add_argument("--steps", type=int, default=None, help="episode length (default 240)")
-    add_folder_arguments(parser, default_name="solver_shootout-<scenario>")
-    add_execution_arguments(parser)
-    parser.add_argument(
-        "--quick",
-        action="store_true",
-        help=f"smoke run: seeds {QUICK_SEEDS[0]}-{QUICK_SEEDS[-1]}, {QUICK_STEPS} steps, "
-        "in its own folder (<name>-quick)",
-    )
-    parser.add_argument(
-        "--retry-failed", action="store_true", help="with --resume: rerun failed runs too"
-    )
-    parser.add_argument("--list", action="store_true", help="list controllers and scenarios")
-    parser.add_argument(
-        "--set",
-        nargs="+",
-        default=[],
-        metavar="CONTROLLER:KEY=VALUE",
-        help="controller settings, e.g. rti-osqp:horizon=10",
-    )
-    parser.add_argument(
-        "--preset",
-        default=None,
-        help="settings preset (e.g. seed or tuned) for every controller whose family knows it",
-    )
-    parser.add_argument("--plot-seed", type=int, default=None, help="seed of the trajectory plot")
-    parser.add_argument(
-        "--gif",
-        nargs="?",
-        const="",
-        default=None,
-        metavar="CONTROLLER",
-        help="also write a GIF of one rollout (default: the first controller)",
-    )
-    parser.add_argument("--no-plots", action="store_true", help="tables and report only")
-    return parser
-
-
 def config_from_args(args: argparse.Namespace) -> StudyConfig:
-    check_numbers(args)
-    plugins = load_plugins(args.plugin)  # first: they register the names checked below
-    names = split_names(args.controllers)
+    cli.check_numbers(args)
+    plugins = cli.load_plugins(args.plugin)  # first: they register the names checked below
+    names = cli.split_names(args.controllers)
     if names is not None:
-        check_controllers(names)
+        cli.check_controllers(names)
     elif not controllers.available():
         raise UsageError("no controller is available here")
-    seeds = seeds_from_arg(args.seeds) if args.seeds is not None else None
+    seeds = cli.seeds_from_arg(args.seeds) if args.seeds is not None else None
     if args.quick:
         seeds = seeds if seeds is not None else list(QUICK_SEEDS)
     n_steps = args.steps if args.steps is not None else (QUICK_STEPS if args.quick else None)
@@ -309,35 +240,28 @@ def config_from_args(args: argparse.Namespace) -> StudyConfig:
         scenario(args.scenario)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    executor = resolve_executor(args.executor, args.jobs)
+    executor = cli.resolve_executor(args.executor, args.jobs)
     chosen = names if names is not None else controllers.available()
-    preset_receivers(chosen, args.preset)
-    settings = parse_controller_settings(args.set, allowed=chosen)
+    cli.preset_receivers(chosen, args.preset)
+    settings = cli.parse_controller_settings(args.set, allowed=chosen)
     if args.resume is False and args.retry_failed:
         raise UsageError("--retry-failed only makes sense with --resume")
     name = args.name or default_study_name("solver_shootout", args.scenario, args.noise)
     if args.quick and args.name is None:
         name += "-quick"
-    try:
-        config = StudyConfig(
-            controllers=tuple(names) if names is not None else None,
-            seeds=tuple(seeds) if seeds is not None else tuple(range(10)),
-            scenario=args.scenario,
-            noise_mode=args.noise,
-            n_steps=n_steps,
-            settings=settings,
-            preset=args.preset,
-            executor=executor,
-            jobs=args.jobs,
-            out_dir=args.out,
-            name=check_name(name),
-            kind="solver_shootout",
-            run_timeout_s=args.run_timeout,
-            dask_scheduler=args.dask_scheduler,
-            plugins=plugins,
-        )
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
+    config = cli.study_config(
+        args,
+        controllers=tuple(names) if names is not None else None,
+        seeds=tuple(seeds) if seeds is not None else tuple(range(10)),
+        scenario=args.scenario,
+        noise_mode=args.noise,
+        n_steps=n_steps,
+        settings=settings,
+        executor=executor,
+        name=cli.check_name(name),
+        kind=KIND,
+        plugins=plugins,
+    )
     if args.plot_seed is not None and args.plot_seed not in config.seeds:
         raise UsageError(
             f"--plot-seed {args.plot_seed} is not one of this study's seeds "
@@ -414,11 +338,11 @@ def write_outputs(
     versus = None
     if plan.pairs:
         versus = Versus(
-            pairs=_ran_here(plan, full.index),
+            pairs=ran_here(plan, full.index),
             summary=full.loc[[label for label in plan.labels() if label in full.index]],
             runs=result.runs[result.runs["controller"].isin(plan.labels()).to_numpy()],
         )
-        written["versus_summary"] = _write_versus_summary(versus, out_dir / VERSUS_SUMMARY_FILE)
+        written["versus_summary"] = write_versus_summary(versus, out_dir / VERSUS_SUMMARY_FILE)
     figures: dict[str, Path] = {}
     order = list(summary.index)
     steps = result.steps
@@ -477,104 +401,9 @@ def write_outputs(
     return written
 
 
-def _ran_here(plan: PeerPlan, rows: Sequence[str] | pd.Index) -> tuple[PeerPair, ...]:
-    """The plan's pairs, a counterpart without rows in this study's tables (a study
-    configured without :func:`with_counterparts`) named as such."""
-    held = set(rows)
-    return tuple(
-        dataclasses.replace(
-            pair, project=None, note=f"its counterpart `{pair.project}` did not run in this study"
-        )
-        if pair.project is not None and pair.project not in held
-        else pair
-        for pair in plan.pairs
-    )
-
-
-def _write_versus_summary(versus: Versus, path: Path) -> Path:
-    """The summary's columns for the peers and their counterparts, with the preset each
-    was built with and the peer each is compared with (one row per pair side)."""
-    rows = []
-    for pair in versus.pairs:
-        for label, role in ((pair.peer, "peer"), (pair.project, "project")):
-            if label is None or label not in versus.summary.index:
-                continue
-            rows.append(
-                {"controller": label, "role": role, "preset": pair.preset, "peer": pair.peer}
-                | versus.summary.loc[label].to_dict()
-            )
-    columns = ["controller", "role", "preset", "peer", *versus.summary.columns]
-    table = pd.DataFrame(rows, columns=columns).drop_duplicates(["controller", "peer"])
-    table.to_csv(path, index=False)
-    return path
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    configure_logging()
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.list:
-        try:
-            load_plugins(args.plugin)  # their controllers belong in the listing
-        except UsageError as exc:
-            parser.error(str(exc))
-        print(listing())
-        return 0
-    registered_now: list[str] = []  # the peers' counterpart rows, removed once written
-    try:
-        return _run(parser, args, argv, registered_now)
-    finally:
-        for name in registered_now:
-            controllers.unregister(name, missing_ok=True)
-
-
-def _run(
-    parser: argparse.ArgumentParser,
-    args: argparse.Namespace,
-    argv: Sequence[str] | None,
-    registered_now: list[str],
-) -> int:
-    store: RunStore | None = None
-    try:
-        config = config_from_args(args)
-        try:
-            config = with_counterparts(config, registered_now)
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
-        check_before_running(config, study_tasks(config))
-        folder = open_folder(config, resume=args.resume, force=args.force)
-    except UsageError as exc:
-        parser.error(str(exc))  # one line, exit 2
-    except KeyboardInterrupt:
-        return interrupted(None)
-    start = time.perf_counter()
-    store = RunStore(folder.partial, write_steps=config.write_steps)
-    try:
-        result = run_study(
-            config, store=store, resume=args.resume, retry_failed=args.retry_failed, progress=True
-        )
-        written = write_outputs(
-            result,
-            folder.partial,
-            make_plots=not args.no_plots,
-            plot_seed=args.plot_seed,
-            gif=args.gif,
-            command_line=[*COMMAND, *(sys.argv[1:] if argv is None else argv)],
-        )
-    except KeyboardInterrupt:
-        return interrupted(store)
-    except StoreIntegrityError as exc:  # never published: the tables would disagree
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    published = folder.publish()
-    failed = int((result.runs["status"] == "failed").sum())
-    print(
-        f"{len(result.runs)} runs ({result.new_runs} new, {failed} failed) in "
-        f"{time.perf_counter() - start:.1f} s; study folder {published}; "
-        f"report {published / written['report'].name}"
-    )
-    return failure_verdict(result.runs)
+    return run_cli(ShootoutStudy(), argv)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

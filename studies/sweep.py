@@ -35,9 +35,8 @@ from __future__ import annotations
 import argparse
 import itertools
 import re
-import sys
-import time
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -46,41 +45,20 @@ import pandas as pd
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.simulate import NOISE_MODES
-from studies import plots
-from studies.cli import (
-    StudyArgumentParser,
-    UsageError,
-    add_execution_arguments,
-    add_folder_arguments,
-    add_plugin_argument,
-    add_scenario_argument,
-    check_before_running,
-    check_controllers,
-    check_name,
-    check_numbers,
-    configure_logging,
-    failure_verdict,
-    interrupted,
-    load_plugins,
-    open_folder,
-    parse_controller_settings,
-    parse_value,
-    preset_receivers,
-    resolve_executor,
-    seeds_from_arg,
-    split_names,
-)
+from studies import catalog, cli, plots
+from studies.cli import UsageError
 from studies.runner import (
     RUN_SCHEMA,
-    RunStore,
     RunTask,
     StudyConfig,
+    StudyResult,
     freeze_settings,
-    run_tasks,
     scenario,
     summarise,
 )
+from studies.study import Invocation, RunPlan, Study, run_cli
 
+HELP = __doc__
 SUMMARY_FILE = "summary.csv"
 FIGURE_STEM = "sweep"
 SCENARIO_KEYS = ("noise_scale",)
@@ -123,7 +101,7 @@ def parse_grid(specs: Sequence[str]) -> dict[str, list[Any]]:
             raise UsageError(f"--grid {key} given twice")
         if key in RUN_SCHEMA and key not in SCENARIO_KEYS:
             raise UsageError(f"--grid {key}: the name clashes with a column of the run table")
-        parsed = [parse_value(v) for v in split_values(values) if v != ""]
+        parsed = [cli.parse_value(v) for v in split_values(values) if v != ""]
         if not parsed:
             raise UsageError(f"--grid {key} has no values")
         if len({repr(v) for v in parsed}) != len(parsed):
@@ -304,115 +282,125 @@ def default_name(names: Sequence[str], grid: Mapping[str, Any]) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", "-".join(names) + "_" + "-".join(grid))
 
 
+@dataclass(frozen=True)
+class SweepPlan(RunPlan):
+    """A sweep's runs: every controller at every grid point, over the seeds."""
+
+    grid: Mapping[str, list[Any]] = field(default_factory=dict)
+
+
+def plan_from_args(args: argparse.Namespace) -> SweepPlan:
+    """The sweep the arguments describe, every grid point checked; a UsageError else."""
+    cli.check_numbers(args)
+    plugins = cli.load_plugins(args.plugin)  # first: they register the names checked next
+    names = cli.split_names(args.controllers) or []
+    cli.check_controllers(names)
+    grid = parse_grid(args.grid)
+    seeds = cli.seeds_from_arg(args.seeds)
+    executor = cli.resolve_executor(args.executor, args.jobs)
+    settings = cli.parse_controller_settings(args.set, allowed=names, scope="sweep")
+    if "preset" not in grid:
+        cli.preset_receivers(names, args.preset)
+    name = args.name or f"sweep-{default_name(names, grid)}-{args.scenario}"
+    config = cli.study_config(
+        args,
+        controllers=tuple(names),
+        seeds=tuple(seeds),
+        scenario=args.scenario,
+        noise_mode=args.noise,
+        n_steps=args.steps,
+        settings=settings,
+        executor=executor,
+        name=cli.check_name(name),
+        kind="sweep",
+        write_steps=False,
+        plugins=plugins,
+    )
+    tasks, tag_schema = sweep_tasks(config, grid)
+    return SweepPlan(config, tuple(tasks), tag_schema, {"grid": grid}, grid)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = StudyArgumentParser(
-        prog="python -m studies.sweep",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument(
-        "--controllers", nargs="+", required=True, metavar="NAME", help="controllers to sweep"
-    )
-    add_plugin_argument(parser)
-    parser.add_argument(
-        "--grid",
-        action="append",
-        default=[],
-        metavar="KEY=V1,V2,...",
-        help="a swept setting and its values (repeat for a cartesian product)",
-    )
-    parser.add_argument("--seeds", default="0-4", help="seeds, e.g. 0-4 or 3,5 (default 0-4)")
-    add_scenario_argument(parser)
-    parser.add_argument("--noise", default="crn", choices=NOISE_MODES, help="noise mode")
-    parser.add_argument("--steps", type=int, default=None, help="episode length (default 240)")
-    parser.add_argument(
-        "--set",
-        nargs="+",
-        default=[],
-        metavar="CONTROLLER:KEY=VALUE",
-        help="fixed settings for one controller",
-    )
-    parser.add_argument("--preset", default=None, help="fixed settings preset (unless swept)")
-    add_folder_arguments(parser, default_name="sweep-<controllers>_<keys>-<scenario>")
-    add_execution_arguments(parser)
-    parser.add_argument("--no-plots", action="store_true")
-    return parser
+    return SweepStudy().parser()
+
+
+class SweepStudy(Study[SweepPlan, StudyResult]):
+    """Every combination of the grids, for every controller and seed."""
+
+    entry = catalog.entry("studies.sweep")
+    description = HELP
+    epilog = None  # the description states them
+    raw_help = True
+
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument(
+            "--controllers", nargs="+", required=True, metavar="NAME", help="controllers to sweep"
+        )
+        cli.add_plugin_argument(parser)
+        parser.add_argument(
+            "--grid",
+            action="append",
+            default=[],
+            metavar="KEY=V1,V2,...",
+            help="a swept setting and its values (repeat for a cartesian product)",
+        )
+        parser.add_argument("--seeds", default="0-4", help="seeds, e.g. 0-4 or 3,5 (default 0-4)")
+        cli.add_scenario_argument(parser)
+        parser.add_argument("--noise", default="crn", choices=NOISE_MODES, help="noise mode")
+        parser.add_argument("--steps", type=int, default=None, help="episode length (default 240)")
+        parser.add_argument(
+            "--set",
+            nargs="+",
+            default=[],
+            metavar="CONTROLLER:KEY=VALUE",
+            help="fixed settings for one controller",
+        )
+        parser.add_argument("--preset", default=None, help="fixed settings preset (unless swept)")
+        cli.add_folder_arguments(parser, default_name="sweep-<controllers>_<keys>-<scenario>")
+        cli.add_execution_arguments(parser)
+        parser.add_argument("--no-plots", action="store_true")
+
+    def plan(self, args: argparse.Namespace) -> SweepPlan:
+        try:
+            return plan_from_args(args)
+        except ValueError as exc:  # a grid point a controller or the scenario refuses
+            raise UsageError(str(exc)) from None
+
+    def schema_tags(self, plan: SweepPlan) -> Mapping[str, str]:
+        return plan.tags
+
+    def write(self, plan: SweepPlan, result: StudyResult, call: Invocation) -> dict[str, Path]:
+        summary = sweep_summary(result.runs, plan.grid)
+        written = {"summary": call.work / SUMMARY_FILE}
+        summary.to_csv(written["summary"])
+        if not call.args.no_plots and summary["aligned_error_trans_mean"].notna().any():
+            written["figure"] = plot_sweep(summary, plan.grid, call.work, FIGURE_STEM)[0]
+        return written
+
+    def finish(
+        self, plan: SweepPlan, result: StudyResult, call: Invocation, written: Mapping[str, Path]
+    ) -> None:
+        columns = ["aligned_error_trans_mean", "aligned_error_trans_std", "step_time_median"]
+        columns += ["solve_time_median", "collision_steps_total", "failed_runs"]
+        shown = sweep_summary(result.runs, plan.grid)[columns].copy()
+        for column in ("step_time_median", "solve_time_median"):
+            shown[column] *= 1e3
+        shown = shown.rename(
+            columns={c: f"{c} [ms]" for c in ("step_time_median", "solve_time_median")}
+        )
+        with pd.option_context("display.width", 200, "display.max_columns", 20):
+            print(shown.to_string(float_format=lambda v: f"{v:.4g}"))
+        figure = written.get("figure")
+        print(
+            f"{len(result.runs)} runs ({result.new_runs} new) in {call.elapsed():.1f} s with "
+            f"executor {plan.config.executor}; study folder {written['folder']}"
+            + (f"; figure {figure}" if figure else "")
+        )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    configure_logging()
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        check_numbers(args)
-        plugins = load_plugins(args.plugin)  # first: they register the names checked next
-        names = split_names(args.controllers) or []
-        check_controllers(names)
-        grid = parse_grid(args.grid)
-        seeds = seeds_from_arg(args.seeds)
-        executor = resolve_executor(args.executor, args.jobs)
-        settings = parse_controller_settings(args.set, allowed=names, scope="sweep")
-        if "preset" not in grid:
-            preset_receivers(names, args.preset)
-        name = args.name or f"sweep-{default_name(names, grid)}-{args.scenario}"
-        config = StudyConfig(
-            controllers=tuple(names),
-            seeds=tuple(seeds),
-            scenario=args.scenario,
-            noise_mode=args.noise,
-            n_steps=args.steps,
-            settings=settings,
-            preset=args.preset,
-            executor=executor,
-            jobs=args.jobs,
-            out_dir=args.out,
-            name=check_name(name),
-            kind="sweep",
-            write_steps=False,
-            run_timeout_s=args.run_timeout,
-            dask_scheduler=args.dask_scheduler,
-            plugins=plugins,
-        )
-        tasks, tag_schema = sweep_tasks(config, grid)
-        check_before_running(config, tasks)
-        folder = open_folder(
-            config, resume=args.resume, force=args.force, extra_identity={"grid": grid}
-        )
-    except (UsageError, ValueError) as exc:
-        parser.error(str(exc))
-    except KeyboardInterrupt:
-        return interrupted(None)
-    start = time.perf_counter()
-    store = RunStore(folder.partial, tags=tag_schema, write_steps=False)
-    try:
-        runs, _, _, n_new = run_tasks(
-            tasks, config, store=store, resume=args.resume, progress=True, schema_tags=tag_schema
-        )
-        summary = sweep_summary(runs, grid)
-        summary.to_csv(folder.partial / SUMMARY_FILE)
-        figure = None
-        if not args.no_plots and summary["aligned_error_trans_mean"].notna().any():
-            figure = plot_sweep(summary, grid, folder.partial, FIGURE_STEM)[0]
-    except KeyboardInterrupt:
-        return interrupted(store)
-    published = folder.publish()
-    columns = ["aligned_error_trans_mean", "aligned_error_trans_std", "step_time_median"]
-    columns += ["solve_time_median", "collision_steps_total", "failed_runs"]
-    shown = summary[columns].copy()
-    for column in ("step_time_median", "solve_time_median"):
-        shown[column] *= 1e3
-    shown = shown.rename(
-        columns={c: f"{c} [ms]" for c in ("step_time_median", "solve_time_median")}
-    )
-    with pd.option_context("display.width", 200, "display.max_columns", 20):
-        print(shown.to_string(float_format=lambda v: f"{v:.4g}"))
-    elapsed = time.perf_counter() - start
-    print(
-        f"{len(runs)} runs ({n_new} new) in {elapsed:.1f} s with executor {executor}; "
-        f"study folder {published}" + (f"; figure {published / figure.name}" if figure else "")
-    )
-    return failure_verdict(runs)
+    return run_cli(SweepStudy(), argv)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

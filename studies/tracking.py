@@ -14,29 +14,20 @@ Exit codes: 0 done, 1 every run failed, 2 bad arguments, 130 interrupted.
 
 from __future__ import annotations
 
+import argparse
 import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
 from mpc_zoo.scenarios import ScenarioError
 from mpc_zoo.simulate import NOISE_MODES
-from studies.cli import (
-    StudyArgumentParser,
-    UsageError,
-    add_plugin_argument,
-    add_scenario_argument,
-    check_before_running,
-    check_controllers,
-    failure_verdict,
-    interrupted,
-    load_plugins,
-    parse_settings,
-    resolve_executor,
-    seeds_from_arg,
-    split_names,
-)
-from studies.runner import StudyConfig, run_study, study_tasks
+from studies import catalog, cli
+from studies.cli import UsageError
+from studies.runner import StudyConfig, StudyResult, run_study, study_tasks
+from studies.study import Invocation, RunPlan, Study, run_cli
 
 REPORTED = [
     "aligned_error_trans",
@@ -110,52 +101,56 @@ def summarise(table: pd.DataFrame) -> pd.DataFrame:
     return summary.rename(columns={"step_time_median": "step_time_median [ms]"})
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = StudyArgumentParser(
-        prog="python -m studies.tracking",
-        description=__doc__.splitlines()[0],
-        epilog="Exit codes: 0 done, 1 every run failed, 2 bad arguments, 130 interrupted.",
+class TrackingStudy(Study[RunPlan, StudyResult]):
+    """The closed loops of a few controllers over a range of seeds, as a printed table."""
+
+    entry = catalog.entry("studies.tracking")
+    description = (
+        "Tracking check: closed-loop error and safety of controllers over a range of seeds."
     )
-    parser.add_argument("controllers", nargs="+")
-    add_plugin_argument(parser)
-    parser.add_argument("--seeds", default="0-19")
-    parser.add_argument("--noise", default="crn", choices=NOISE_MODES)
-    add_scenario_argument(parser)
-    parser.add_argument(
-        "--set", nargs="*", default=[], help="settings key=value, given to every controller"
-    )
-    parser.add_argument("--jobs", type=int, default=1)
-    args = parser.parse_args(argv)
-    try:
-        plugins = load_plugins(args.plugin)  # first: they register the names checked next
-        names = split_names(args.controllers, option="controllers") or []
-        check_controllers(names)
-        seeds = seeds_from_arg(args.seeds)
+    writes = False
+
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("controllers", nargs="+")
+        cli.add_plugin_argument(parser)
+        parser.add_argument("--seeds", default="0-19")
+        parser.add_argument("--noise", default="crn", choices=NOISE_MODES)
+        cli.add_scenario_argument(parser)
+        parser.add_argument(
+            "--set", nargs="*", default=[], help="settings key=value, given to every controller"
+        )
+        parser.add_argument("--jobs", type=int, default=1)
+
+    def plan(self, args: argparse.Namespace) -> RunPlan:
+        plugins = cli.load_plugins(args.plugin)  # first: they register the names checked next
+        names = cli.split_names(args.controllers, option="controllers") or []
+        cli.check_controllers(names)
+        seeds = cli.seeds_from_arg(args.seeds)
         try:
-            settings = parse_settings(args.set)
+            settings = cli.parse_settings(args.set)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
-        resolve_executor("auto", args.jobs)
+        cli.resolve_executor("auto", args.jobs)
         try:
             config = tracking_config(
                 names, seeds, args.noise, settings, args.jobs, args.scenario, plugins
             )
         except (ScenarioError, ValueError) as exc:
             raise UsageError(str(exc)) from None
-        check_before_running(config, study_tasks(config), writes=False)
-    except UsageError as exc:
-        parser.error(str(exc))
-    except KeyboardInterrupt:
-        return interrupted(None)
-    try:
-        runs = run_study(config, progress=True).runs
-    except KeyboardInterrupt:
-        return interrupted(None)
-    with pd.option_context("display.width", 200, "display.max_columns", 30):
-        print(summarise(runs).T.to_string(float_format=lambda v: f"{v:.4g}"))
-    for row in runs[runs["status"] != "ok"].itertuples():
-        print(f"failed: {row.controller} seed {row.seed}: {row.error}", file=sys.stderr)
-    return failure_verdict(runs)
+        return RunPlan(config, tuple(study_tasks(config)))
+
+    def finish(
+        self, plan: RunPlan, result: StudyResult, call: Invocation, written: Mapping[str, Path]
+    ) -> None:
+        runs = result.runs
+        with pd.option_context("display.width", 200, "display.max_columns", 30):
+            print(summarise(runs).T.to_string(float_format=lambda v: f"{v:.4g}"))
+        for row in runs[runs["status"] != "ok"].itertuples():
+            print(f"failed: {row.controller} seed {row.seed}: {row.error}", file=sys.stderr)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_cli(TrackingStudy(), argv)
 
 
 if __name__ == "__main__":

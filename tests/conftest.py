@@ -7,17 +7,6 @@ import pytest
 import mpc_zoo.controllers as controllers
 from mpc_zoo.model import Problem
 
-# Settings that keep a controller quick in the contract tests (for example a tiny GPI
-# grid); every other controller is tested with its registered defaults.
-FAST_SETTINGS: dict[str, dict[str, object]] = {}
-# GPI: the tiny grid, not written to the user's cache.
-FAST_SETTINGS.update(
-    {
-        name: {"preset": "tiny", "cache": False, "progress": False}
-        for name in ("gpi", "gpi-lookahead", "gpi-fine")
-    }
-)
-
 ALL_CONTROLLERS = controllers.available(include_benchmark=True)
 
 
@@ -27,4 +16,10 @@ def problem() -> Problem:
 
 
 def make_fast(name: str, problem: Problem | None = None) -> controllers.Controller:
-    return controllers.make(name, problem=problem, **FAST_SETTINGS.get(name, {}))
+    """The controller under the settings its registry entry gives the tests (a tiny GPI
+    grid, ...); its registered defaults otherwise."""
+    return controllers.make(name, problem=problem, **fast_settings(name))
+
+
+def fast_settings(name: str) -> dict[str, object]:
+    return dict(controllers.spec(name).test_settings)

@@ -19,11 +19,11 @@ import numpy as np
 import qpsolvers
 
 from mpc_zoo import cec
-from mpc_zoo.cec_problem import CECProblem, LinearisedQP
+from mpc_zoo.cec import CECProblem, LinearisedQP
 from mpc_zoo.controllers.base import Controller, ControllerError, Status, StepResult
 from mpc_zoo.controllers.baseline import ProportionalController
 from mpc_zoo.controllers.planning import PlanningController, StepTimes
-from mpc_zoo.controllers.qp_backends import PD_REGULARISATION
+from mpc_zoo.controllers.qp.backends.qpsolvers import PD_REGULARISATION
 from mpc_zoo.model import FloatArray, Problem
 
 
@@ -101,7 +101,7 @@ class SlowController(ProportionalController):
 
 class DenseQPController(PlanningController):
     """A CEC controller on a new solver in one small class: the shared linearisation
-    (:meth:`mpc_zoo.cec_problem.CECProblem.linearise`) as one dense QP, solved by any
+    (:meth:`mpc_zoo.cec.CECProblem.linearise`) as one dense QP, solved by any
     dense :mod:`qpsolvers` solver (quadprog by default), as the real-time iteration.
 
     It shows what a new CEC solver needs: translate a :class:`LinearisedQP` into the

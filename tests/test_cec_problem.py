@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from mpc_zoo import cec
-from mpc_zoo.cec_problem import CECProblem, LinearisedQP, jacobian_structure
-from mpc_zoo.controllers.baseline import SPEED_GAIN, proportional_law
+from mpc_zoo.cec import CECProblem, LinearisedQP, jacobian_structure
 from mpc_zoo.model import Problem, error_state, jacobians, rollout_nominal, step
 from mpc_zoo.presets import COST_WEIGHTS
+from mpc_zoo.proportional import SPEED_GAIN, proportional_law
 
 # Next to C1 inside its margin while the reference runs through it (a closed-loop state).
 NEAR_OBSTACLE = (58, np.array([-1.412, -1.93, 6.185]))
@@ -20,7 +20,7 @@ TOWARD_C2 = (7, np.array([1.0, 1.1, np.pi / 2]))
 @pytest.fixture(scope="module")
 def problem() -> CECProblem:
     # the plain tangent half-spaces (the default's heading-aware rows: test_heading_gradient)
-    return CECProblem(Problem(), cec.resolve_settings("tuned-sigma"))
+    return CECProblem(Problem(), cec.resolve_settings("sigma-margin"))
 
 
 def test_rollout_is_the_models_dynamics_to_the_last_bit(problem: CECProblem) -> None:
@@ -128,7 +128,7 @@ def test_reference_forms_are_the_weighted_window(problem: CECProblem) -> None:
 
 def test_symbolic_nlp_pieces_give_the_exact_objective(problem: CECProblem) -> None:
     """The CasADi costs the NLP is built from, evaluated on a rollout with the least
-    slacks, equal the numeric objective of mpc_zoo.cec."""
+    slacks, equal the numeric objective of mpc_zoo.cec.cost."""
     import casadi as ca
 
     t, x = NEAR_OBSTACLE
@@ -167,7 +167,7 @@ def test_feasible_guess_is_the_baseline_law_rolled_out(problem: CECProblem) -> N
         np.testing.assert_array_equal(
             guess.controls[i], proportional_law(problem.problem, t + i, guess.states[i])
         )
-    # the speed law's gain is the baseline controller's
+    # the speed law's gain is the course's (the baseline controller's too)
     ref = error_state(problem.problem, t, x)
     expected_v = min(SPEED_GAIN * float(np.hypot(ref[0], ref[1])), problem.u_upper[0])
     assert guess.controls[0, 0] == pytest.approx(expected_v)
@@ -179,3 +179,20 @@ def test_presets_take_their_weights_from_the_shared_table() -> None:
         for field, value in COST_WEIGHTS[name].all_fields().items():
             assert getattr(settings, field) == value
     assert cec.DEFAULT_PRESET == "tuned"
+
+
+def test_the_problems_numbers_are_the_free_functions(problem: CECProblem) -> None:
+    """The map bounds, objective, violation and first guess have one home, the functions
+    of mpc_zoo.cec; the problem object hands them its problem and settings."""
+    t, x = NEAR_OBSTACLE
+    model, settings = problem.problem, problem.settings
+    guess = problem.feasible_guess(t, x)
+    states, controls = cec.feasible_guess(model, settings, t, x)
+    np.testing.assert_array_equal(guess.states, states)
+    np.testing.assert_array_equal(guess.controls, controls)
+    for mine, theirs in zip(problem.map_bounds(x), cec.map_bounds(model, settings, x), strict=True):
+        np.testing.assert_array_equal(mine, theirs)
+    assert problem.objective(t, x, controls) == cec.objective(model, settings, t, x, controls)
+    np.testing.assert_array_equal(
+        problem.constraint_violation(states), cec.constraint_violation(model, settings, states)
+    )

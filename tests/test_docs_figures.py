@@ -58,8 +58,12 @@ def _history_available() -> bool:
     return out.returncode == 0 and out.stdout.strip() == "false"
 
 
+def looks_like_commit(word: str) -> bool:
+    return any(c.isdigit() for c in word) and any(c.isalpha() for c in word)
+
+
 def is_commit(word: str) -> bool:
-    if not any(c.isdigit() for c in word) or not any(c.isalpha() for c in word):
+    if not looks_like_commit(word):
         return False
     out = subprocess.run(
         ["git", "cat-file", "-e", f"{word}^{{commit}}"], cwd=ROOT, capture_output=True
@@ -73,7 +77,7 @@ def sources(body: str, check_commits: bool) -> list[str]:
     for word in COMMIT.findall(body):
         if check_commits and is_commit(word):
             cited.append(word)
-        elif not check_commits and any(c.isdigit() for c in word) and any(c.isalpha() for c in word):
+        elif not check_commits and looks_like_commit(word):
             cited.append(word)  # a shallow clone cannot resolve it; its form must do
     return cited
 
@@ -93,8 +97,7 @@ def test_every_section_with_figures_cites_a_committed_source(path: Path) -> None
     problems = unsourced(path, _history_available())
     assert not problems, (
         f"{path.relative_to(ROOT)}: sections state figures without naming the committed "
-        "file (results/..., tests/golden/...) or commit they come from:\n  "
-        + "\n  ".join(problems)
+        "file (results/..., tests/golden/...) or commit they come from:\n  " + "\n  ".join(problems)
     )
 
 

@@ -15,8 +15,7 @@ import numpy as np
 import pytest
 
 from mpc_zoo import cec as cec_module
-from mpc_zoo.cec import CECSettings, resolve_settings
-from mpc_zoo.cec_problem import CECProblem, Nominal
+from mpc_zoo.cec import CECProblem, CECSettings, Nominal, resolve_settings
 from mpc_zoo.controllers import make
 from mpc_zoo.model import Problem
 from mpc_zoo.simulate import simulate

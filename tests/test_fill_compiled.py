@@ -1,19 +1,21 @@
-"""The compiled QP fill (mpc_zoo.controllers.qp_fill): the numpy fill's numbers, bit for bit."""
+"""The compiled QP fill (mpc_zoo.controllers.qp.compiled_fill): the numpy fill's numbers, bit
+for bit."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from mpc_zoo.controllers import nlp_codegen, qp_fill
+from mpc_zoo.controllers import ccompile
 from mpc_zoo.controllers.base import ControllerError
-from mpc_zoo.controllers.qp_backends import installed_backends
+from mpc_zoo.controllers.qp import compiled_fill
+from mpc_zoo.controllers.qp.backends import installed_backends
 from mpc_zoo.controllers.sqp import SQPController
 from mpc_zoo.model import Problem
 from mpc_zoo.simulate import simulate
 
 needs_compiler = pytest.mark.skipif(
-    nlp_codegen.find_compiler() is None, reason="the compiled fill needs a C compiler"
+    ccompile.find_compiler() is None, reason="the compiled fill needs a C compiler"
 )
 PLAIN = "tuned-sigma"
 """Fixed stage margins: the compiled fill's first set of obstacle rows."""
@@ -60,11 +62,11 @@ def test_a_fill_whose_numbers_differ_by_an_ulp_is_refused(tmp_path, monkeypatch)
     # Plain multiply-adds where numpy's matmul fuses them: the dynamics offsets move by an
     # ulp now and then, which the bit-for-bit check must catch.
     monkeypatch.setenv("MPC_ZOO_CACHE", str(tmp_path))
-    unfused = qp_fill.C_SOURCE.replace(
+    unfused = compiled_fill.C_SOURCE.replace(
         "ax = fma(Aj[3 * r + 2], xb[2], ax);", "ax += Aj[3 * r + 2] * xb[2];"
     )
-    assert unfused != qp_fill.C_SOURCE
-    monkeypatch.setattr(qp_fill, "C_SOURCE", unfused)
+    assert unfused != compiled_fill.C_SOURCE
+    monkeypatch.setattr(compiled_fill, "C_SOURCE", unfused)
     assert SQPController(Problem(), preset=PLAIN, fill="auto").setup_info["compiled_fill"] == 0.0
     with pytest.raises(ControllerError, match="fill='compiled' is not available"):
         SQPController(Problem(), preset=PLAIN, fill="compiled")
@@ -77,7 +79,7 @@ def test_the_default_rows_are_the_numpy_rows_around_and_inside_the_obstacles(pre
     # nominals, some given and some rolled out: x_1's ray rows, the base rows, the slack
     # caps, the bound on v_0 and the entry rows take every branch
     from mpc_zoo import cec as cec_module
-    from mpc_zoo.cec_problem import Nominal
+    from mpc_zoo.cec import Nominal
 
     ctrl = SQPController(Problem(), preset=preset, fill="compiled")
     qp, fill, cec = ctrl._qp, ctrl._compiled, ctrl.cec
@@ -116,9 +118,11 @@ def test_default_rows_whose_numbers_differ_by_an_ulp_are_refused(tmp_path, monke
     # numpy's (m, 2) @ (2,) fuses its second product here; the plain sum moves the slack
     # caps and the ray rows by an ulp now and then
     monkeypatch.setenv("MPC_ZOO_CACHE", str(tmp_path))
-    unfused = qp_fill.C_SOURCE.replace("return fma(a0, x0, a1 * x1);", "return a0 * x0 + a1 * x1;")
-    assert unfused != qp_fill.C_SOURCE
-    monkeypatch.setattr(qp_fill, "C_SOURCE", unfused)
+    unfused = compiled_fill.C_SOURCE.replace(
+        "return fma(a0, x0, a1 * x1);", "return a0 * x0 + a1 * x1;"
+    )
+    assert unfused != compiled_fill.C_SOURCE
+    monkeypatch.setattr(compiled_fill, "C_SOURCE", unfused)
     assert SQPController(Problem(), preset=PLAIN, fill="auto").setup_info["compiled_fill"] == 1.0
     assert SQPController(Problem(), fill="auto").setup_info["compiled_fill"] == 0.0
 
@@ -129,7 +133,7 @@ def test_where_the_compiled_fill_does_not_apply_auto_keeps_numpy():
     for preset in ("tuned-risk", "tuned-safe"):
         ctrl = SQPController(Problem(), preset=preset, fill="auto")
         assert ctrl.setup_info["compiled_fill"] == 0.0
-    if nlp_codegen.find_compiler() is not None:
+    if ccompile.find_compiler() is not None:
         for preset in PRESETS:
             ctrl = SQPController(Problem(), preset=preset, fill="auto")
             assert ctrl.setup_info["compiled_fill"] == 1.0
@@ -144,7 +148,32 @@ def test_where_the_compiled_fill_does_not_apply_auto_keeps_numpy():
 
 
 def test_without_a_compiler_auto_falls_back_to_numpy(monkeypatch):
-    monkeypatch.setattr(nlp_codegen, "find_compiler", lambda: None)
+    monkeypatch.setattr(ccompile, "find_compiler", lambda: None)
     ctrl = SQPController(Problem(), fill="auto")
     assert ctrl.setup_info["compiled_fill"] == 0.0
     assert ctrl.step(0, ctrl.problem.x0_array).status == "ok"
+
+
+def test_without_a_toolchain_compiling_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.delenv("CC", raising=False)
+    monkeypatch.setenv("PATH", str(tmp_path))  # an empty folder: no compiler on it
+    assert ccompile.find_compiler() is None
+    with pytest.raises(ccompile.CompileError, match=r"no C compiler: \$CC is not set"):
+        ccompile.compile_shared("int answer = 42;\n", "mpc_zoo_test")
+    monkeypatch.setenv("CC", "no-such-cc")
+    with pytest.raises(ccompile.CompileError, match="'no-such-cc' is not an executable"):
+        ccompile.require_compiler()
+
+
+@needs_compiler
+def test_a_library_is_compiled_once_into_the_cache_and_found_again(tmp_path, monkeypatch):
+    monkeypatch.setenv("MPC_ZOO_CACHE", str(tmp_path))
+    source = "int mpc_zoo_answer(void) { return 42; }\n"
+    path, fresh = ccompile.compile_shared(source, "mpc_zoo_test")
+    assert fresh and path.exists() and path.parent == tmp_path / ccompile.CACHE_FOLDER
+    assert ccompile.compile_shared(source, "mpc_zoo_test") == (path, False)
+    other, fresh = ccompile.compile_shared(source, "mpc_zoo_test", args=("-DUNUSED=1",))
+    assert fresh and other != path  # other arguments, a library of their own
+    with pytest.raises(ccompile.CompileError, match="failed"):
+        ccompile.compile_shared("this is not C\n", "mpc_zoo_test")
+    assert not list((tmp_path / ccompile.CACHE_FOLDER).glob("*.tmp"))

@@ -1,7 +1,7 @@
 """The fast GPI solver and lookahead against straightforward references.
 
 The references are independent of the code they check: a brute-force Bellman backup
-over the joint transition rows, the previous solver (:mod:`mpc_zoo.gpi_reference`), the
+over the joint transition rows, the previous solver (:mod:`mpc_zoo.gpi.reference_solver`), the
 seed grid's policy as that solver computed it before the fast one replaced it
 (``tests/golden/gpi_policy_tuned.npz``), and the previous per-candidate lookahead.
 """
@@ -16,9 +16,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from mpc_zoo import gpi, gpi_reference
+from mpc_zoo import gpi
 from mpc_zoo.controllers.base import ControllerError
 from mpc_zoo.controllers.gpi import GPIController
+from mpc_zoo.gpi import bellman, reference_solver
 from mpc_zoo.model import Problem
 from mpc_zoo.presets import COST_WEIGHTS, DEFAULT_PRESET
 from mpc_zoo.references import Circle, Waypoints
@@ -47,7 +48,7 @@ def _brute_force_q(tables: gpi.MDPTables, t: int, v_next: np.ndarray) -> np.ndar
 @pytest.mark.parametrize("kernel", gpi.KERNELS)
 def test_q_operator_is_the_bellman_backup(problem: Problem, rule: str, kernel: str) -> None:
     _, tables = _tables(problem, collision_rule=rule, kernel=kernel, collision_margin=0.3)
-    op = gpi._QOperator(tables)
+    op = bellman.QOperator(tables)
     _, nx, ny, nth = tables.shape
     nv, nw = tables.control_cost.shape
     rng = np.random.default_rng(3)
@@ -66,13 +67,13 @@ def test_q_operator_is_the_bellman_backup(problem: Problem, rule: str, kernel: s
 def test_backups_by_heading_chunks_equal_the_whole(problem, monkeypatch, rule: str) -> None:
     bound, tables = _tables(problem, collision_rule=rule, collision_margin=0.3)
     whole = gpi.solve(tables, bound, progress=False)
-    op = gpi._QOperator(tables)
-    assert op._chunks == [slice(0, op.n_theta)]  # the tiny grid fits in one chunk
+    op = bellman.QOperator(tables)
+    assert op.chunks == [slice(0, op.n_theta)]  # the tiny grid fits in one chunk
     # Two headings per chunk: three chunks on the tiny grid.
-    monkeypatch.setattr(gpi, "_CHUNK_VALUES", 2 * op.n_controls * op.n_y * op.n_x)
-    op = gpi._QOperator(tables)
+    monkeypatch.setattr(bellman, "CHUNK_VALUES", 2 * op.n_controls * op.n_y * op.n_x)
+    op = bellman.QOperator(tables)
     if rule == "cost":  # "forbid" computes its Q-values whole
-        assert len(op._chunks) == 3
+        assert len(op.chunks) == 3
     v_next = np.random.default_rng(5).uniform(0.0, 50.0, op.state_shape[1:])
     chunks = [q for _, q in op.q_chunks(17, v_next)]
     np.testing.assert_allclose(np.concatenate(chunks), op.q_values(17, v_next), rtol=1e-14)
@@ -98,7 +99,7 @@ def test_fast_solver_reaches_the_reference_solvers_policy(
 ) -> None:
     bound, tables = _tables(problem, **settings)
     fast = gpi.solve(tables, bound, progress=False)
-    reference = gpi_reference.solve(tables, bound)
+    reference = reference_solver.solve(tables, bound)
     assert fast.converged and reference.converged
     np.testing.assert_array_equal(fast.policy_v, reference.policy_v)
     np.testing.assert_array_equal(fast.policy_w, reference.policy_w)
@@ -125,13 +126,13 @@ def test_cyclic_windows_are_the_smallest_covering_ones() -> None:
             [False, False, False, True, False, False],
         ]
     )
-    start, width = gpi._cyclic_windows(reach)
+    start, width = bellman.cyclic_windows(reach)
     assert width == 4  # the widest row's window
     np.testing.assert_array_equal(start, [5, 1, 3])
     for row, s in zip(reach, start, strict=True):
         window = (s + np.arange(width)) % len(row)
         assert set(np.flatnonzero(row)) <= set(window.tolist())
-    full, width = gpi._cyclic_windows(np.ones((1, 5), dtype=bool))
+    full, width = bellman.cyclic_windows(np.ones((1, 5), dtype=bool))
     assert width == 5 and full[0] == 0
 
 
@@ -154,7 +155,7 @@ def test_separable_lookahead_equals_the_per_candidate_one(
     for t in rng.integers(0, 200, 25):
         e = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-math.pi, math.pi)])
         control, value = ctrl._lookahead(int(t), e)
-        best, expected_value = gpi_reference.per_candidate_lookahead(
+        best, expected_value = reference_solver.per_candidate_lookahead(
             ctrl.mdp, ctrl.problem, ctrl._candidates, ctrl._candidate_cost, int(t), e
         )
         np.testing.assert_array_equal(control, ctrl._candidates[best])

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.cec import CECSettings, resolve_settings
-from mpc_zoo.cec_problem import CECProblem, Nominal
+from mpc_zoo.cec import CECProblem, CECSettings, Nominal, resolve_settings
 from mpc_zoo.controllers.base import Status
 from mpc_zoo.model import Problem, step
 from mpc_zoo.simulate import simulate

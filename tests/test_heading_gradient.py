@@ -14,8 +14,7 @@ import pytest
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo import cec as cec_module
-from mpc_zoo.cec import CECSettings, resolve_settings
-from mpc_zoo.cec_problem import CECProblem, Nominal
+from mpc_zoo.cec import CECProblem, CECSettings, Nominal, resolve_settings
 from mpc_zoo.controllers.base import Status
 from mpc_zoo.model import Problem
 from mpc_zoo.risk import MarginModel

@@ -11,15 +11,15 @@ from hypothesis import strategies as st
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.cec import (
+    Nominal,
     feasible_guess,
     horizon_references,
     map_bounds,
     objective,
     obstacle_halfspace,
 )
-from mpc_zoo.cec_problem import Nominal
 from mpc_zoo.controllers.base import Status
-from mpc_zoo.controllers.ltv_cvxpy import LTVController, check_solver, fitting_solvers
+from mpc_zoo.controllers.ltv import LTVController, check_solver, fitting_solvers
 from mpc_zoo.model import Problem, rollout_nominal
 from mpc_zoo.simulate import simulate
 
@@ -324,12 +324,41 @@ def test_fast_path_gives_problem_solves_closed_loop_bit_for_bit(name: str) -> No
     assert all(0 < r.solver_reported_time <= r.solve_time for r in later)
 
 
+@pytest.mark.parametrize("fast", [True, False])
+@pytest.mark.parametrize("name", ["ltv-osqp", "ltv-scs"])
+def test_after_reset_the_next_steps_equal_a_new_controllers_bit_for_bit(
+    name: str, fast: bool
+) -> None:
+    """cvxpy warm-starts OSQP and SCS from the solver it keeps between solves: reset()
+    drops it, so a used controller's next episode is a new controller's, to the bit."""
+    if name not in controllers.available():
+        pytest.skip(f"{name} is not installed")
+    used = controllers.make(name, fast_path=fast)
+    simulate(used, seed=4, n_steps=20)  # its solver now holds the last step's iterate
+    used.reset()
+    new = controllers.make(name, fast_path=fast)
+    x = np.array(new.problem.x0)
+    a, b = used.step(0, x), new.step(0, x)
+    assert a.status == b.status == Status.OK
+    np.testing.assert_array_equal(a.control, b.control)
+    np.testing.assert_array_equal(a.plan_states, b.plan_states)
+    assert a.iterations == b.iterations and a.solver_status == b.solver_status
+    # ... and so are the steps after it, through the fast path set up again
+    again = simulate(used, seed=5, n_steps=20)
+    fresh = simulate(controllers.make(name, fast_path=fast), seed=5, n_steps=20)
+    assert isinstance(used, LTVController) and (used._fast is not None) == fast
+    for r, f in zip(again.results, fresh.results, strict=True):
+        np.testing.assert_array_equal(r.control, f.control)
+        np.testing.assert_array_equal(r.plan_states, f.plan_states)
+        assert r.iterations == f.iterations
+
+
 def test_a_gathered_parameter_map_that_differs_from_cvxpys_is_refused(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from mpc_zoo.controllers import ltv_cvxpy
+    from mpc_zoo.controllers.ltv import bypass
 
-    arrays = ltv_cvxpy._DirectOSQP.arrays
+    arrays = bypass.DirectOSQP.arrays
 
     def off_by_an_ulp(self: object, pvec: np.ndarray) -> dict[str, np.ndarray]:
         out = dict(arrays(self, pvec))  # type: ignore[arg-type]
@@ -337,7 +366,7 @@ def test_a_gathered_parameter_map_that_differs_from_cvxpys_is_refused(
         out["A"][-1] = np.nextafter(out["A"][-1], np.inf)
         return out
 
-    monkeypatch.setattr(ltv_cvxpy._DirectOSQP, "arrays", off_by_an_ulp)
+    monkeypatch.setattr(bypass.DirectOSQP, "arrays", off_by_an_ulp)
     ctrl = LTVController()
     assert ctrl.step(0, np.array(ctrl.problem.x0)).status == Status.OK
     assert ctrl._fast is not None and ctrl._fast.direct is None  # cvxpy's own apply stays

@@ -17,11 +17,11 @@ import pandas as pd
 import pytest
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers.peers import versus
 from mpc_zoo.controllers.peers.common import PEER_DEFAULT_PRESET
 from mpc_zoo.controllers.sqp import SQPController
 from mpc_zoo.model import Problem
 from studies import solver_shootout
+from studies.peers import versus
 from studies.report import VERSUS_HEADING
 from studies.runner import StudyConfig
 from tests.test_exports import check_exports

@@ -20,13 +20,13 @@ from mpc_zoo import cec
 from mpc_zoo.controllers.base import ControllerError
 from mpc_zoo.controllers.peers import acados_env
 from mpc_zoo.controllers.peers.acados_peer import AcadosController
-from mpc_zoo.controllers.peers.agreement import (
+from mpc_zoo.model import Problem, rollout_nominal
+from mpc_zoo.simulate import simulate
+from studies.peers.agreement import (
     ReferencePlans,
     agreement,
     reference_plans,
 )
-from mpc_zoo.model import Problem, rollout_nominal
-from mpc_zoo.simulate import simulate
 
 PEERS = [n for n in controllers.registered() if controllers.spec(n).family == "peer"]
 AVAILABLE = set(controllers.available(include_benchmark=True))

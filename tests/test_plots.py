@@ -16,6 +16,7 @@ from matplotlib.figure import Figure
 from PIL import Image
 
 import mpc_zoo.controllers as controllers
+from mpc_zoo.controllers.family import NAME_PALETTE
 from mpc_zoo.model import Problem, reference, signed_distance
 from studies import plots
 from studies.plots import compute, errors, paths, style
@@ -94,10 +95,39 @@ def test_styles_do_not_move_when_a_controller_is_registered() -> None:
         controllers.unregister("test-plot-newcomer")
 
 
+def test_the_name_palette_keeps_away_from_every_built_in_colour() -> None:
+    names = controllers.registered(include_benchmark=True)
+    built_in = {plots.controller_style(n).color for n in names}
+    for colour in NAME_PALETTE:
+        assert all(_delta_e94(colour, other) >= 12.0 for other in built_in), colour
+
+
+def test_a_controller_registered_first_moves_no_other_style() -> None:
+    """Looks are keyed by name: an entry placed anywhere (here at the front of the
+    registry) changes no existing controller's colour or marker."""
+    names = controllers.registered(include_benchmark=True)
+    before = {n: plots.controller_style(n) for n in names}
+    held = dict(controllers.registry._REGISTRY)
+    newcomer = controllers.ControllerSpec(
+        name="test-plot-first",
+        factory="mpc_zoo.controllers.baseline:ProportionalController",
+        description="registered ahead of every built-in one",
+        family="sqp",
+    )
+    controllers.registry._REGISTRY.clear()
+    controllers.registry._REGISTRY.update({newcomer.name: newcomer, **held})
+    try:
+        assert controllers.registered(include_benchmark=True)[0] == "test-plot-first"
+        assert {n: plots.controller_style(n) for n in names} == before
+    finally:
+        controllers.registry._REGISTRY.clear()
+        controllers.registry._REGISTRY.update(held)
+
+
 def test_unregistered_names_get_a_style_from_the_name_alone() -> None:
     first = plots.controller_style("from-another-toolkit")
     assert plots.controller_style("from-another-toolkit") == first
-    assert first.color in plots.PALETTE
+    assert first.color in NAME_PALETTE
 
 
 def test_setting_labels_carry_units() -> None:

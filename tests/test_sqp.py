@@ -10,7 +10,8 @@ import pytest
 
 from mpc_zoo import cec
 from mpc_zoo.controllers.base import Status
-from mpc_zoo.controllers.qp_backends import QPResult, installed_backends
+from mpc_zoo.controllers.qp.backends import installed_backends
+from mpc_zoo.controllers.qp.structure import QPResult
 from mpc_zoo.controllers.sqp import SQPController
 from mpc_zoo.model import Problem, jacobians, step
 from mpc_zoo.simulate import simulate

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from mpc_zoo.controllers.peers.versus import PAIRS, make_labelled
 from mpc_zoo.controllers.sqp import SQPController
+from studies.peers.versus import PAIRS, make_labelled
 
 
 def test_a_label_with_settings_builds_that_controller_with_them() -> None:

@@ -2,14 +2,49 @@
 
 A controller on a new solver is its module (for a CEC controller, a
 :class:`~mpc_zoo.controllers.planning.PlanningController` that translates the shared
-:class:`~mpc_zoo.cec_problem.CECProblem`) and one entry here, or a
+:class:`~mpc_zoo.cec.CECProblem`) and one entry here, or a
 :func:`~mpc_zoo.controllers.registry.register` call of the user's own. An entry's
 ``settings`` name its preset when it needs another than its family's default ("tuned").
 """
 
 from __future__ import annotations
 
+from mpc_zoo.controllers.family import Family, Look
 from mpc_zoo.controllers.registry import ControllerSpec, register
+
+LOOKS: dict[str, Look] = {
+    # tab10 first, so the headline controllers get its familiar colours; the rest are
+    # xkcd colours (lightness 25-70, chroma >= 25) chosen to be far apart in CIE94 delta
+    # E (every pair at least 12), neighbours in this list never sharing a hue. Keyed by
+    # name: a new controller takes a look of its own and moves no other's.
+    "baseline-p": Look("#000000", "o"),
+    "nlp-ipopt": Look("#1f77b4", "s"),
+    "nlp-fatrop": Look("#ff7f0e", "D"),
+    "nlp-ipopt-rebuild": Look("#8f99fb", "^"),
+    "rti-osqp": Look("#d62728", "v"),
+    "rti-clarabel": Look("#17becf", "<"),
+    "sqp-osqp": Look("#2ca02c", ">"),
+    "sqp-clarabel": Look("#e377c2", "p"),
+    "rti-daqp": Look("#bcbd22", "h"),
+    "rti-piqp": Look("#010fcc", "P"),
+    "rti-quadprog": Look("#840000", "X"),
+    "rti-scs": Look("#137e6d", "*"),
+    "ltv-osqp": Look("#9467bd", "d"),
+    "ltv-clarabel": Look("#6f6c0a", "8"),
+    "ltv-scs": Look("#a00498", "H"),
+    "ltv-ecos": Look("#fe7b7c", "o", filled=False),
+    "gpi": Look("#044a05", "s", filled=False),
+    "gpi-lookahead": Look("#8c564b", "D", filled=False),
+    "gpi-fine": Look("#004577", "^", filled=False),
+    "peer-rockit-ipopt": Look("#820747", "v", filled=False),
+    "peer-rockit-fatrop": Look("#01c08d", "<", filled=False),
+    "peer-dompc": Look("#da467d", ">", filled=False),
+    "peer-acados-rti": Look("#ae8b0c", "p", filled=False),
+    "peer-acados-sqp": Look("#01889f", "h", filled=False),
+}
+"""Each built-in controller's colour and marker in every figure."""
+GPI_TEST_SETTINGS: dict[str, object] = {"preset": "tiny", "cache": False, "progress": False}
+"""GPI on the tiny grid, not written to the user's cache: a build in well under a second."""
 
 
 def register_builtin() -> None:
@@ -19,14 +54,16 @@ def register_builtin() -> None:
             name="baseline-p",
             factory="mpc_zoo.controllers.baseline:ProportionalController",
             description="the course's proportional controller (docs/problem.md)",
-            family="baseline",
+            family=Family.BASELINE,
+            look=LOOKS["baseline-p"],
         ),
         # -- CEC as a full NLP (mpc_zoo.controllers.nlp) ---------------------------------
         ControllerSpec(
             name="nlp-ipopt",
             factory="mpc_zoo.controllers.nlp:NLPController",
             description="CEC as the full NLP (multiple shooting), IPOPT, built once, warm-started",
-            family="cec-nlp",
+            family=Family.NLP,
+            look=LOOKS["nlp-ipopt"],
             requires=("casadi",),
             settings={"solver": "ipopt"},
             install_hint="pip install casadi",
@@ -35,7 +72,8 @@ def register_builtin() -> None:
             name="nlp-fatrop",
             factory="mpc_zoo.controllers.nlp:NLPController",
             description="CEC as the full NLP (multiple shooting), FATROP (structure-exploiting)",
-            family="cec-nlp",
+            family=Family.NLP,
+            look=LOOKS["nlp-fatrop"],
             requires=("casadi",),
             settings={"solver": "fatrop"},
             install_hint="pip install casadi",
@@ -44,7 +82,8 @@ def register_builtin() -> None:
             name="nlp-ipopt-rebuild",
             factory="mpc_zoo.controllers.nlp:NLPController",
             description="the NLP rebuilt every step from a zero guess, as the course solutions did",
-            family="cec-nlp",
+            family=Family.NLP,
+            look=LOOKS["nlp-ipopt-rebuild"],
             requires=("casadi",),
             settings={"solver": "ipopt", "rebuild_each_step": True},
             install_hint="pip install casadi",
@@ -56,7 +95,8 @@ def register_builtin() -> None:
             factory="mpc_zoo.controllers.sqp:SQPController",
             description="real-time iteration: one sparse QP per step (Gauss-Newton, "
             "linearised about the shifted plan), OSQP with warm start",
-            family="sqp",
+            family=Family.SQP,
+            look=LOOKS["rti-osqp"],
             requires=("osqp",),
             settings={"mode": "rti", "backend": "osqp"},
             install_hint="pip install osqp",
@@ -66,7 +106,8 @@ def register_builtin() -> None:
             factory="mpc_zoo.controllers.sqp:SQPController",
             description="real-time iteration: one sparse QP per step, Clarabel (interior "
             "point) with in-place data updates",
-            family="sqp",
+            family=Family.SQP,
+            look=LOOKS["rti-clarabel"],
             requires=("clarabel",),
             settings={"mode": "rti", "backend": "clarabel"},
             install_hint="pip install clarabel",
@@ -75,7 +116,8 @@ def register_builtin() -> None:
             name="sqp-osqp",
             factory="mpc_zoo.controllers.sqp:SQPController",
             description="full SQP to convergence (L1-merit line search), OSQP QPs",
-            family="sqp",
+            family=Family.SQP,
+            look=LOOKS["sqp-osqp"],
             requires=("osqp",),
             settings={"mode": "sqp", "backend": "osqp"},
             install_hint="pip install osqp",
@@ -84,7 +126,8 @@ def register_builtin() -> None:
             name="sqp-clarabel",
             factory="mpc_zoo.controllers.sqp:SQPController",
             description="full SQP to convergence (L1-merit line search), Clarabel QPs",
-            family="sqp",
+            family=Family.SQP,
+            look=LOOKS["sqp-clarabel"],
             requires=("clarabel",),
             settings={"mode": "sqp", "backend": "clarabel"},
             install_hint="pip install clarabel",
@@ -94,7 +137,8 @@ def register_builtin() -> None:
                 name=f"rti-{solver}",
                 factory="mpc_zoo.controllers.sqp:SQPController",
                 description=f"real-time iteration, QPs solved by {solver} through qpsolvers",
-                family="sqp",
+                family=Family.SQP,
+                look=LOOKS[f"rti-{solver}"],
                 requires=("qpsolvers", module),
                 settings={"mode": "rti", "backend": solver},
                 install_hint="pip install mpc_zoo[qp]",
@@ -110,41 +154,45 @@ def register_builtin() -> None:
                 ("scs", "scs"),
             )
         ),
-        # -- CEC as cvxpy LTV-MPC (mpc_zoo.controllers.ltv_cvxpy) -----------------------
+        # -- CEC as cvxpy LTV-MPC (mpc_zoo.controllers.ltv) -----------------------------
         ControllerSpec(
             name="ltv-osqp",
-            factory="mpc_zoo.controllers.ltv_cvxpy:LTVController",
+            factory="mpc_zoo.controllers.ltv:LTVController",
             description="CEC as a DPP-compiled cvxpy LTV-MPC QP (shifted-plan linearisation), OSQP",
-            family="cec-ltv",
+            family=Family.LTV,
+            look=LOOKS["ltv-osqp"],
             requires=("cvxpy", "osqp"),
             settings={"solver": "OSQP"},
             install_hint="pip install cvxpy osqp",
         ),
         ControllerSpec(
             name="ltv-clarabel",
-            factory="mpc_zoo.controllers.ltv_cvxpy:LTVController",
+            factory="mpc_zoo.controllers.ltv:LTVController",
             description="CEC as a DPP-compiled cvxpy LTV-MPC QP (shifted-plan linearisation), "
             "Clarabel",
-            family="cec-ltv",
+            family=Family.LTV,
+            look=LOOKS["ltv-clarabel"],
             requires=("cvxpy", "clarabel"),
             settings={"solver": "CLARABEL"},
             install_hint="pip install cvxpy clarabel",
         ),
         ControllerSpec(
             name="ltv-scs",
-            factory="mpc_zoo.controllers.ltv_cvxpy:LTVController",
+            factory="mpc_zoo.controllers.ltv:LTVController",
             description="CEC as a DPP-compiled cvxpy LTV-MPC QP (shifted-plan linearisation), SCS",
-            family="cec-ltv",
+            family=Family.LTV,
+            look=LOOKS["ltv-scs"],
             requires=("cvxpy", "scs"),
             settings={"solver": "SCS"},
             install_hint="pip install cvxpy scs",
         ),
         ControllerSpec(
             name="ltv-ecos",
-            factory="mpc_zoo.controllers.ltv_cvxpy:LTVController",
+            factory="mpc_zoo.controllers.ltv:LTVController",
             description="CEC as a DPP-compiled cvxpy LTV-MPC QP (shifted-plan linearisation), "
             "ECOS (as an SOCP)",
-            family="cec-ltv",
+            family=Family.LTV,
+            look=LOOKS["ltv-ecos"],
             requires=("cvxpy", "ecos"),
             settings={"solver": "ECOS"},
             install_hint="pip install cvxpy ecos",
@@ -155,7 +203,10 @@ def register_builtin() -> None:
             factory="mpc_zoo.controllers.gpi:GPIController",
             description="policy iteration on the seed grid (100x21x21x10, 6x11 controls), "
             "tuned weights; the policy's control at the nearest grid point",
-            family="gpi",
+            family=Family.GPI,
+            look=LOOKS["gpi"],
+            needs_periodic_reference=True,
+            test_settings=GPI_TEST_SETTINGS,
             requires=("scipy", "tqdm"),
             settings={"preset": "tuned", "lookahead": False},
         ),
@@ -164,7 +215,10 @@ def register_builtin() -> None:
             factory="mpc_zoo.controllers.gpi:GPIController",
             description="policy iteration on the seed grid, tuned weights; one-step "
             "lookahead on the interpolated value over 11x21 controls",
-            family="gpi",
+            family=Family.GPI,
+            look=LOOKS["gpi-lookahead"],
+            needs_periodic_reference=True,
+            test_settings=GPI_TEST_SETTINGS,
             requires=("scipy", "tqdm"),
             settings={"preset": "tuned", "lookahead": True},
         ),
@@ -173,7 +227,10 @@ def register_builtin() -> None:
             factory="mpc_zoo.controllers.gpi:GPIController",
             description="value iteration on the fine grid (100x31x31x21, 11x21 controls), "
             "tuned weights, one-step lookahead",
-            family="gpi",
+            family=Family.GPI,
+            look=LOOKS["gpi-fine"],
+            needs_periodic_reference=True,
+            test_settings=GPI_TEST_SETTINGS,
             requires=("scipy", "tqdm"),
             settings={"preset": "fine", "lookahead": True},
             benchmark_only=True,
@@ -188,7 +245,8 @@ def register_builtin() -> None:
                 factory="mpc_zoo.controllers.peers.rockit_peer:RockitController",
                 description=f"rockit: the CEC Ocp (discrete dynamics, multiple shooting) "
                 f"called each step through ocp.to_function, {solver.upper()}",
-                family="peer",
+                family=Family.PEER,
+                look=LOOKS[f"peer-rockit-{solver}"],
                 requires=("rockit", "casadi"),
                 settings={"solver": solver},
                 install_hint='pip install -e ".[peers]"',
@@ -200,17 +258,19 @@ def register_builtin() -> None:
             factory="mpc_zoo.controllers.peers.dompc_peer:DoMPCController",
             description="do-mpc: discrete Model + MPC, IPOPT, reference as time-varying "
             "parameters, obstacles as soft set_nl_cons; do-mpc's own (unshifted) warm start",
-            family="peer",
+            family=Family.PEER,
+            look=LOOKS["peer-dompc"],
             requires=("do_mpc", "casadi"),
             install_hint='pip install -e ".[peers]"',
         ),
         *(
             ControllerSpec(
                 name=f"peer-acados-{mode}",
-                factory="mpc_zoo.controllers.peers.acados_available:AcadosController",
+                factory="mpc_zoo.controllers.peers.acados_gate:AcadosController",
                 description=f"acados {kind}, PARTIAL_CONDENSING_HPIPM, Gauss-Newton "
                 "(NONLINEAR_LS) cost, in acados' own interpreter",
-                family="peer",
+                family=Family.PEER,
+                look=LOOKS[f"peer-acados-{mode}"],
                 settings={"mode": mode},
                 install_hint="python -m mpc_zoo.controllers.peers.acados_env",
             )

@@ -1,7 +1,7 @@
 """The base of every CEC controller that plans over a horizon (NLP, sparse QP, cvxpy).
 
 :class:`PlanningController` owns what the three families share: the problem object
-(:class:`mpc_zoo.cec_problem.CECProblem`, built from the settings), the plan kept from
+(:class:`mpc_zoo.cec.CECProblem`, built from the settings), the plan kept from
 the last step, the nominal trajectory of the next one (that plan shifted to the step and
 rolled out from the measured state, or the proportional-law guess), one failure policy
 (:meth:`PlanningController.fall_back`), and the step's build and solve spans
@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_zoo import cec
-from mpc_zoo.cec_problem import CECProblem, Nominal
+from mpc_zoo.cec import CECProblem, Nominal
 from mpc_zoo.controllers.base import Controller, Status, StepResult, shifted_plan
 from mpc_zoo.model import FloatArray, Problem
 
@@ -96,8 +96,8 @@ class PlanningController(Controller):
     successful solve and :meth:`fall_back` after a failed one.
     """
 
-    preset_names: ClassVar[tuple[str, ...]] = tuple(cec.PRESETS)
-    """The presets this family accepts (:data:`mpc_zoo.cec.PRESETS`)."""
+    preset_names: ClassVar[tuple[str, ...]] = cec.PRESET_NAMES
+    """The presets this family accepts (:data:`mpc_zoo.cec.PRESET_NAMES`: aliases too)."""
 
     def __init__(
         self,
@@ -150,7 +150,7 @@ class PlanningController(Controller):
 
     def rollout(self, x: FloatArray, controls: FloatArray) -> FloatArray:
         """Noise-free states x_0 .. x_T under ``controls``
-        (:meth:`~mpc_zoo.cec_problem.CECProblem.rollout`); a subclass may compute the same
+        (:meth:`~mpc_zoo.cec.CECProblem.rollout`); a subclass may compute the same
         numbers faster."""
         return self.cec.rollout(x, controls)
 

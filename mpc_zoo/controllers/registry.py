@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from mpc_zoo.controllers.base import Controller, ControllerError
+from mpc_zoo.controllers.family import Look, look_from_name
 from mpc_zoo.model import Problem
 from mpc_zoo.presets import warn_ignored_weights
 
@@ -85,8 +86,10 @@ class ControllerSpec:
     description: str
     """One line on what the controller is, for listings and the report."""
     family: str
-    """The group it belongs to ("baseline", "sqp", "gpi", "peer", ...): the listings, the
-    plots' colours and the studies that pick controllers by kind go by it."""
+    """The group it belongs to: a :class:`~mpc_zoo.controllers.family.Family` for the
+    built-in ones (``Family.SQP``, ``Family.PEER``, ...), any string for a family of
+    one's own. The listings, the figures' line styles and the studies that pick
+    controllers by kind go by it."""
     requires: tuple[str, ...] = ()
     """Importable module names the controller needs (checked by :func:`available`)."""
     settings: dict[str, Any] = field(default_factory=dict)
@@ -97,6 +100,21 @@ class ControllerSpec:
     benchmark_only: bool = False
     """Registered for benchmarks (for example rebuild-each-step); left out of
     :func:`available` unless asked for."""
+    needs_periodic_reference: bool = False
+    """Solves a time-periodic problem (GPI's MDP): studies skip it, with the reason, on
+    a scenario whose reference does not repeat."""
+    look: Look | None = None
+    """Its colour and marker in every figure; ``None``: a look derived from the name
+    alone (:func:`~mpc_zoo.controllers.family.look_from_name`). Keyed by the name, so
+    registering another controller changes no existing figure."""
+    test_settings: dict[str, Any] = field(default_factory=dict)
+    """Settings under which the test suite's contract tests build it quickly (a small
+    grid, no cache writes); the studies never use them."""
+
+    @property
+    def drawn_as(self) -> Look:
+        """Its look: :attr:`look`, else the one its name gives."""
+        return self.look if self.look is not None else look_from_name(self.name)
 
     def load(self) -> Callable[..., Controller]:
         module_name, _, attr = self.factory.partition(":")

@@ -3,7 +3,6 @@ scene and how figures are saved."""
 
 from __future__ import annotations
 
-import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ from matplotlib.patches import Circle, Rectangle
 from matplotlib.typing import RcKeyType
 
 import mpc_zoo.controllers as controllers
+from mpc_zoo.controllers.family import NAME_MARKERS, Family, linestyle, look_from_name
 from mpc_zoo.model import Problem, reference
 
 FORMATS: tuple[str, ...] = ("png", "pdf")
@@ -40,61 +40,11 @@ STYLE: dict[RcKeyType, Any] = {
 TIME_FLOOR_S = 1e-7
 """Times at or below this (a controller with no solver reports 0) are left off log axes."""
 
-PALETTE: tuple[str, ...] = (
-    # Slot i goes to the i-th registered controller (catalog order: baseline, the NLPs, the
-    # RTI/SQP QPs, the cvxpy LTV QPs, GPI, the peer toolkits). tab10 first, so the headline
-    # controllers get its familiar colours; the rest were picked greedily from the xkcd
-    # colours (lightness 25-70, chroma >= 25) to be as far as possible, in CIE94 delta E,
-    # from those already chosen; every pair is at least 12 apart. The first 20 were
-    # reordered by hand so that neighbours in the catalog never share a hue.
-    "#000000",  # baseline-p
-    "#1f77b4",  # nlp-ipopt
-    "#ff7f0e",  # nlp-fatrop
-    "#8f99fb",  # nlp-ipopt-rebuild
-    "#d62728",  # rti-osqp
-    "#17becf",  # rti-clarabel
-    "#2ca02c",  # sqp-osqp
-    "#e377c2",  # sqp-clarabel
-    "#bcbd22",  # rti-daqp
-    "#010fcc",  # rti-piqp
-    "#840000",  # rti-quadprog
-    "#137e6d",  # rti-scs
-    "#9467bd",  # ltv-osqp
-    "#6f6c0a",  # ltv-clarabel
-    "#a00498",  # ltv-scs
-    "#fe7b7c",  # ltv-ecos
-    "#044a05",  # gpi
-    "#8c564b",  # gpi-lookahead
-    "#004577",  # gpi-fine
-    "#820747",  # the peer toolkits from here on, in their registration order
-    "#01c08d",
-    "#da467d",
-    "#ae8b0c",
-    "#01889f",
-    "#60460f",
-    "#be6400",
-    "#8fb67b",
-    "#0652ff",
-    "#7a9703",
-    "#895b7b",
-    "#287c37",
-    "#069af3",
-)
-MARKER_SHAPES: tuple[str, ...] = (
-    *("o", "s", "D", "^", "v", "<", ">", "p"),
-    *("h", "P", "X", "*", "d", "8", "H"),
-)
-"""Slot i gets shape i mod 15, filled for the first 15 slots and open for the next 15, so
-that (shape, fill) is unique over 30 slots (the colour, over the palette's 32)."""
-FAMILY_LINESTYLES: dict[str, Any] = {
-    "baseline": (0, (1, 1.5)),
-    "cec-nlp": "-",
-    "sqp": (0, (5, 1.5)),
-    "cec-ltv": (0, (6, 1.5, 1.5, 1.5)),
-    "gpi": (0, (2, 1.5, 2, 1.5, 6, 1.5)),
-    "peer": (0, (3, 1, 1, 1, 1, 1)),
-}
-"""One line style per family, so that a family can be told apart even in greyscale."""
+MARKER_SHAPES: tuple[str, ...] = NAME_MARKERS
+"""The marker shapes, for figures that need more than a controller's own."""
+FAMILY_LINESTYLES: dict[str, Any] = {family.value: family.linestyle for family in Family}
+"""One line style per built-in family (the registry's :class:`Family`), so that a family
+can be told apart even in greyscale."""
 
 SETTING_UNITS: dict[str, str] = {
     "horizon": "steps",
@@ -134,29 +84,24 @@ class SeriesStyle:
 
 def family_of(name: str) -> str:
     try:
-        return controllers.spec(name).family
+        return str(controllers.spec(name).family)
     except controllers.UnknownControllerError:
         return "other"
 
 
-def _style_slot(name: str) -> int:
-    registered = controllers.registered(include_benchmark=True)
-    if name in registered:
-        return registered.index(name)
-    # Not registered (a table from elsewhere): a slot from the name itself, stable across
-    # runs (crc32, not hash(), which Python salts per process). Its colour may repeat a
-    # registered one; its (shape, fill) then differs from most.
-    return len(PALETTE) + zlib.crc32(name.encode()) % len(PALETTE)
-
-
 def controller_style(name: str) -> SeriesStyle:
-    """The controller's colour, marker and line style, the same in every figure."""
-    slot = _style_slot(name)
+    """The controller's colour, marker and line style, the same in every figure: its
+    registry entry's look (:attr:`~mpc_zoo.controllers.ControllerSpec.look`), or for a
+    name the registry does not hold (a table from elsewhere) one from the name alone."""
+    try:
+        look = controllers.spec(name).drawn_as
+    except controllers.UnknownControllerError:
+        look = look_from_name(name)
     return SeriesStyle(
-        color=PALETTE[slot % len(PALETTE)],
-        marker=MARKER_SHAPES[slot % len(MARKER_SHAPES)],
-        filled=(slot // len(MARKER_SHAPES)) % 2 == 0,
-        linestyle=FAMILY_LINESTYLES.get(family_of(name), "-"),
+        color=look.colour,
+        marker=look.marker,
+        filled=look.filled,
+        linestyle=linestyle(family_of(name)),
     )
 
 

@@ -112,7 +112,7 @@ def qp_rows(recorder: Recorder, script: ModuleType) -> Rows:
     for label, r in table.items():
         stats = {k: r[f"step_{k}"] for k in ("median", "p95", "max")}
         base = table.get(label + script.BASELINE_SUFFIX)
-        targets = script.TARGETS_17.get(label) or script.TARGETS.get(label)
+        targets = script.COMPILED_FILL_TARGETS.get(label) or script.TARGETS.get(label)
         out.append(
             row(
                 label,

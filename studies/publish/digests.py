@@ -33,7 +33,7 @@ from mpc_zoo.controllers.planning import PlanningController
 from studies.runner.tasks import settings_digest
 
 GATED_FACTORIES: dict[str, str] = {
-    "mpc_zoo.controllers.peers.acados_available": "mpc_zoo.controllers.peers.acados_peer",
+    "mpc_zoo.controllers.peers.acados_gate": "mpc_zoo.controllers.peers.acados_peer",
 }
 """Factory modules that refuse to import where their toolkit is missing (the registry's
 way of listing such a controller as unavailable), and the module the class lives in,

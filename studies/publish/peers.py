@@ -1,9 +1,9 @@
-"""The peer comparison: ``python -m mpc_zoo.controllers.peers.versus`` into its folder.
+"""The peer comparison: ``python -m studies.peers.versus`` into its folder.
 
 Writes ``versus.txt`` (the script's log), ``timings.csv`` (one row per controller that
 ran: step time median / p95, the solver's own median, setup, steps not ok, aligned error
 mean and spread) and ``summary.csv`` (one row per pair of
-:data:`~mpc_zoo.controllers.peers.versus.PAIRS`: both medians, the time ratio project /
+:data:`~studies.peers.versus.PAIRS`: both medians, the time ratio project /
 peer against its target, both aligned errors and their paired difference; a pair whose
 toolkit is not installed here is a row with ``status`` ``unavailable`` and the reason).
 Every row, peer or project, solves the peers' default problem (their preset).
@@ -18,13 +18,14 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from studies.peers import versus
 from studies.publish.capture import Recorder, printed, recording
 from studies.publish.manifest import unavailable_reason
 from studies.publish.reference import Context, Made, ReferenceStudy, versus_entry
 from studies.publish.runs import call_main, own_folder
 from studies.report.provenance import command_text
 
-COMMAND = ("python", "-m", "mpc_zoo.controllers.peers.versus")
+COMMAND = ("python", "-m", "studies.peers.versus")
 FULL_ARGS = ("--seed", "10", "--repeats", "2", "--accuracy-seeds", "0-9")
 QUICK_ARGS = ("--seed", "10", "--repeats", "1", "--accuracy-seeds", "0-1")
 LOG_FILE = "versus.txt"
@@ -82,8 +83,6 @@ def pair_row(
     peer: str, project: str, target: float | None, measured: Measured, reasons: dict[str, str]
 ) -> dict[str, Any]:
     """One pair of ``versus.PAIRS``: both sides' figures, or why it was not compared."""
-    from mpc_zoo.controllers.peers import versus
-
     times, errors = measured.times, measured.errors
     row: dict[str, Any] = {
         "peer": peer,
@@ -134,8 +133,6 @@ def _unavailable(labels: list[str], ran: set[str]) -> dict[str, str]:
 
 
 def make(study: ReferenceStudy, ctx: Context) -> Made:
-    from mpc_zoo.controllers.peers import versus
-
     argv = list(QUICK_ARGS if ctx.quick else FULL_ARGS)
     command = command_text([*COMMAND, *argv])
     identity = {"kind": "peers-versus", "command": command}

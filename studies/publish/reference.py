@@ -119,7 +119,7 @@ def safety_entries() -> list[Entry]:
 
 def versus_entries() -> list[Entry]:
     """Both sides of every pair of ``peers.versus``, each on the peers' default preset."""
-    from mpc_zoo.controllers.peers import versus
+    from studies.peers import versus
 
     labels = dict.fromkeys(label for pair in versus.PAIRS for label in pair[:2])
     return [versus_entry(label) for label in labels]
@@ -127,16 +127,10 @@ def versus_entries() -> list[Entry]:
 
 def versus_entry(label: str) -> Entry:
     """The controller and settings a ``peers.versus`` row label names
-    (``"rti-osqp qp_tol=1e-7"``), as :func:`~mpc_zoo.controllers.peers.versus.make_labelled`
-    builds it."""
-    from mpc_zoo.controllers.peers.common import PEER_DEFAULT_PRESET
-    from studies.cli import parse_value
+    (``"rti-osqp qp_tol=1e-7"``), as :func:`~studies.peers.versus.make_labelled` builds it."""
+    from studies.peers import versus
 
-    name, *assignments = label.split()
-    settings = {"preset": PEER_DEFAULT_PRESET}
-    for assignment in assignments:
-        key, _, text = assignment.partition("=")
-        settings[key] = parse_value(text)
+    name, settings = versus.label_settings(label)
     return Entry(label, name, settings)
 
 

@@ -17,7 +17,12 @@ seed's spread) is a dash, never 0.
 - :mod:`studies.report.provenance`: what made the study and where it ran;
 - :mod:`studies.report.tables`: the summary tables, how numbers are written, and each
   table's CSV and LaTeX files;
-- :mod:`studies.report.sections`: one function per section.
+- :mod:`studies.report.sections`: one function per section (header, settings, accuracy,
+  reliability, figures);
+- :mod:`studies.report.compute`: the compute section and where each step's time goes;
+- :mod:`studies.report.peers`: the peer toolkits beside their project counterparts;
+- :mod:`studies.report.results_page` (with :mod:`studies.report.results_tables`): the
+  results page and the README's headline, from the committed result files.
 """
 
 from __future__ import annotations
@@ -30,6 +35,13 @@ import pandas as pd
 
 from mpc_zoo.fileio import replaced_atomically
 from mpc_zoo.model import Problem, noise_floor
+from studies.report.compute import (
+    BREAKDOWN_FIGURE,
+    breakdown_lines,
+    breakdown_table,
+    compute_section,
+)
+from studies.report.peers import VERSUS_HEADING, PeerPair, Versus, versus_section
 from studies.report.provenance import (
     LIBRARIES,
     Provenance,
@@ -43,23 +55,15 @@ from studies.report.provenance import (
     qpsolvers_backends,
 )
 from studies.report.sections import (
-    BREAKDOWN_FIGURE,
     COURSE_REFERENCE,
     NOISE_MODE_SENTENCES,
     PROBLEM_DOC,
-    VERSUS_HEADING,
-    PeerPair,
-    Versus,
     accuracy_section,
-    breakdown_lines,
-    breakdown_table,
-    compute_section,
     figures_section,
     header_section,
     noise_mode_sentence,
     reliability_section,
     settings_section,
-    versus_section,
 )
 from studies.report.tables import (
     NOT_MEASURED,

@@ -15,7 +15,7 @@ The package's modules are the runner's rooms, in the order data flows through th
 * :mod:`~studies.runner.folder`: each study in its own folder with a manifest, published
   only when it has finished (:class:`StudyFolder`);
 * :mod:`~studies.runner.study`: :func:`run_study`, tying the above together;
-* :mod:`~studies.runner.carry`: runs carried over from an earlier study, checked to
+* :mod:`~studies.runner.reuse`: runs carried over from an earlier study, checked to
   reproduce (``--reuse``);
 * :mod:`~studies.runner.summary`: one row per controller over the seeds.
 
@@ -23,12 +23,6 @@ Everything public is re-exported here: ``from studies.runner import run_study``.
 """
 
 from mpc_zoo.scenarios import Scenario
-from studies.runner.carry import (
-    REPRODUCED_COLUMNS,
-    CarriedRunsDiffer,
-    carried_runs,
-    check_carried,
-)
 from studies.runner.checks import (
     SchedulerUnreachable,
     SettingsError,
@@ -60,6 +54,12 @@ from studies.runner.executors import (
     import_distributed,
 )
 from studies.runner.folder import StudyFolder, StudyFolderError, check_writable
+from studies.runner.reuse import (
+    REPRODUCED_COLUMNS,
+    CarriedRunsDiffer,
+    carried_runs,
+    check_carried,
+)
 from studies.runner.schema import (
     OPTIONAL_STEP_COLUMNS,
     RUN_FAILED,

@@ -78,7 +78,7 @@ def run_tasks(
     carried: pd.DataFrame | None = None,
 ) -> tuple[pd.DataFrame, pd.DataFrame, dict[str, dict[str, Any]], int]:
     """Run ``tasks`` (skipping those already stored when resuming, and those in
-    ``carried``, runs of an earlier study: :mod:`studies.runner.carry`); return the
+    ``carried``, runs of an earlier study: :mod:`studies.runner.reuse`); return the
     tables."""
     tags = dict(schema_tags or {})
     schema = run_schema(tags)
@@ -179,15 +179,19 @@ def run_study(
     retry_failed: bool = False,
     progress: bool = False,
     carried: pd.DataFrame | None = None,
+    tasks: Sequence[RunTask] | None = None,
+    schema_tags: Mapping[str, str] | None = None,
 ) -> StudyResult:
     """Run the study ``config`` describes and return its tables.
 
     Without ``store`` nothing touches the disk. With one, rows are appended as runs
     finish, and ``resume=True`` keeps the stored runs whose key, settings, length and
     noise mode match and runs only the others (``retry_failed`` reruns failed ones too);
-    the runs of ``carried`` that match are taken as they are."""
+    the runs of ``carried`` that match are taken as they are. ``tasks`` are the runs
+    when they are not the config's own (:func:`study_tasks`), ``schema_tags`` their extra
+    key columns (a sweep's swept settings)."""
     start = time.perf_counter()
-    tasks = study_tasks(config)
+    tasks = study_tasks(config) if tasks is None else list(tasks)
     runs, steps, info, n_new = run_tasks(
         tasks,
         config,
@@ -195,6 +199,7 @@ def run_study(
         resume=resume,
         retry_failed=retry_failed,
         progress=progress,
+        schema_tags=schema_tags,
         carried=carried,
     )
     controller_info: dict[str, dict[str, Any]] = {}

@@ -42,7 +42,7 @@ from studies.suite.cli import (
     selected_scenarios,
 )
 from studies.suite.figures import plot_heatmap, plot_thumbnails, representatives
-from studies.suite.plan import PERIODIC_FAMILIES, Skip, SuitePlan, plan_suite, skip_reason
+from studies.suite.plan import Skip, SuitePlan, plan_suite, skip_reason
 from studies.suite.report import REPORT_FILE, write_outputs, write_report
 from studies.suite.scoring import (
     ERROR_SHIFT,
@@ -58,7 +58,6 @@ __all__ = [
     "DEFAULT_SEEDS",
     "ERROR_SHIFT",
     "KIND",
-    "PERIODIC_FAMILIES",
     "QUICK_SEEDS",
     "QUICK_STEPS",
     "REPORT_FILE",

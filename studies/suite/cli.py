@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
-import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.scenarios import (
@@ -20,27 +19,10 @@ from mpc_zoo.scenarios import (
     suites,
 )
 from mpc_zoo.simulate import NOISE_MODES
-from studies.cli import (
-    StudyArgumentParser,
-    UsageError,
-    add_execution_arguments,
-    add_folder_arguments,
-    add_plugin_argument,
-    check_before_running,
-    check_controllers,
-    check_name,
-    configure_logging,
-    failure_verdict,
-    interrupted,
-    load_plugins,
-    open_folder,
-    parse_controller_settings,
-    preset_receivers,
-    resolve_executor,
-    seeds_from_arg,
-    split_names,
-)
-from studies.runner import RunStore, StudyConfig, run_tasks
+from studies import catalog, cli
+from studies.cli import UsageError
+from studies.runner import StudyResult
+from studies.study import Invocation, Study, run_cli
 from studies.suite.plan import SuitePlan, plan_suite
 from studies.suite.report import write_outputs
 
@@ -55,57 +37,96 @@ PEER_FAMILY = "peer"
 """The registry family of the peer toolkits (mpc_zoo.controllers.peers)."""
 
 
+class SuiteStudy(Study[SuitePlan, StudyResult]):
+    """Every controller on every scenario of a suite, scored over the suite."""
+
+    entry = catalog.entry("studies.suite")
+
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument(
+            "--suite", default=DEFAULT_SUITE, help=f"built-in suite (default {DEFAULT_SUITE})"
+        )
+        parser.add_argument(
+            "--scenarios",
+            nargs="+",
+            metavar="NAME_OR_PATH",
+            default=None,
+            help="run these scenarios instead of the whole suite (built-in names or TOML files)",
+        )
+        parser.add_argument(
+            "--controllers",
+            nargs="+",
+            metavar="NAME",
+            help="controllers (space or comma separated; default: every available one but the "
+            "peer toolkits, see --with-peers)",
+        )
+        cli.add_plugin_argument(parser)
+        parser.add_argument(
+            "--with-peers",
+            action="store_true",
+            help="with the default controllers, also the installed peer toolkits (do-mpc, rockit, "
+            "acados)",
+        )
+        parser.add_argument("--seeds", default=None, help="seeds, e.g. 0-4 or 3,5,8 (default 0-4)")
+        parser.add_argument("--noise", default="crn", choices=NOISE_MODES, help="noise mode")
+        parser.add_argument(
+            "--steps", type=int, default=None, help="episode length (default: each scenario's)"
+        )
+        parser.add_argument(
+            "--quick",
+            action="store_true",
+            help=f"smoke run: seed {QUICK_SEEDS[0]}, {QUICK_STEPS} steps, the scenarios tagged "
+            f"{QUICK_TAG!r} (all when none is), in its own folder (<name>-quick)",
+        )
+        parser.add_argument(
+            "--set",
+            nargs="+",
+            default=[],
+            metavar="CONTROLLER:KEY=VALUE",
+            help="controller settings",
+        )
+        parser.add_argument(
+            "--preset", default=None, help="settings preset for every family that knows it"
+        )
+        parser.add_argument("--no-plots", action="store_true", help="tables and report only")
+        parser.add_argument("--list", action="store_true", help="list the suite's scenarios")
+        cli.add_folder_arguments(parser, default_name="suite-<suite>")
+        cli.add_execution_arguments(parser)
+
+    def answer(self, args: argparse.Namespace) -> str | None:
+        if not args.list:
+            return None
+        try:
+            return listing(args.suite)
+        except ScenarioError as exc:
+            raise UsageError(str(exc)) from None
+
+    def plan(self, args: argparse.Namespace) -> SuitePlan:
+        return plan_from_args(args)
+
+    def write(self, plan: SuitePlan, result: StudyResult, call: Invocation) -> dict[str, Path]:
+        return write_outputs(
+            plan,
+            result.runs,
+            result.steps,
+            call.work,
+            call.elapsed(),
+            call.command_line,
+            make_plots=not call.args.no_plots,
+        )
+
+    def finish(
+        self, plan: SuitePlan, result: StudyResult, call: Invocation, written: Mapping[str, Path]
+    ) -> None:
+        print(
+            f"{len(result.runs)} runs ({result.new_runs} new) over {len(plan.scenarios)} "
+            f"scenarios, {len(plan.skipped)} pairs skipped, in {call.elapsed():.1f} s; "
+            f"report {written['report']}"
+        )
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = StudyArgumentParser(
-        prog="python -m studies.suite",
-        description="Every controller on every scenario of a suite, scored over the suite.",
-    )
-    parser.add_argument(
-        "--suite", default=DEFAULT_SUITE, help=f"built-in suite (default {DEFAULT_SUITE})"
-    )
-    parser.add_argument(
-        "--scenarios",
-        nargs="+",
-        metavar="NAME_OR_PATH",
-        default=None,
-        help="run these scenarios instead of the whole suite (built-in names or TOML files)",
-    )
-    parser.add_argument(
-        "--controllers",
-        nargs="+",
-        metavar="NAME",
-        help="controllers (space or comma separated; default: every available one but the "
-        "peer toolkits, see --with-peers)",
-    )
-    add_plugin_argument(parser)
-    parser.add_argument(
-        "--with-peers",
-        action="store_true",
-        help="with the default controllers, also the installed peer toolkits (do-mpc, rockit, "
-        "acados)",
-    )
-    parser.add_argument("--seeds", default=None, help="seeds, e.g. 0-4 or 3,5,8 (default 0-4)")
-    parser.add_argument("--noise", default="crn", choices=NOISE_MODES, help="noise mode")
-    parser.add_argument(
-        "--steps", type=int, default=None, help="episode length (default: each scenario's)"
-    )
-    parser.add_argument(
-        "--quick",
-        action="store_true",
-        help=f"smoke run: seed {QUICK_SEEDS[0]}, {QUICK_STEPS} steps, the scenarios tagged "
-        f"{QUICK_TAG!r} (all when none is), in its own folder (<name>-quick)",
-    )
-    parser.add_argument(
-        "--set", nargs="+", default=[], metavar="CONTROLLER:KEY=VALUE", help="controller settings"
-    )
-    parser.add_argument(
-        "--preset", default=None, help="settings preset for every family that knows it"
-    )
-    parser.add_argument("--no-plots", action="store_true", help="tables and report only")
-    parser.add_argument("--list", action="store_true", help="list the suite's scenarios")
-    add_folder_arguments(parser, default_name="suite-<suite>")
-    add_execution_arguments(parser)
-    return parser
+    return SuiteStudy().parser()
 
 
 def selected_scenarios(args: argparse.Namespace) -> list[Scenario]:
@@ -136,18 +157,18 @@ def plan_from_args(args: argparse.Namespace) -> SuitePlan:
     if args.suite not in suites():
         raise UsageError(f"--suite {args.suite!r}: suites: {', '.join(suites())}")
     scenarios = selected_scenarios(args)
-    plugins = load_plugins(args.plugin)  # first: they register the names checked next
-    names = split_names(args.controllers)
+    plugins = cli.load_plugins(args.plugin)  # first: they register the names checked next
+    names = cli.split_names(args.controllers)
     if names is not None:
-        check_controllers(names)
+        cli.check_controllers(names)
     else:
         names = default_controllers(with_peers=args.with_peers)
         if not names:
             raise UsageError("no controller is available here")
     chosen = names
-    preset_receivers(chosen, args.preset)
-    settings = parse_controller_settings(args.set, allowed=chosen)
-    seeds = seeds_from_arg(args.seeds) if args.seeds is not None else None
+    cli.preset_receivers(chosen, args.preset)
+    settings = cli.parse_controller_settings(args.set, allowed=chosen)
+    seeds = cli.seeds_from_arg(args.seeds) if args.seeds is not None else None
     if seeds is None:
         seeds = list(QUICK_SEEDS if args.quick else DEFAULT_SEEDS)
     n_steps = args.steps if args.steps is not None else (QUICK_STEPS if args.quick else None)
@@ -156,25 +177,18 @@ def plan_from_args(args: argparse.Namespace) -> SuitePlan:
         name += f"-{args.noise}-noise"
     if args.quick and args.name is None:
         name += "-quick"
-    try:
-        config = StudyConfig(
-            controllers=tuple(names),
-            seeds=tuple(seeds),
-            noise_mode=args.noise,
-            n_steps=n_steps,
-            settings=settings,
-            preset=args.preset,
-            executor=resolve_executor(args.executor, args.jobs),
-            jobs=args.jobs,
-            out_dir=args.out,
-            name=check_name(name),
-            kind=KIND,
-            run_timeout_s=args.run_timeout,
-            dask_scheduler=args.dask_scheduler,
-            plugins=plugins,
-        )
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
+    config = cli.study_config(
+        args,
+        controllers=tuple(names),
+        seeds=tuple(seeds),
+        noise_mode=args.noise,
+        n_steps=n_steps,
+        settings=settings,
+        executor=cli.resolve_executor(args.executor, args.jobs),
+        name=cli.check_name(name),
+        kind=KIND,
+        plugins=plugins,
+    )
     plan = plan_suite(config, scenarios, args.suite if not args.scenarios else "custom")
     # every task names the plugins, for the workers to import before building
     tasks = tuple(dataclasses.replace(task, plugins=config.plugins) for task in plan.tasks)
@@ -188,47 +202,4 @@ def listing(suite: str) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    configure_logging()
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.list:
-        try:
-            print(listing(args.suite))
-        except ScenarioError as exc:
-            parser.error(str(exc))
-        return 0
-    try:
-        plan = plan_from_args(args)
-        config = plan.config
-        check_before_running(config, plan.tasks)
-        folder = open_folder(
-            config, resume=args.resume, force=args.force, extra_identity=plan.identity()
-        )
-    except UsageError as exc:
-        parser.error(str(exc))  # one line, exit 2
-    except KeyboardInterrupt:
-        return interrupted(None)
-    start = time.perf_counter()
-    store = RunStore(folder.partial, write_steps=config.write_steps)
-    try:
-        runs, steps, _, n_new = run_tasks(
-            list(plan.tasks), config, store=store, resume=args.resume, progress=True
-        )
-        written = write_outputs(
-            plan,
-            runs,
-            steps,
-            folder.partial,
-            time.perf_counter() - start,
-            [*COMMAND, *(sys.argv[1:] if argv is None else argv)],
-            make_plots=not args.no_plots,
-        )
-    except KeyboardInterrupt:
-        return interrupted(store)
-    published = folder.publish()
-    print(
-        f"{len(runs)} runs ({n_new} new) over {len(plan.scenarios)} scenarios, "
-        f"{len(plan.skipped)} pairs skipped, in {time.perf_counter() - start:.1f} s; "
-        f"report {published / written['report'].name}"
-    )
-    return failure_verdict(runs) if len(runs) else 0
+    return run_cli(SuiteStudy(), argv)

@@ -12,9 +12,6 @@ from mpc_zoo.scenarios import Scenario
 from studies.cli import UsageError
 from studies.runner import RunTask, StudyConfig, freeze_settings
 
-PERIODIC_FAMILIES = ("gpi",)
-"""Families whose controllers need a periodic reference (a time-periodic MDP)."""
-
 
 @dataclass(frozen=True)
 class Skip:
@@ -46,11 +43,11 @@ class SuitePlan:
 
 def skip_reason(controller: str, scenario: Scenario) -> str:
     """Why ``controller`` cannot take ``scenario`` by design; "" when it can."""
-    family = controllers.spec(controller).family
-    if family in PERIODIC_FAMILIES and not scenario.periodic:
+    spec = controllers.spec(controller)
+    if spec.needs_periodic_reference and not scenario.periodic:
         return (
-            f"{family} solves a time-periodic MDP and this reference never repeats "
-            "(no period in steps)"
+            f"{spec.family} solves a time-periodic problem and this reference never "
+            "repeats (no period in steps)"
         )
     return ""
 

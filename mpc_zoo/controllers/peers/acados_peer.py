@@ -12,7 +12,7 @@ setup, like the project's compiled NLP: ``setup_info["compile_time"]`` is the co
 generation and compilation (0 when the build was reused), ``setup_info["setup_time"]``
 everything up to the first step, the worker's start included.
 
-The problem is the shared one (:class:`~mpc_zoo.cec_problem.CECProblem`'s numbers):
+The problem is the shared one (:class:`~mpc_zoo.cec.CECProblem`'s numbers):
 the state cost as the squared residuals ``(p - r, 1 - cos(theta - alpha))`` weighted by
 ``w_i blockdiag(Q, q)``, the control cost ``gamma^i R``, the obstacle constraints softened
 by an L1 slack cost of ``slack_penalty * gamma^i`` per node, the widened map box as
@@ -41,7 +41,7 @@ import numpy as np
 
 from mpc_zoo import cec
 from mpc_zoo.cache import cache_dir, exclusive
-from mpc_zoo.cec_problem import Nominal
+from mpc_zoo.cec import Nominal
 from mpc_zoo.controllers.base import ControllerError
 from mpc_zoo.controllers.peers import acados_env, acados_worker
 from mpc_zoo.controllers.peers.common import (
@@ -52,7 +52,7 @@ from mpc_zoo.controllers.peers.common import (
     PeerSolveError,
 )
 from mpc_zoo.controllers.planning import StepTimes
-from mpc_zoo.controllers.sqp import DEFAULT_QP_TOL
+from mpc_zoo.controllers.qp.backends.osqp import OSQPBackend
 from mpc_zoo.model import CONTROL_DIM, STATE_DIM, FloatArray, Problem
 
 MODES: dict[str, str] = {"rti": "SQP_RTI", "sqp": "SQP"}
@@ -207,7 +207,7 @@ class AcadosController(PeerController):
             "globalization": self.globalization,
             "tol": PEER_TOLERANCE,
             # The QP tolerance of the project's counterpart (rti-osqp, sqp-osqp).
-            "qp_tol": DEFAULT_QP_TOL[(self.mode, "osqp")],
+            "qp_tol": OSQPBackend.default_tol[self.mode],
             "packages": list(acados_env.ACADOS_PACKAGES),
             "worker_build": acados_worker.BUILD_VERSION,
         }

@@ -1,7 +1,7 @@
 """What every peer controller shares: the plan bookkeeping of a receding-horizon peer on
 the project's one CEC problem, and the conventions its numbers follow.
 
-A peer reads every number of the problem from :class:`mpc_zoo.cec_problem.CECProblem`
+A peer reads every number of the problem from :class:`mpc_zoo.cec.CECProblem`
 (``self.cec``), never from copied formulas, so that a change to the shared problem
 reaches the peers too. Indexing follows :mod:`mpc_zoo.cec`: stage ``i = 0 .. T-1``
 charges the control ``u_i`` and the predicted state ``x_{i+1}``, both discounted by
@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_zoo import cec
-from mpc_zoo.cec_problem import Nominal
+from mpc_zoo.cec import Nominal
 from mpc_zoo.controllers.base import ControllerError, Status, StepResult
 from mpc_zoo.controllers.planning import PlanningController, StepTimes
 from mpc_zoo.model import CONTROL_DIM, STATE_DIM, FloatArray, Problem
@@ -30,12 +30,12 @@ PEER_TOLERANCE = 1e-5
 """Convergence tolerance given to every peer's NLP solver: the project NLP's (1e-5 on the
 KKT error), so that the timings compare solves of equal accuracy."""
 
-PEER_DEFAULT_PRESET = "tuned-sigma"
+PEER_DEFAULT_PRESET = "sigma-margin"
 """The peers' default CEC preset. The project's default ("tuned") has a heading-aware margin
 and hard obstacle rows, which no peer writes (:meth:`PeerController._check_supported`), so a
-peer row of a study solves the problem of "tuned-sigma": the same weights, horizon and
+peer row of a study solves the problem of "sigma-margin": the same weights, horizon and
 slack, with the fixed two-step margin. Compare a peer with a project controller built with
-the same preset (``peers.versus`` does)."""
+the same preset (``studies.peers.versus`` does)."""
 
 
 @dataclass

@@ -8,7 +8,7 @@ reference (and every other stage-varying number) as time-varying parameters fill
 obstacles as ``set_nl_cons(..., soft_constraint=True)``, and one ``make_step(x)`` a
 step, which warm-starts IPOPT from do-mpc's previous solution and multipliers.
 
-The numbers are those of the shared :class:`~mpc_zoo.cec_problem.CECProblem`. do-mpc
+The numbers are those of the shared :class:`~mpc_zoo.cec.CECProblem`. do-mpc
 applies ``set_nl_cons`` at nodes 0..T-1 on the stage's state and control, and does not
 discount its slack penalty; the problem is still the shared one, because
 
@@ -37,7 +37,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_zoo import cec
-from mpc_zoo.cec_problem import Nominal
+from mpc_zoo.cec import Nominal
 from mpc_zoo.controllers.base import StepResult
 from mpc_zoo.controllers.peers.common import (
     PEER_DEFAULT_PRESET,

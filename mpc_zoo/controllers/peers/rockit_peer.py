@@ -9,7 +9,7 @@ called each step with the new parameters and the previous plan as initial guess
 (rockit's ``repeated_solve`` and ``car_example_parametric`` examples).
 
 Same problem as :mod:`mpc_zoo.cec`: every weight, margin and bound comes from the shared
-:class:`~mpc_zoo.cec_problem.CECProblem`. The per-sample weights
+:class:`~mpc_zoo.cec.CECProblem`. The per-sample weights
 (discounts, the terminal term, the slack weights, the margins) are grid parameters set
 once with ``ocp.set_value``; sample 0 (the fixed current state) gets weight 0 and no
 obstacle or map constraint, exactly as the shared problem charges nothing on ``x_0``.
@@ -29,7 +29,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_zoo import cec
-from mpc_zoo.cec_problem import Nominal
+from mpc_zoo.cec import Nominal
 from mpc_zoo.controllers.peers.common import (
     PEER_DEFAULT_PRESET,
     PEER_TOLERANCE,

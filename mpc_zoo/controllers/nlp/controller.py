@@ -1,0 +1,328 @@
+"""CEC as the full nonlinear program, solved by IPOPT or FATROP through CasADi: the controller.
+
+This is the reference CEC controller: it solves exactly the finite-horizon problem of
+:mod:`mpc_zoo.cec` (same cost, discounting, terminal term, noise-aware margins, exact-L1
+slacks on the obstacle constraints, hard map bounds) without any linearisation, as the
+multiple-shooting NLP of :mod:`mpc_zoo.controllers.nlp.transcription`, built once
+(:func:`mpc_zoo.controllers.nlp.solver.build_nlp`) and re-evaluated each step.
+
+Each step is warm-started from the previous solution shifted by one stage (primal for
+both solvers, multipliers for IPOPT too); the first step starts from
+:func:`mpc_zoo.cec.feasible_guess`.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any, ClassVar
+
+import numpy as np
+
+from mpc_zoo import cec
+from mpc_zoo.controllers import nlp_codegen
+from mpc_zoo.controllers.base import Status, StepResult
+from mpc_zoo.controllers.nlp.solver import (
+    SOLVERS,
+    BufferedSolver,
+    BuiltNLP,
+    build_nlp,
+    resolve_plugin_options,
+)
+from mpc_zoo.controllers.nlp.transcription import Layout
+from mpc_zoo.controllers.planning import PlanningController, StepTimes
+from mpc_zoo.model import CONTROL_DIM, STATE_DIM, FloatArray, Problem
+from mpc_zoo.validation import MAX_SOLVER_ITERATIONS, flag, integer
+
+
+class NLPController(PlanningController):
+    """Receding-horizon CEC as the full NLP (multiple shooting) with IPOPT or FATROP.
+
+    Parameters
+    ----------
+    problem:
+        The tracking problem (default: the course).
+    preset:
+        A :data:`mpc_zoo.cec.PRESETS` name or a :class:`~mpc_zoo.cec.CECSettings`.
+    solver:
+        ``"ipopt"`` or ``"fatrop"`` (both CasADi plugins).
+    rebuild_each_step:
+        Rebuild the symbolic problem and the ``nlpsol`` every step and start from zeros,
+        as the public course solutions did; for benchmarks only.
+    solver_options:
+        Plugin options passed through (``{"tol": 1e-8}`` for IPOPT's ``ipopt.tol`` ...);
+        they override the defaults of :mod:`mpc_zoo.controllers.nlp.solver`.
+    max_iter:
+        The solver's iteration limit; reaching it counts as a failure (fallback).
+    jit:
+        Evaluate the NLP's functions as compiled C (:mod:`~mpc_zoo.controllers.nlp_codegen`:
+        compiled once per machine, about 2 s, then loaded from the cache): 15-20 % less
+        time per step. ``"auto"`` (default) compiles when a C compiler is found (``$CC``,
+        ``gcc``, ``cc``) and otherwise, or if compiling fails, keeps CasADi's SX virtual
+        machine (with a warning on failure); ``True`` requires the compiler; ``False``
+        never compiles. The rebuild-each-step entry compiles only with ``True``.
+    **cec_overrides:
+        :class:`~mpc_zoo.cec.CECSettings` fields (horizon, Q, R, q, margin, ...).
+    """
+
+    name: ClassVar[str] = "nlp"
+
+    def __init__(
+        self,
+        problem: Problem | None = None,
+        preset: str | cec.CECSettings = cec.DEFAULT_PRESET,
+        solver: str = "ipopt",
+        rebuild_each_step: bool = False,
+        solver_options: dict[str, Any] | None = None,
+        max_iter: int = 100,
+        jit: bool | str = "auto",
+        **cec_overrides: Any,
+    ) -> None:
+        super().__init__(problem, preset, cec_overrides)
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+        # The iteration cap bounds one step's time (mpc_zoo.validation); the solver's own
+        # max_iter option, which overrides it, is held to the same bound.
+        max_iter = integer(max_iter, "max_iter", 1, MAX_SOLVER_ITERATIONS)
+        if solver_options is not None and not isinstance(solver_options, dict):
+            raise ValueError(f"solver_options must be a dict, got {type(solver_options).__name__}")
+        if solver_options is not None and "max_iter" in solver_options:
+            integer(
+                solver_options["max_iter"], "solver_options['max_iter']", 1, MAX_SOLVER_ITERATIONS
+            )
+        if not (isinstance(jit, bool) or jit == "auto"):
+            raise ValueError(f"jit must be True, False or 'auto', got {jit!r}")
+        self.solver_name = solver
+        self.rebuild_each_step = flag(rebuild_each_step, "rebuild_each_step")
+        self.max_iter = max_iter
+        self.jit = jit
+        self._compiler = self._choose_compiler()
+        self.solver_options = dict(solver_options or {})
+        # The name says which solver this instance runs (one class serves three entries).
+        self.name = f"nlp-{solver}" + ("-rebuild" if self.rebuild_each_step else "")  # type: ignore[misc]
+        self.registry_name = self.name
+        self._built: BuiltNLP | None = None
+        self._forget_warm_start()
+        self._build()
+        if self.solver_options:
+            self._probe_options()
+
+    # -- building ----------------------------------------------------------------------
+    def _plugin_options(self, warm: bool) -> dict[str, Any]:
+        return resolve_plugin_options(self.solver_name, warm, self.max_iter, self.solver_options)
+
+    def _choose_compiler(self) -> str | None:
+        if self.jit is False or (self.jit == "auto" and self.rebuild_each_step):
+            return None
+        compiler = nlp_codegen.find_compiler()
+        if compiler is None and self.jit is True:
+            raise ValueError(
+                "jit=True needs a C compiler ($CC, gcc or cc on the PATH) and none was found; "
+                "pass jit='auto' or jit=False to use CasADi's SX virtual machine"
+            )
+        return compiler
+
+    def _build(self) -> None:
+        options = self._plugin_options(warm=not self.rebuild_each_step)
+        try:
+            try:
+                built = build_nlp(self.cec, self.solver_name, options, self._compiler)
+            except nlp_codegen.CompileError as exc:
+                if self.jit is True:
+                    raise ValueError(f"jit=True: compiling the NLP failed: {exc}") from exc
+                warnings.warn(
+                    f"compiling the {self.solver_name} NLP failed, using CasADi's SX virtual "
+                    f"machine instead (slower; jit=False silences this): {exc}",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+                self._compiler = None
+                built = build_nlp(self.cec, self.solver_name, options, None)
+        except RuntimeError as exc:  # CasADi rejects an unknown plugin option here
+            raise ValueError(
+                f"could not build the {self.solver_name} NLP with solver_options="
+                f"{self.solver_options} and jit={self.jit}: {exc}"
+            ) from exc
+        self._built = built
+        self.setup_info["setup_time"] = built.build_time
+        self.setup_info["n_variables"] = float(built.layout.n_w)
+        self.setup_info["n_constraints"] = float(built.layout.n_g)
+        self.setup_info["compiled"] = float(built.compiled)
+        self.setup_info["compile_time"] = built.compile_time
+
+    def _probe_options(self) -> None:
+        """FATROP checks its options only when called, and IPOPT checks option values
+        (say an HSL linear solver that is not installed) only then too: solve once so that
+        a bad option fails here, as a settings error, rather than as failed steps later."""
+        assert self._built is not None
+        x = self.problem.x0_array
+        self._fill_inputs(0, x, self._initial_guess(0, x))
+        try:
+            stats = self._built.call.solve()
+        except RuntimeError as exc:
+            raise ValueError(f"solver_options rejected by {self.solver_name}: {exc}") from exc
+        status = str(stats.get("return_status", ""))
+        if status == "Invalid_Option":
+            raise ValueError(
+                f"solver_options rejected by {self.solver_name} ({status}): {self.solver_options}"
+            )
+
+    def _fill_inputs(self, t: int, x: FloatArray, guess: FloatArray) -> None:
+        """Write the step's data into the solver's bound input arrays: the initial guess,
+        the parameters (state and reference window) and the hard map bounds of
+        :func:`mpc_zoo.cec.map_bounds` on the positions of x_1 .. x_T (the other variable
+        bounds never change). The multipliers' initial guess is zero."""
+        assert self._built is not None
+        built = self._built
+        call = built.call
+        call.x0[:] = guess
+        call.p[:STATE_DIM] = x
+        call.p[STATE_DIM:] = self.cec.reference_parameters(t)
+        lower, upper = self.cec.map_bounds(x)
+        call.lbx[built.layout.pos_index] = lower
+        call.ubx[built.layout.pos_index] = upper
+        if built.layout.core_g_index.size:
+            call.lbg[built.layout.core_g_index] = -self.cec.core_allowance(x)
+        call.lam_x0[:] = 0.0
+        call.lam_g0[:] = 0.0
+
+    @property
+    def solver_function(self) -> Any:
+        """The CasADi ``nlpsol`` Function in use (built once unless rebuilding)."""
+        assert self._built is not None
+        return self._built.call.function
+
+    def on_rebind(self) -> None:
+        self._build()
+
+    def on_reset(self) -> None:
+        super().on_reset()
+        self._forget_warm_start()
+
+    # -- warm start --------------------------------------------------------------------
+    def _forget_warm_start(self) -> None:
+        self._prev_w: FloatArray | None = None
+        self._prev_lam_w: FloatArray | None = None
+        self._prev_lam_g: FloatArray | None = None
+
+    def _shifted_primal(self, values: FloatArray, lay: Layout) -> FloatArray:
+        """The primal vector one stage on, the last control repeated and the last state
+        rolled forward under it, so the guess stays dynamically consistent to its end."""
+        out = values[lay.w_shift]
+        T = lay.horizon
+        x_last = values[lay.x_index[T]]
+        u_last = values[lay.u_index[T - 1]]
+        out[lay.x_index[T]] = self.cec.rollout(x_last, u_last[None, :])[1]
+        return out
+
+    def _initial_guess(self, t: int, x: FloatArray) -> FloatArray:
+        assert self._built is not None
+        lay = self._built.layout
+        if self.rebuild_each_step:
+            return np.zeros(lay.n_w)
+        if self._prev_w is not None:
+            guess = self._shifted_primal(self._prev_w, lay)
+            guess[lay.x_index[0]] = x
+            return guess
+        start = self.cec.feasible_guess(t, x)
+        return self._guess_from_plan(start.states, start.controls)
+
+    def _guess_from_plan(self, states: FloatArray, controls: FloatArray) -> FloatArray:
+        assert self._built is not None
+        lay = self._built.layout
+        guess = np.zeros(lay.n_w)
+        guess[lay.x_index] = states
+        guess[lay.u_index] = controls
+        guess[lay.s_index] = self.cec.constraint_violation(states)
+        return guess
+
+    def _prepare(self, t: int, x: FloatArray) -> BuiltNLP:
+        """Rebuild if asked to, then write the step's inputs and warm start."""
+        if self.rebuild_each_step:
+            self._build()
+        built = self._built
+        assert built is not None
+        self._fill_inputs(t, x, self._initial_guess(t, x))
+        warm_duals = self._prev_lam_w is not None and self._prev_lam_g is not None
+        if self.solver_name == "ipopt" and not self.rebuild_each_step and warm_duals:
+            # lam_x holds the multipliers of the control, slack and map (position) bounds;
+            # each sits at its variable's index, so the stage shift moves them all.
+            assert self._prev_lam_w is not None and self._prev_lam_g is not None
+            built.call.lam_x0[:] = self._prev_lam_w[built.layout.w_shift]
+            built.call.lam_g0[:] = self._prev_lam_g[built.layout.g_shift]
+        return built
+
+    # -- one step ----------------------------------------------------------------------
+    def _solve_once(self, call: BufferedSolver, times: StepTimes) -> tuple[bool, int, str]:
+        """One solve on the current inputs: (success, iterations, the solver's status)."""
+        try:
+            with times.solving():
+                stats = call.solve()
+        except RuntimeError as exc:  # an evaluation error inside the solver is a failure too
+            return False, -1, f"exception: {exc}"
+        iterations = int(stats.get("iter_count", -1))
+        solver_status = str(stats.get("return_status", ""))
+        if self.solver_name == "fatrop":  # FATROP's own status is a bare integer flag
+            solver_status = f"fatrop flag {solver_status} ({stats.get('unified_return_status')})"
+        success = bool(stats.get("success", False)) and bool(np.all(np.isfinite(call.x)))
+        return success, iterations, solver_status
+
+    def _standstill_guess(self, x: FloatArray) -> FloatArray:
+        """Standing at ``x`` for the whole horizon: with ``hard_obstacles`` a point that
+        meets every hard row (the soft margins take their slack)."""
+        assert self._built is not None
+        T = self._built.layout.horizon
+        states = np.repeat(np.asarray(x, dtype=float)[None, :], T + 1, axis=0)
+        return self._guess_from_plan(states, np.zeros((T, CONTROL_DIM)))
+
+    def compute(self, t: int, x: FloatArray) -> StepResult:
+        times = StepTimes()
+        with times.building():
+            built = self._prepare(t, x)
+        call, lay = built.call, built.layout
+        success, iterations, solver_status = self._solve_once(call, times)
+        if not success and self.cec.settings.hard_obstacles and not self.rebuild_each_step:
+            # A warm start that cuts through an obstacle can leave the solver at a point of
+            # local infeasibility of the hard rows; standing still is always feasible, so
+            # one retry from there, without multipliers, before falling back.
+            with times.building():
+                self._fill_inputs(t, x, self._standstill_guess(x))
+            retried = self._solve_once(call, times)
+            success, iterations = retried[0], iterations + max(retried[1], 0)
+            solver_status = f"{solver_status}; retried standing still: {retried[2]}"
+        w_opt = call.x.copy()  # the next solve overwrites call.x
+        if not success:
+            return self.fall_back(
+                t,
+                x,
+                f"{self.solver_name} failed ({solver_status})",
+                times,
+                iterations=iterations,
+                solver_status=solver_status,
+            )
+        self._prev_w = w_opt
+        if self.solver_name == "ipopt":  # FATROP takes no multiplier warm start
+            self._prev_lam_w = call.lam_x.copy()
+            self._prev_lam_g = call.lam_g.copy()
+        plan_states, plan_controls = w_opt[lay.x_index], w_opt[lay.u_index]
+        self.keep_plan(t, plan_states, plan_controls)
+        return times.apply(
+            StepResult(
+                control=plan_controls[0].copy(),
+                status=Status.OK,
+                iterations=iterations,
+                plan_states=plan_states,
+                plan_controls=plan_controls,
+                solver_status=solver_status,
+                info={
+                    "cost": float(call.f[0]),
+                    "max_slack": float(np.max(w_opt[lay.s_index], initial=0.0)),
+                },
+            )
+        )
+
+    def on_fallback(self, result: StepResult) -> None:
+        # Forget the warm start: a failed solve's iterate is no better than the shifted
+        # plan, which the next step starts from (shifted once more, as a solution would be).
+        self._forget_warm_start()
+        if result.plan_states is not None and result.plan_controls is not None:
+            self._prev_w = self._guess_from_plan(result.plan_states, result.plan_controls)
