@@ -47,25 +47,33 @@ def test_the_import_contracts_are_kept() -> None:
     assert "0 broken" in out.stdout
 
 
-def test_an_upward_import_from_the_problem_statement_breaks_the_layers(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("module", "planted", "expected"),
+    [
+        # the problem statement reaching up into the controllers
+        (
+            "mpc_zoo/cec/settings.py",
+            "import mpc_zoo.controllers.base",
+            "mpc_zoo.cec.settings -> mpc_zoo.controllers.base",
+        ),
+        # one controller family importing another
+        (
+            "mpc_zoo/controllers/sqp.py",
+            "import mpc_zoo.controllers.nlp",
+            "mpc_zoo.controllers.sqp -> mpc_zoo.controllers.nlp",
+        ),
+        # one study importing another
+        ("studies/sweep.py", "import studies.suite", "studies.sweep -> studies.suite"),
+        # a cycle inside the runner (store imports schema)
+        ("studies/runner/schema.py", "import studies.runner.store", "No import cycle"),
+    ],
+    ids=["upward", "family-to-family", "study-to-study", "cycle"],
+)
+def test_a_planted_import_breaks_a_contract(
+    tmp_path: Path, module: str, planted: str, expected: str
+) -> None:
     root = copy_of_the_project(tmp_path)
-    plant(root / "mpc_zoo" / "cec" / "settings.py", "import mpc_zoo.controllers.base")
+    plant(root / module, planted)
     out = lint(root)
     assert out.returncode != 0
-    assert "mpc_zoo.cec.settings -> mpc_zoo.controllers.base" in out.stdout
-
-
-def test_a_controller_family_importing_another_breaks_the_layers(tmp_path: Path) -> None:
-    root = copy_of_the_project(tmp_path)
-    plant(root / "mpc_zoo" / "controllers" / "sqp.py", "import mpc_zoo.controllers.nlp")
-    out = lint(root)
-    assert out.returncode != 0
-    assert "mpc_zoo.controllers.sqp -> mpc_zoo.controllers.nlp" in out.stdout
-
-
-def test_a_cycle_between_two_modules_is_found(tmp_path: Path) -> None:
-    root = copy_of_the_project(tmp_path)
-    plant(root / "studies" / "runner" / "schema.py", "import studies.runner.store")
-    out = lint(root)
-    assert out.returncode != 0
-    assert "No import cycle" in out.stdout and "BROKEN" in out.stdout
+    assert expected in out.stdout and "BROKEN" in out.stdout, out.stdout
