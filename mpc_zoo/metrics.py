@@ -6,7 +6,7 @@ depends on the model alone (``simulate`` imports it, never the other way round).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
@@ -27,6 +27,7 @@ from mpc_zoo.risk import step_collision_probability
 
 if TYPE_CHECKING:
     from mpc_zoo.controllers.base import StepResult
+    from mpc_zoo.controllers.setup import Setup
 
 
 class Episode(Protocol):
@@ -47,7 +48,7 @@ class Episode(Protocol):
     @property
     def results(self) -> Sequence[StepResult]: ...
     @property
-    def setup_info(self) -> Mapping[str, float]: ...
+    def setup(self) -> Setup: ...
     @property
     def n_steps(self) -> int: ...
 
@@ -286,8 +287,8 @@ def rollout_metrics(rollout: Episode) -> dict[str, float]:
         "build_time_total": float(build_times.sum()),
         "iterations_mean": float(iterations.mean()) if iterations.size else float("nan"),
         "iterations_max": int(iterations.max()) if iterations.size else -1,
-        "setup_time": float(rollout.setup_info.get("setup_time", 0.0)),
-        "peak_memory_mb": float(rollout.setup_info.get("peak_memory", 0.0)) / 2**20,
+        "setup_time": float(rollout.setup.setup_time),
+        "peak_memory_mb": float(rollout.setup.peak_memory or 0.0) / 2**20,
         "noise_floor": noise_floor(problem, n) * rollout.noise_scale
         if rollout.noise_mode != "off"
         else 0.0,

@@ -30,6 +30,7 @@ if TYPE_CHECKING:  # the controller interface and pandas load on use, not on imp
     import pandas as pd
 
     from mpc_zoo.controllers.base import Controller, StepResult
+    from mpc_zoo.controllers.setup import Setup
 
 NoiseMode = Literal["crn", "course", "off"]
 NOISE_MODES: tuple[str, ...] = ("crn", "course", "off")
@@ -70,8 +71,9 @@ class Rollout:
     references: FloatArray
     controls: FloatArray
     noise: FloatArray
+    setup: Setup
+    """The controller's set-up record as the episode ended."""
     results: list[StepResult] = field(default_factory=list)
-    setup_info: dict[str, float] = field(default_factory=dict)
     wall_time: float = 0.0
 
     @property
@@ -182,8 +184,8 @@ def simulate(
         references=reference(problem, np.arange(n + 1)),
         controls=controls,
         noise=w,
+        setup=controller.setup,
         results=results,
-        setup_info=dict(controller.setup_info),
         wall_time=wall,
     )
 

@@ -22,14 +22,15 @@ options, to show what each costs or saves::
 
 ``--scenario`` (a built-in name or a scenario file; default ``course``) sets the problem
 every row (the ``problem.solve`` baseline and the variants too) is built on and the plant
-noise (its scale and, where it sets one, its noise mode). The targets are the issue's,
-set on the course problem.
+noise (its scale and, where it sets one, its noise mode). The targets are set on the
+course problem.
 
 Timings on a shared 2-core machine are noisy; compare rows of one run, not across runs.
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 from collections import Counter
 from typing import Any
@@ -39,12 +40,14 @@ import pandas as pd
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.base import Controller
+from mpc_zoo.controllers.setup import LTVSetup
 from mpc_zoo.scenarios import Scenario, load_scenario
+from studies.bench_common import bench_parser, course_note, print_lines, scenario_or_exit
 from studies.cli import StudyArgumentParser, add_scenario_argument
 
 TARGET_COMPILE_MS = 30.0
 TARGET_RESOLVE_MEDIAN_MS = 1.2
-"""Issue 17: the ltv-osqp step median, through cvxpy's fast path for a compiled DPP problem."""
+"""The ltv-osqp step median (ms), through cvxpy's fast path for a compiled DPP problem."""
 PLAIN_ROW = "ltv-osqp problem.solve"
 """The same controller with ``fast_path=False`` (``problem.solve`` at every step): the
 same-run baseline of the fast path."""
@@ -90,7 +93,7 @@ def compile_times(
     for _ in range(repeats):
         ctrl = controllers.make(name, problem=problem, **settings)
         ctrl.step(0, x0)
-        times.append(ctrl.setup_info["setup_time"])
+        times.append(ctrl.setup.setup_time)
     return times
 
 
@@ -118,10 +121,13 @@ def bench_one(
     iterations = np.array([r.iterations for r in later])
     metrics = rollout.metrics()
     compiles = compile_times(name, settings, repeats, scen) if repeats else []
+    setup = rollout.setup
+    if not isinstance(setup, LTVSetup):
+        raise TypeError(f"{name} is not a cvxpy LTV controller: it reports {type(setup).__name__}")
     return {
         "backend": name,
-        "construct_ms": 1e3 * rollout.setup_info["construct_time"],
-        "compile_ms": 1e3 * rollout.setup_info["setup_time"],
+        "construct_ms": 1e3 * setup.construct_time,
+        "compile_ms": 1e3 * setup.setup_time,
         "compile_median_ms": 1e3 * float(np.median(compiles)) if compiles else float("nan"),
         "first_step_ms": 1e3 * results[0].step_time,
         **{f"step_{k}_ms": v for k, v in _ms(step).items()},
@@ -200,10 +206,8 @@ def target_lines(fast: dict[str, Any], plain: dict[str, Any]) -> list[str]:
     ]
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = StudyArgumentParser(
-        prog="python -m studies.bench_cvxpy", description=__doc__.splitlines()[0]
-    )
+def build_parser() -> StudyArgumentParser:
+    parser = bench_parser("studies.bench_cvxpy", __doc__)
     parser.add_argument("--seed", type=int, default=10)
     parser.add_argument("--backends", nargs="*", default=None, help="default: every ltv-*")
     parser.add_argument(
@@ -211,47 +215,76 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--tricks", action="store_true", help="also time cvxpy/OSQP variants")
     add_scenario_argument(parser)
-    args = parser.parse_args(argv)
-    try:
-        scen = load_scenario(args.scenario)
-    except ValueError as exc:
-        parser.error(str(exc))
+    return parser
 
+
+def checked_backends(
+    args: argparse.Namespace, parser: StudyArgumentParser
+) -> tuple[Scenario, list[str]]:
+    """The scenario and the backends the arguments ask for; a one-line error and exit 2
+    for a bad argument, before any episode runs."""
+    scen = scenario_or_exit(parser, args.scenario)
     names = args.backends or ltv_backends()
     unknown = [n for n in names if n not in ltv_backends()]
     if unknown:
         parser.error(f"not an available ltv backend: {unknown}; available: {ltv_backends()}")
-    # One throw-away solve so that first-use costs of the process (imports, lazily built
-    # tables inside cvxpy and the solvers) are not charged to the first backend's compile.
-    compile_times(names[0], {}, 1, scen)
+    return scen, names
 
-    print(
-        f"cvxpy LTV-MPC benchmark, seed {args.seed}, {scen.problem.n_steps} steps, "
+
+def header_line(seed: int, scen: Scenario) -> str:
+    """The first line of the printout: the seed and the scenario the rows run on."""
+    return (
+        f"cvxpy LTV-MPC benchmark, seed {seed}, {scen.problem.n_steps} steps, "
         f"scenario {scen.name} (noise {scen.noise_for('crn')}, plant noise scale "
-        f"{scen.noise_scale:g})"
-        + ("" if scen.name == "course" else "; the targets are set on the course problem")
+        f"{scen.noise_scale:g})" + course_note(scen)
     )
-    rows = [bench_one(name, args.seed, {}, args.compiles, scen) for name in names]
+
+
+def backend_rows(
+    names: list[str], seed: int, compiles: int, scen: Scenario
+) -> list[dict[str, Any]]:
+    """One row per backend and, with ltv-osqp, its ``problem.solve`` baseline row."""
+    rows = [bench_one(name, seed, {}, compiles, scen) for name in names]
     if "ltv-osqp" in names:
-        plain = bench_one("ltv-osqp", args.seed, {"fast_path": False}, 0, scen)
+        plain = bench_one("ltv-osqp", seed, {"fast_path": False}, 0, scen)
         plain["backend"] = PLAIN_ROW
         rows.append(plain)
-    print_report(rows, "backend")
+    return rows
 
-    if args.tricks:
-        trick_rows = []
-        for label, settings in TRICKS.items():
-            row = bench_one("ltv-osqp", args.seed, settings, args.compiles, scen)
-            row["variant"] = label
-            trick_rows.append(row)
-        print("\n== ltv-osqp variants")
-        print_report(trick_rows, "variant")
 
+def variant_rows(seed: int, compiles: int, scen: Scenario) -> list[dict[str, Any]]:
+    """One row per entry of :data:`TRICKS`, each an ltv-osqp episode."""
+    rows = []
+    for label, settings in TRICKS.items():
+        row = bench_one("ltv-osqp", seed, settings, compiles, scen)
+        row["variant"] = label
+        rows.append(row)
+    return rows
+
+
+def print_targets(rows: list[dict[str, Any]]) -> None:
+    """The target lines, where the rows hold ltv-osqp (and so its baseline row)."""
     osqp = next((r for r in rows if r["backend"] == "ltv-osqp"), None)
     if osqp is not None:
         print()
-        for line in target_lines(osqp, next(r for r in rows if r["backend"] == PLAIN_ROW)):
-            print(line)
+        print_lines(target_lines(osqp, next(r for r in rows if r["backend"] == PLAIN_ROW)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    scen, names = checked_backends(args, parser)
+    # One throw-away solve so that first-use costs of the process (imports, lazily built
+    # tables inside cvxpy and the solvers) are not charged to the first backend's compile.
+    compile_times(names[0], {}, 1, scen)
+    print(header_line(args.seed, scen))
+    rows = backend_rows(names, args.seed, args.compiles, scen)
+    print_report(rows, "backend")
+    if args.tricks:
+        variants = variant_rows(args.seed, args.compiles, scen)
+        print("\n== ltv-osqp variants")
+        print_report(variants, "variant")
+    print_targets(rows)
     return 0
 
 

@@ -14,7 +14,7 @@ same run.
 the MDP is built for and the lookahead episodes' plant noise (its scale and, where it sets
 one, its noise mode); the previous solver and lookahead run on the same scenario. GPI
 needs a periodic reference: an aperiodic scenario is refused before anything runs. The
-targets are the issue's, set on the course problem.
+targets are set on the course problem.
 
 Build and solve: every preset and repeat runs in a fresh process without the cache, so
 each figure is a cold build and solve (``gpi.load_or_solve(cache=False)``), and the
@@ -30,13 +30,14 @@ Per step: ``gpi-lookahead`` episodes (seed 10, crn noise, every step after the f
 alternating with the same controller running the previous per-candidate lookahead
 (:func:`mpc_zoo.gpi.reference_solver.per_candidate_lookahead`); their controls are compared.
 
-Targets (issue 17, on the project's 2-core machine): build + solve of the seed grid
+Targets (on the project's 2-core machine): build + solve of the seed grid
 (100x21x21x10 states, 6x11 controls) <= 2 s cold, with the same policy as the previous
 solver; ``gpi-lookahead`` median <= 0.3 ms per step.
 """
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import multiprocessing
 import resource
@@ -52,6 +53,7 @@ from mpc_zoo.controllers.gpi import GPIController
 from mpc_zoo.gpi import reference_solver
 from mpc_zoo.model import FloatArray, Problem
 from mpc_zoo.scenarios import Scenario, builtin_names, load_scenario
+from studies.bench_common import bench_parser, course_note, print_lines, scenario_or_exit
 from studies.cli import StudyArgumentParser, parse_settings
 
 SOLVERS = ("fast", "previous")
@@ -244,10 +246,8 @@ def report_lookahead(
     ]
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = StudyArgumentParser(
-        prog="python -m studies.bench_gpi", description=__doc__.splitlines()[0]
-    )
+def build_parser() -> StudyArgumentParser:
+    parser = bench_parser("studies.bench_gpi", __doc__)
     parser.add_argument("--presets", nargs="+", default=["seed", "tuned"])
     parser.add_argument("--set", nargs="*", default=[], help="GPI settings key=value")
     parser.add_argument("--repeats", type=int, default=3, help="cold runs per preset and solver")
@@ -262,32 +262,39 @@ def main(argv: list[str] | None = None) -> int:
         help="a built-in scenario name or a TOML file with a periodic reference (default "
         "%(default)s); built-in: " + ", ".join(builtin_names()),
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def checked_settings(
+    args: argparse.Namespace, parser: StudyArgumentParser
+) -> tuple[Scenario, dict[str, Any]]:
+    """The scenario (with a periodic reference) and the ``--set`` overrides, checked on
+    every preset; a one-line error and exit 2 for a bad argument, before any build."""
     if args.repeats < 1 or args.episodes < 0:
         parser.error("--repeats must be >= 1 and --episodes >= 0")
-    try:
-        scen = load_scenario(args.scenario)
-    except ValueError as exc:
-        parser.error(str(exc))
+    scen = scenario_or_exit(parser, args.scenario)
     if not scen.periodic:
         parser.error(
             f"scenario {scen.name!r}: GPI needs a periodic reference (its MDP is "
             "time-periodic), and this scenario's reference never repeats"
         )
-    problem = scen.problem
     try:
         overrides = parse_settings(args.set)
         for preset in args.presets:  # fail early on a bad name, before any long build
-            gpi.bind(problem, gpi.resolve_settings(preset, **overrides))
+            gpi.bind(scen.problem, gpi.resolve_settings(preset, **overrides))
     except (TypeError, ValueError) as exc:
         parser.error(" ".join(str(exc).split()))
-    print(
-        f"scenario {scen.name}: reference period {problem.reference_period} steps, lookahead "
-        f"noise {scen.noise_for('crn')}, plant noise scale {scen.noise_scale:g}"
-        + ("" if scen.name == "course" else "; the targets are set on the course problem"),
-        flush=True,
-    )
-    solvers = SOLVERS[:1] if args.no_baseline else SOLVERS
+    return scen, overrides
+
+
+def cold_builds(
+    args: argparse.Namespace,
+    overrides: dict[str, Any],
+    solvers: tuple[str, ...],
+    problem: Problem,
+) -> list[dict[str, Any]]:
+    """Every preset's cold build and solve, ``--repeats`` times per solver, each in a
+    fresh process (progress on stdout): the rows of :func:`run_preset`."""
     context = multiprocessing.get_context("spawn")
     # Alternating fast and previous runs, so that slow spells of the machine hit both.
     runs = [(p, s) for p in args.presets for _ in range(args.repeats) for s in solvers]
@@ -300,12 +307,30 @@ def main(argv: list[str] | None = None) -> int:
             ).result()
         print(f"{row['total_s']:.2f} s", flush=True)
         rows.append(row)
+    return rows
+
+
+def scenario_line(scen: Scenario) -> str:
+    """The header line naming the scenario the MDP is built for."""
+    return (
+        f"scenario {scen.name}: reference period {scen.problem.reference_period} steps, "
+        f"lookahead noise {scen.noise_for('crn')}, plant noise scale {scen.noise_scale:g}"
+        + course_note(scen)
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    scen, overrides = checked_settings(args, parser)
+    print(scenario_line(scen), flush=True)
+    solvers = SOLVERS[:1] if args.no_baseline else SOLVERS
+    rows = cold_builds(args, overrides, solvers, scen.problem)
     targets = report_builds(rows, args.presets, args.repeats)
     if args.episodes:
         targets += report_lookahead(solvers, args.episodes, args.seed, scen)
     print("\nTargets:")
-    for line in targets:
-        print(f"  {line}")
+    print_lines(targets, indent="  ")
     return 0
 
 

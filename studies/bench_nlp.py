@@ -11,15 +11,16 @@ round-robin across the controllers so that the machine's slow spells hit all ali
 
 ``--scenario`` (a built-in name or a scenario file; default ``course``) sets the problem
 the controllers are built on and the plant noise scale; a scenario that sets a noise mode
-(``noise-off``) overrides ``--noise``. The targets are the issue's, set on the course
-problem.
+(``noise-off``) overrides ``--noise``. The targets are set on the course problem.
 
 Per controller it prints the controller time per step (the interface's ``step_time``:
 solve, warm start and Python overhead) as median / p95 / max and the first step apart,
 the solver's own time, the one-off build (``setup_time``) or, for the rebuild entry, the
 per-step build, the iterations, and the ratio of the rebuild entry's median to each
 median. Targets (2-core machine): IPOPT median <= 2 ms, p95 <= 5 ms; FATROP median <=
-0.6 ms; IPOPT >= 10x faster than rebuild.
+0.6 ms; IPOPT >= 10x faster than rebuild; with the NLP's functions compiled to C
+(:data:`COMPILED_NLP_TARGETS`), FATROP median <= 0.35 ms and IPOPT median <= 1.2 ms,
+each beside its same-run SX row.
 
 The registered entries evaluate the NLP's functions as compiled C when a C compiler is
 found (``jit="auto"``, :mod:`mpc_zoo.controllers.nlp_codegen`; the ``compiled`` row says
@@ -30,6 +31,7 @@ the course solutions did.
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 import numpy as np
@@ -38,12 +40,23 @@ import pandas as pd
 import mpc_zoo.controllers as controllers
 from mpc_zoo.scenarios import Scenario, load_scenario
 from mpc_zoo.simulate import NOISE_MODES
-from studies.cli import StudyArgumentParser, UsageError, add_scenario_argument, check_controllers
+from studies.bench_common import (
+    bench_parser,
+    controllers_or_exit,
+    course_note,
+    print_lines,
+    scenario_or_exit,
+)
+from studies.cli import StudyArgumentParser, add_scenario_argument
 
 DEFAULT_CONTROLLERS = ("nlp-ipopt", "nlp-fatrop", "nlp-ipopt-rebuild")
-TARGETS_17: dict[str, float] = {"nlp-fatrop": 0.35, "nlp-ipopt": 1.2}
-"""Issue 17's step medians (ms)."""
+COMPILED_NLP_TARGETS: dict[str, float] = {"nlp-fatrop": 0.35, "nlp-ipopt": 1.2}
+"""Step medians (ms) of the registered entries, whose NLP functions run as compiled C
+(the step down to the solver's own time), each judged beside the same run's SX row."""
 REBUILD = "nlp-ipopt-rebuild"
+Variant = tuple[str, bool]
+"""A controller's name and whether it runs in the SX virtual machine (``jit=False``)."""
+Episodes = list[tuple[pd.DataFrame, dict]]
 
 
 def episode(
@@ -51,7 +64,7 @@ def episode(
 ) -> tuple[pd.DataFrame, dict]:
     """One episode of ``name`` (with ``jit=False`` if ``sx``) on ``scenario`` (default:
     the course; its noise mode, where it sets one, overrides ``noise``), built fresh: the
-    step table and the controller's ``setup_info``."""
+    step table and the controller's set-up figures (``setup.as_row()``)."""
     scen = scenario if scenario is not None else load_scenario("course")
     settings = {"jit": False} if sx else {}
     ctrl = controllers.make(name, problem=scen.problem, **settings)
@@ -59,7 +72,7 @@ def episode(
     frame = rollout.to_frame()
     metrics = rollout.metrics()
     info = {
-        **ctrl.setup_info,
+        **ctrl.setup.as_row(),
         "n_not_ok": metrics["n_fallback"] + metrics["n_failed"],
         "aligned_error_trans": metrics["aligned_error_trans"],
         "collision_steps": metrics["collision_steps"],
@@ -67,7 +80,7 @@ def episode(
     return frame, info
 
 
-def summarise(name: str, episodes: list[tuple[pd.DataFrame, dict]]) -> dict[str, float | str]:
+def summarise(name: str, episodes: Episodes) -> dict[str, float | str]:
     """Timings in milliseconds over every step of every repeat (the first step of each
     episode starts cold and is reported apart)."""
     frames = [frame for frame, _ in episodes]
@@ -99,10 +112,8 @@ def summarise(name: str, episodes: list[tuple[pd.DataFrame, dict]]) -> dict[str,
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = StudyArgumentParser(
-        prog="python -m studies.bench_nlp", description=__doc__.splitlines()[0]
-    )
+def build_parser() -> StudyArgumentParser:
+    parser = bench_parser("studies.bench_nlp", __doc__)
     parser.add_argument("--controllers", nargs="+", default=list(DEFAULT_CONTROLLERS))
     parser.add_argument("--seed", type=int, default=10)
     parser.add_argument("--noise", default="crn", choices=NOISE_MODES)
@@ -118,44 +129,63 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="skip the extra rows with the NLP in CasADi's SX virtual machine (jit=False)",
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def planned_variants(
+    args: argparse.Namespace, parser: StudyArgumentParser
+) -> tuple[Scenario, list[Variant]]:
+    """The scenario and the rows the arguments ask for: each controller as registered,
+    then in the SX virtual machine unless ``--no-sx``; a one-line error and exit 2 for a
+    bad argument, before any episode runs."""
     if args.repeats < 1:
         parser.error(f"--repeats must be at least 1, got {args.repeats}")
-    try:
-        check_controllers(args.controllers)
-    except UsageError as exc:
-        parser.error(str(exc))
-    try:
-        scen = load_scenario(args.scenario)
-    except ValueError as exc:
-        parser.error(str(exc))
-    noise = scen.noise_for(args.noise)
+    controllers_or_exit(parser, args.controllers)
+    scen = scenario_or_exit(parser, args.scenario)
     variants = [(name, False) for name in args.controllers]
     if not args.no_sx:
         variants += [(name, True) for name in args.controllers if name != REBUILD]
-    episodes: dict[tuple[str, bool], list[tuple[pd.DataFrame, dict]]] = {v: [] for v in variants}
+    return scen, variants
+
+
+def run_table(
+    variants: list[Variant], repeats: int, seed: int, noise: str, scen: Scenario
+) -> pd.DataFrame:
+    """``repeats`` episodes of every variant: the table, a row per variant, with the
+    rebuild entry's median over each row's where the rebuild entry ran."""
+    episodes: dict[Variant, Episodes] = {v: [] for v in variants}
     # Round-robin, so that a slow spell of this shared machine hits every entry alike.
-    for _ in range(args.repeats):
+    for _ in range(repeats):
         for name, sx in variants:
-            episodes[(name, sx)].append(episode(name, args.seed, noise, sx, scen))
+            episodes[(name, sx)].append(episode(name, seed, noise, sx, scen))
     rows = [
         summarise(name + (" (sx)" if sx else ""), runs) for (name, sx), runs in episodes.items()
     ]
     table = pd.DataFrame(rows).set_index("controller")
     if REBUILD in table.index:
         table["rebuild_over_this"] = table.loc[REBUILD, "median_ms"] / table["median_ms"]
+    return table
+
+
+def print_report(table: pd.DataFrame, scen: Scenario, seed: int, noise: str, repeats: int) -> None:
+    """The scenario and run lines, the table (a column per row) and the targets."""
     with pd.option_context("display.width", 200, "display.max_columns", 30):
+        print(f"scenario {scen.name}, plant noise scale {scen.noise_scale:g}" + course_note(scen))
         print(
-            f"scenario {scen.name}, plant noise scale {scen.noise_scale:g}"
-            + ("" if scen.name == "course" else "; the targets are set on the course problem")
-        )
-        print(
-            f"seed {args.seed}, noise {noise}, {scen.problem.n_steps} steps x {args.repeats} "
+            f"seed {seed}, noise {noise}, {scen.problem.n_steps} steps x {repeats} "
             "episodes per controller, interleaved; times in ms (each episode's step 0 apart)"
         )
         print(table.T.to_string(float_format=lambda v: f"{v:.4g}"))
-    for line in target_lines(table):
-        print(line)
+    print_lines(target_lines(table))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    scen, variants = planned_variants(args, parser)
+    noise = scen.noise_for(args.noise)
+    table = run_table(variants, args.repeats, args.seed, noise, scen)
+    print_report(table, scen, args.seed, noise, args.repeats)
     return 0
 
 
@@ -165,7 +195,7 @@ def _verdict(value: float, limit: float, at_most: bool = True) -> str:
 
 
 def target_lines(table: pd.DataFrame) -> list[str]:
-    """The issue's targets against the registered entries' figures in ``table``."""
+    """The targets against the registered entries' figures in ``table``."""
     lines = []
     if "nlp-ipopt" in table.index:
         ipopt = table.loc["nlp-ipopt"]
@@ -187,13 +217,14 @@ def target_lines(table: pd.DataFrame) -> list[str]:
             f"target nlp-fatrop ({compiled}): median {fatrop['median_ms']:.3f} <= 0.6 "
             f"({_verdict(fatrop['median_ms'], 0.6)})"
         )
-    # Issue 17: the step down to the solver's floor; beside each, this run's SX row.
-    for name, limit in TARGETS_17.items():
+    # The compiled NLP's targets: the step down to the solver's floor; beside each, this
+    # run's SX row.
+    for name, limit in COMPILED_NLP_TARGETS.items():
         if name not in table.index:
             continue
         median = float(table.loc[name, "median_ms"])
         verdict = _verdict(median, limit)
-        line = f"target (issue 17) {name}: median {median:.3f} <= {limit:g} ({verdict})"
+        line = f"target (compiled NLP) {name}: median {median:.3f} <= {limit:g} ({verdict})"
         sx = f"{name} (sx)"
         if sx in table.index:
             base = float(table.loc[sx, "median_ms"])

@@ -7,8 +7,8 @@ interface measured it (``step``), of the QP build (filling the numeric arrays an
 them to the solver: ``build``) and of the solver's own time (``solve``), in milliseconds,
 plus the solver's own reported time, the rest of the step (Python) and the episode total.
 The solver set-up is done when the controller is built and shown apart (``setup``). For
-issue 17's targets, the same controllers also run with ``fill="numpy"`` (the QP filled by
-numpy and gathered by the backend, as before the compiled fill) as same-run baselines::
+the compiled fill's targets, the same controllers also run with ``fill="numpy"`` (the QP
+filled by numpy and gathered by the backend) as same-run baselines::
 
     python -m studies.bench_qp
     python -m studies.bench_qp rti-osqp rti-clarabel --seed 10
@@ -17,7 +17,7 @@ numpy and gathered by the backend, as before the compiled fill) as same-run base
 ``--scenario`` (a built-in name or a scenario file; default ``course``) sets the problem
 the controllers are built on and the plant noise (its scale and, where it sets one, its
 noise mode); the ``fill=numpy`` baseline rows run on the same scenario. The targets are
-the issue's, set on the course problem.
+set on the course problem.
 
 Timings on a shared 2-core machine are noisy and inflated; compare backends run in the
 same invocation.
@@ -25,6 +25,7 @@ same invocation.
 
 from __future__ import annotations
 
+import argparse
 import sys
 from typing import Any
 
@@ -34,11 +35,13 @@ import pandas as pd
 import mpc_zoo.controllers as controllers
 from mpc_zoo.cec import resolve_settings
 from mpc_zoo.controllers.registry import spec
+from mpc_zoo.controllers.setup import QPSetup
 from mpc_zoo.metrics import percentiles
 from mpc_zoo.scenarios import Scenario, load_scenario
-from studies.cli import StudyArgumentParser, UsageError, add_scenario_argument, check_controllers
+from studies.bench_common import bench_parser, controllers_or_exit, print_lines, scenario_or_exit
+from studies.cli import StudyArgumentParser, add_scenario_argument
 
-# Targets of the issue (ms, whole step including the build), checked in the printout.
+# The step-time targets (ms, whole step including the build), checked in the printout.
 TARGETS: dict[str, dict[str, float]] = {
     "rti-osqp": {"median": 0.4, "p95": 0.8},
     "rti-clarabel": {"median": 1.2},
@@ -50,6 +53,8 @@ COMPILED_FILL_TARGETS: dict[str, dict[str, float]] = {
     "rti-clarabel": {"median": 0.5},
 }
 BASELINE_SUFFIX = " fill=numpy"
+Run = tuple[str, dict[str, Any]]
+"""A controller's name and the settings it is built with for one episode."""
 
 
 def sqp_family() -> list[str]:
@@ -82,9 +87,10 @@ def bench(
     row["rest_median"] = float(
         np.median((frame["step_time"] - frame["build_time"] - frame["solve_time"]).to_numpy() * 1e3)
     )
-    row["compiled_fill"] = float(controller.setup_info.get("compiled_fill", np.nan))
+    setup = controller.setup
+    row["compiled_fill"] = float(setup.compiled_fill) if isinstance(setup, QPSetup) else np.nan
     row["total_s"] = float(frame["step_time"].sum())
-    row["setup_ms"] = 1e3 * float(controller.setup_info.get("setup_time", np.nan))
+    row["setup_ms"] = 1e3 * setup.setup_time
     row["qp_iter_median"] = float(frame["iterations"].median())
     row["sqp_iter_median"] = float(
         np.median([r.info.get("sqp_iterations", np.nan) for r in rollout.results])
@@ -112,8 +118,8 @@ def _verdict(row: pd.Series) -> str:
     return "; ".join(parts)
 
 
-def target_lines_17(table: pd.DataFrame) -> list[str]:
-    """Issue 17's targets, each with met or MISSED and the same-run baseline row."""
+def compiled_fill_target_lines(table: pd.DataFrame) -> list[str]:
+    """The compiled fill's targets, each with met or MISSED and the same-run baseline row."""
     lines = []
     for name, target in COMPILED_FILL_TARGETS.items():
         if name not in table.index:
@@ -132,7 +138,7 @@ def target_lines_17(table: pd.DataFrame) -> list[str]:
                 before = float(base[f"step_{key}"])
                 text += f" (same-run{BASELINE_SUFFIX} {before:.3f} ms, ratio {value / before:.2f})"
             parts.append(text)
-        lines.append(f"target (issue 17) {name}: " + "; ".join(parts))
+        lines.append(f"target (compiled fill) {name}: " + "; ".join(parts))
     return lines
 
 
@@ -148,17 +154,16 @@ def scenario_line(scen: Scenario) -> str:
     return line
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = StudyArgumentParser(
-        prog="python -m studies.bench_qp", description=__doc__.splitlines()[0]
-    )
+def build_parser() -> StudyArgumentParser:
+    parser = bench_parser("studies.bench_qp", __doc__)
     parser.add_argument("controllers", nargs="*", help="default: the whole sqp family")
     parser.add_argument("--seed", type=int, default=10)
     add_scenario_argument(parser)
     parser.add_argument(
         "--no-baseline",
         action="store_true",
-        help=f"skip the same-run baseline rows ({BASELINE_SUFFIX.strip()}) of issue 17's targets",
+        help=f"skip the same-run baseline rows ({BASELINE_SUFFIX.strip()}) of the compiled "
+        "fill's targets",
     )
     parser.add_argument(
         "--also-preset",
@@ -166,21 +171,23 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         metavar="PRESET",
         help="also run every controller with this CEC preset, in the same run (e.g. "
-        "tuned-sigma, the previous default)",
+        "sigma-margin, the fixed two-step margin)",
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def planned_runs(
+    args: argparse.Namespace, parser: StudyArgumentParser
+) -> tuple[Scenario, list[Run]]:
+    """The scenario and the episodes the arguments ask for: each controller as registered,
+    then with each ``--also-preset``, then the ``fill=numpy`` baselines; a one-line error
+    and exit 2 for a bad argument, before any episode runs."""
     names = args.controllers or sqp_family()
-    try:
-        check_controllers(names)
-    except UsageError as exc:
-        parser.error(str(exc))
+    controllers_or_exit(parser, names)
     if args.seed < 0:
         parser.error(f"--seed must be >= 0, got {args.seed}")
-    try:
-        scen = load_scenario(args.scenario)
-    except ValueError as exc:
-        parser.error(str(exc))
-    runs: list[tuple[str, dict[str, Any]]] = [(name, {}) for name in names]
+    scen = scenario_or_exit(parser, args.scenario)
+    runs: list[Run] = [(name, {}) for name in names]
     for preset in args.also_preset:
         try:
             resolve_settings(preset)
@@ -189,23 +196,36 @@ def main(argv: list[str] | None = None) -> int:
         runs += [(name, {"preset": preset}) for name in names]
     if not args.no_baseline:
         runs += [(name, {"fill": "numpy"}) for name in names if name in COMPILED_FILL_TARGETS]
+    return scen, runs
+
+
+def run_table(runs: list[Run], seed: int, scen: Scenario) -> pd.DataFrame:
+    """One episode per run, in order (progress on stderr): the table, a row per run."""
     rows = []
     for index, (name, settings) in enumerate(runs, start=1):
-        rows.append(bench(name, args.seed, scen, **settings))
+        rows.append(bench(name, seed, scen, **settings))
         print(
             f"  [{index}/{len(runs)}] {rows[-1]['controller']}: done", file=sys.stderr, flush=True
         )
-    table = pd.DataFrame(rows).set_index("controller")
+    return pd.DataFrame(rows).set_index("controller")
+
+
+def print_report(table: pd.DataFrame, scen: Scenario, seed: int) -> None:
+    """The scenario line, the table and every target with its verdict."""
     with pd.option_context("display.width", 250, "display.max_columns", 40):
         print(scenario_line(scen))
-        print(f"time per step in ms over one episode (seed {args.seed}); total_s = sum of steps")
+        print(f"time per step in ms over one episode (seed {seed}); total_s = sum of steps")
         print(table.to_string(float_format=lambda v: f"{v:.3f}"))
     verdicts = {name: _verdict(row) for name, row in table.iterrows()}
-    for name, text in verdicts.items():
-        if text:
-            print(f"target {name}: {text}")
-    for line in target_lines_17(table):
-        print(line)
+    print_lines(f"target {name}: {text}" for name, text in verdicts.items() if text)
+    print_lines(compiled_fill_target_lines(table))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    scen, runs = planned_runs(args, parser)
+    print_report(run_table(runs, args.seed, scen), scen, args.seed)
     return 0
 
 

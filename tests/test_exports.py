@@ -155,7 +155,7 @@ def _write(path: Path, names: list[str], failed: bool) -> Path:
             "description": "a | test",
             "settings": {"horizon_steps": 5},
             "controller_settings": {"margin_rule": "sigma"},
-            "setup_info": {"setup_time": 0.5, "cold_build_time": 1.0},
+            "setup": {"setup_time": 0.5, "cold_build_time": 1.0},
         }
         for name in names
     }

@@ -39,8 +39,8 @@ def test_compiled_and_numpy_fills_give_the_same_closed_loop_bit_for_bit(backend,
     n_steps = 60 if mode == "rti" else 25
     compiled = SQPController(Problem(), preset=preset, mode=mode, backend=backend, fill="compiled")
     plain = SQPController(Problem(), preset=preset, mode=mode, backend=backend, fill="numpy")
-    assert compiled.setup_info["compiled_fill"] == 1.0
-    assert plain.setup_info["compiled_fill"] == 0.0
+    assert compiled.setup.compiled_fill is True
+    assert plain.setup.compiled_fill is False
     for seed in (0, 7):
         np.testing.assert_array_equal(
             _controls(compiled, seed, n_steps), _controls(plain, seed, n_steps)
@@ -67,7 +67,7 @@ def test_a_fill_whose_numbers_differ_by_an_ulp_is_refused(tmp_path, monkeypatch)
     )
     assert unfused != compiled_fill.C_SOURCE
     monkeypatch.setattr(compiled_fill, "C_SOURCE", unfused)
-    assert SQPController(Problem(), preset=PLAIN, fill="auto").setup_info["compiled_fill"] == 0.0
+    assert SQPController(Problem(), preset=PLAIN, fill="auto").setup.compiled_fill is False
     with pytest.raises(ControllerError, match="fill='compiled' is not available"):
         SQPController(Problem(), preset=PLAIN, fill="compiled")
 
@@ -123,8 +123,8 @@ def test_default_rows_whose_numbers_differ_by_an_ulp_are_refused(tmp_path, monke
     )
     assert unfused != compiled_fill.C_SOURCE
     monkeypatch.setattr(compiled_fill, "C_SOURCE", unfused)
-    assert SQPController(Problem(), preset=PLAIN, fill="auto").setup_info["compiled_fill"] == 1.0
-    assert SQPController(Problem(), fill="auto").setup_info["compiled_fill"] == 0.0
+    assert SQPController(Problem(), preset=PLAIN, fill="auto").setup.compiled_fill is True
+    assert SQPController(Problem(), fill="auto").setup.compiled_fill is False
 
 
 def test_where_the_compiled_fill_does_not_apply_auto_keeps_numpy():
@@ -132,15 +132,15 @@ def test_where_the_compiled_fill_does_not_apply_auto_keeps_numpy():
     # the gradient (tuned-safe) are not in the C code; neither are qpsolvers' backends.
     for preset in ("tuned-risk", "tuned-safe"):
         ctrl = SQPController(Problem(), preset=preset, fill="auto")
-        assert ctrl.setup_info["compiled_fill"] == 0.0
+        assert ctrl.setup.compiled_fill is False
     if ccompile.find_compiler() is not None:
         for preset in PRESETS:
             ctrl = SQPController(Problem(), preset=preset, fill="auto")
-            assert ctrl.setup_info["compiled_fill"] == 1.0
+            assert ctrl.setup.compiled_fill is True
     others = [b for b in installed_backends() if b not in ("osqp", "clarabel")]
     if others:
         ctrl = SQPController(Problem(), backend=others[0], fill="auto")
-        assert ctrl.setup_info["compiled_fill"] == 0.0
+        assert ctrl.setup.compiled_fill is False
         with pytest.raises(ControllerError, match="not available"):
             SQPController(Problem(), backend=others[0], fill="compiled")
     with pytest.raises(ValueError, match="fill must be one of"):
@@ -150,7 +150,7 @@ def test_where_the_compiled_fill_does_not_apply_auto_keeps_numpy():
 def test_without_a_compiler_auto_falls_back_to_numpy(monkeypatch):
     monkeypatch.setattr(ccompile, "find_compiler", lambda: None)
     ctrl = SQPController(Problem(), fill="auto")
-    assert ctrl.setup_info["compiled_fill"] == 0.0
+    assert ctrl.setup.compiled_fill is False
     assert ctrl.step(0, ctrl.problem.x0_array).status == "ok"
 
 

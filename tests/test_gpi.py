@@ -10,6 +10,7 @@ import pytest
 
 from mpc_zoo import gpi
 from mpc_zoo.controllers.gpi import GPIController
+from mpc_zoo.controllers.setup import GPISetup
 from mpc_zoo.model import Problem, error_step, reference, wrap_angle
 from mpc_zoo.simulate import simulate
 
@@ -246,12 +247,13 @@ def test_tanh_grid_is_denser_near_zero(problem: Problem) -> None:
 @pytest.mark.parametrize("lookahead", [False, True])
 def test_controller_tracks_and_reports_its_setup(problem: Problem, lookahead: bool) -> None:
     ctrl = GPIController(problem, preset="tiny", lookahead=lookahead, cache=False, progress=False)
-    info = ctrl.setup_info
+    setup = ctrl.setup
+    assert isinstance(setup, GPISetup)
     for key in ("setup_time", "build_time", "solve_time", "peak_memory", "iterations"):
-        assert info[key] > 0
-    assert info["cold_setup_time"] == pytest.approx(info["build_time"] + info["solve_time"])
-    assert info["cold_peak_memory"] <= info["peak_memory"]
-    assert info["loaded_from_cache"] == 0.0
+        assert getattr(setup, key) > 0, key
+    assert setup.cold_setup_time == pytest.approx(setup.build_time + setup.solve_time)
+    assert setup.peak_memory is not None and setup.cold_peak_memory <= setup.peak_memory
+    assert setup.loaded_from_cache is False
     rollout = simulate(ctrl, seed=0, n_steps=40)
     metrics = rollout.metrics()
     assert metrics["n_failed"] == 0

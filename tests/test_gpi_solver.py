@@ -205,12 +205,12 @@ def test_an_aperiodic_reference_is_refused() -> None:
 
 def test_cold_figures_are_the_same_built_or_loaded(problem, tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("MPC_ZOO_CACHE", str(tmp_path))
-    built = GPIController(problem, preset="tiny", progress=False).setup_info
-    loaded = GPIController(problem, preset="tiny", progress=False).setup_info
-    assert built["loaded_from_cache"] == 0.0 and loaded["loaded_from_cache"] == 1.0
-    assert loaded["build_time"] == 0.0 and loaded["solve_time"] == 0.0
+    built = GPIController(problem, preset="tiny", progress=False).setup
+    loaded = GPIController(problem, preset="tiny", progress=False).setup
+    assert built.loaded_from_cache is False and loaded.loaded_from_cache is True
+    assert loaded.build_time == 0.0 and loaded.solve_time == 0.0
     for key in ("cold_build_time", "cold_solve_time", "cold_setup_time", "cold_peak_memory"):
-        assert built[key] > 0.0 and loaded[key] == built[key], key
+        assert getattr(built, key) > 0.0 and getattr(loaded, key) == getattr(built, key), key
 
 
 def test_cold_figures_combine_cached_tables_with_a_new_solve(problem, tmp_path, monkeypatch):

@@ -46,8 +46,8 @@ def test_compiled_once_and_re_solved_from_parameters() -> None:
     ctrl = LTVController()
     first = ctrl.step(0, np.array(ctrl.problem.x0))
     assert first.status == Status.OK
-    assert ctrl.setup_info["setup_time"] > 0
-    assert first.build_time >= ctrl.setup_info["setup_time"]
+    assert ctrl.setup.setup_time > 0
+    assert first.build_time >= ctrl.setup.setup_time
     compiled = ctrl.cvx_problem._cache.param_prog
     assert compiled is not None
     second = ctrl.step(1, first.plan_states[1])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -189,7 +190,7 @@ def test_injected_failure_falls_back_then_fails_never_nan(solver):
     assert good.status == Status.OK
     x1 = step(problem, x, good.control)
     # An iteration limit of one cannot converge: the shifted previous plan is used.
-    ctrl.max_iter = 1
+    ctrl.options = replace(ctrl.options, max_iter=1)
     ctrl._build()
     fallback = ctrl.step(1, x1)
     assert fallback.status == Status.FALLBACK
@@ -269,8 +270,8 @@ def test_compiled_nlp_gives_the_same_plan_as_the_sx_virtual_machine(solver):
     problem, t, x = _instance()
     interpreted = NLPController(problem, solver=solver, jit=False)
     compiled = NLPController(problem, solver=solver, jit=True)
-    assert interpreted.setup_info["compiled"] == 0.0
-    assert compiled.setup_info["compiled"] == 1.0
+    assert interpreted.setup.compiled is False
+    assert compiled.setup.compiled is True
     for step_index in range(3):
         a = interpreted.step(t + step_index, x)
         b = compiled.step(t + step_index, x)
@@ -284,11 +285,11 @@ def test_compiled_nlp_gives_the_same_plan_as_the_sx_virtual_machine(solver):
 def test_compiled_library_is_built_once_and_keyed_by_the_nlp(tmp_path, monkeypatch):
     monkeypatch.setenv("MPC_ZOO_CACHE", str(tmp_path))
     first = NLPController(Problem(), solver="fatrop", horizon=6, jit=True)
-    assert first.setup_info["compile_time"] > 0.0
+    assert first.setup.compile_time > 0.0
     again = NLPController(Problem(), solver="fatrop", horizon=6, jit=True)
-    assert again.setup_info["compile_time"] == 0.0  # loaded from the cache
+    assert again.setup.compile_time == 0.0  # loaded from the cache
     other = NLPController(Problem(), solver="fatrop", horizon=7, jit=True)
-    assert other.setup_info["compile_time"] > 0.0  # a different NLP, a library of its own
+    assert other.setup.compile_time > 0.0  # a different NLP, a library of its own
     libraries = sorted(p.name for p in (tmp_path / "casadi").glob("*.so"))
     assert len(libraries) == 2
     assert not list((tmp_path / "casadi").glob("*.tmp"))  # no partial file left behind
@@ -318,13 +319,13 @@ def test_a_failing_compiler_is_a_clear_error_or_a_warned_fallback(tmp_path, monk
     assert not list((tmp_path / "casadi").glob("*.so*"))  # neither a library nor a partial
     with pytest.warns(RuntimeWarning, match="SX virtual machine"):
         ctrl = NLPController(Problem(), solver="fatrop", horizon=5, jit="auto")
-    assert ctrl.setup_info["compiled"] == 0.0
+    assert ctrl.setup.compiled is False
     assert ctrl.step(0, ctrl.problem.x0_array).status == Status.OK
 
 
 def test_without_a_compiler_auto_interprets_and_true_is_refused(monkeypatch):
     monkeypatch.setattr(nlp_codegen, "find_compiler", lambda: None)
-    assert NLPController(Problem(), solver="ipopt", jit="auto").setup_info["compiled"] == 0.0
+    assert NLPController(Problem(), solver="ipopt", jit="auto").setup.compiled is False
     with pytest.raises(ValueError, match="jit=True needs a C compiler"):
         NLPController(Problem(), solver="ipopt", jit=True)
 

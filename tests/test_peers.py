@@ -102,7 +102,7 @@ def test_unavailable_reason_names_a_missing_interpreter(
 @pytest.mark.parametrize("name", peer_params(PEERS))
 def test_a_peer_plans_on_the_shared_model_and_reports_its_setup(name: str) -> None:
     ctrl = controllers.make(name)
-    assert ctrl.setup_info["setup_time"] > 0.0
+    assert ctrl.setup.setup_time > 0.0
     x = Problem().x0_array
     result = ctrl.step(0, x)
     assert result.status == "ok", result.message
@@ -129,7 +129,7 @@ def test_a_converged_peer_predicts_with_the_project_model(name: str) -> None:
 @pytest.mark.parametrize("name", peer_params(["peer-acados-rti", "peer-acados-sqp"]))
 def test_acados_reports_its_compile_time_and_its_own_solve_time(name: str) -> None:
     ctrl = controllers.make(name)
-    assert ctrl.setup_info["compile_time"] >= 0.0
+    assert ctrl.setup.compile_time >= 0.0
     result = ctrl.step(0, Problem().x0_array)
     # acados' own account, inside the round trip to its worker process.
     assert 0.0 < result.solver_reported_time <= result.solve_time

@@ -104,7 +104,7 @@ def test_a_backend_added_by_the_recipe_builds_and_steps_on_the_course(throwaway:
     assert isinstance(backend, throwaway)
     assert ctrl.qp_tol == throwaway.default_tol["rti"]
     # no bound arrays: the numpy fill, with the backend's own solve
-    assert ctrl.setup_info["compiled_fill"] == 0.0
+    assert ctrl.setup.compiled_fill is False
     rollout = simulate(ctrl, seed=0, n_steps=5)
     assert [r.status for r in rollout.results] == [Status.OK] * 5
     assert backend.solves == 5

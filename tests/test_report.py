@@ -286,7 +286,7 @@ def test_cold_setup_is_the_same_whether_built_or_loaded(tmp_path: Path) -> None:
         "solution_cached": 1.0,
         **COLD,
     }
-    info = {"gpi": {"setup_info": built}, "gpi-lookahead": {"setup_info": loaded}}
+    info = {"gpi": {"setup": built}, "gpi-lookahead": {"setup": loaded}}
     summary = summary_table({"gpi": summary_row(), "gpi-lookahead": summary_row()})
     text = write(tmp_path, summary, controller_info=info)
     first = table_row(text, "`gpi`", "cold build [s]")
@@ -302,8 +302,8 @@ def test_cold_setup_keys_missing_are_dashes_and_plain_controllers_get_no_row(
     tmp_path: Path,
 ) -> None:
     info = {
-        "gpi": {"setup_info": {"cold_build_time": 2.0, "tables_cached": 1.0}},
-        "nlp-ipopt": {"setup_info": {"setup_time": 0.2}},
+        "gpi": {"setup": {"cold_build_time": 2.0, "tables_cached": 1.0}},
+        "nlp-ipopt": {"setup": {"setup_time": 0.2}},
     }
     summary = summary_table({"gpi": summary_row(), "nlp-ipopt": summary_row()})
     text = write(tmp_path, summary, controller_info=info)
@@ -312,7 +312,7 @@ def test_cold_setup_keys_missing_are_dashes_and_plain_controllers_get_no_row(
     assert row["cold setup [s]"] == row["cold peak memory [MB]"] == report.NOT_MEASURED
     with pytest.raises(AssertionError):
         table_row(text, "`nlp-ipopt`", "cold build [s]")
-    only_flag = {"gpi": {"setup_info": {"cold_setup_time": 3.0, "loaded_from_cache": 1.0}}}
+    only_flag = {"gpi": {"setup": {"cold_setup_time": 3.0, "loaded_from_cache": 1.0}}}
     text = write(tmp_path, summary_table({"gpi": summary_row()}), controller_info=only_flag)
     assert table_row(text, "`gpi`", "cold build [s]")["this run"] == "loaded from cache"
 

@@ -23,6 +23,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from mpc_zoo.controllers.setup import Setup
 from mpc_zoo.model import (
     CONTROL_DIM,
     STATE_DIM,
@@ -153,7 +154,8 @@ class Controller(ABC):
 
     Subclasses implement :meth:`compute` and may override :meth:`on_reset`. They report
     one-off set-up costs (building an NLP, compiling a cvxpy problem, solving an MDP) in
-    ``setup_info`` with keys such as ``setup_time`` (s) and ``peak_memory`` (bytes).
+    :attr:`setup`, a :class:`~mpc_zoo.controllers.setup.Setup` (a family's subclass of it
+    for the families that report more than its fields).
     """
 
     name: ClassVar[str] = "controller"
@@ -162,7 +164,7 @@ class Controller(ABC):
         if problem is not None and not isinstance(problem, Problem):
             raise TypeError(f"problem must be an mpc_zoo Problem, got {type(problem).__name__}")
         self.problem: Problem = problem if problem is not None else Problem()
-        self.setup_info: dict[str, float] = {}
+        self.setup: Setup = Setup()
         self.registry_name: str = self.name
 
     # -- to implement ------------------------------------------------------------------

@@ -20,12 +20,14 @@ default like every family's (:mod:`mpc_zoo.presets`).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
 from mpc_zoo import gpi
 from mpc_zoo.controllers.base import Controller, ControllerError, Status, StepResult
+from mpc_zoo.controllers.setup import GPISetup
 from mpc_zoo.gpi import (
     GPISettings,
     SolvedMDP,
@@ -38,12 +40,46 @@ from mpc_zoo.model import FloatArray, Problem, control_cost, error_state, error_
 from mpc_zoo.presets import DEFAULT_PRESET
 
 
+@dataclass(frozen=True)
+class GPIControllerOptions:
+    """How :class:`GPIController` turns the solved MDP into controls and where it gets
+    it (the MDP's own settings are :class:`~mpc_zoo.gpi.GPISettings`), checked and held as
+    ``controller.options``."""
+
+    lookahead: bool = False
+    """False: the policy's control at the nearest grid point; True: the one-step lookahead
+    on the value function (the module's docstring)."""
+    lookahead_controls: tuple[int, int] = (11, 21)
+    """Speeds and turn rates, evenly spaced over U, of the lookahead's control set (each
+    >= 2); the grid's own controls are added to them."""
+    cache: bool = True
+    """Load the solved MDP from the cache when it is there, and store it when built."""
+    progress: bool | None = None
+    """Show progress bars while building and solving; None leaves it to the MDP solver."""
+
+    def __post_init__(self) -> None:
+        lookahead, controls = self.lookahead, self.lookahead_controls
+        if not isinstance(lookahead, bool | np.bool_):
+            raise ValueError(f"lookahead must be a bool, got {lookahead!r}")
+        try:
+            n_v, n_w = (int(n) for n in controls)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"lookahead_controls must be two integers, got {controls!r}") from exc
+        if n_v < 2 or n_w < 2:
+            raise ValueError(f"lookahead_controls must be >= 2 each, got {controls!r}")
+        # Frozen: the checked values are stored past the dataclass's __setattr__.
+        object.__setattr__(self, "lookahead", bool(lookahead))
+        object.__setattr__(self, "lookahead_controls", (n_v, n_w))
+        object.__setattr__(self, "cache", bool(self.cache))
+
+
 class GPIController(Controller):
     """Control from the solved time-periodic error-state MDP."""
 
     name = "gpi"
     preset_names: ClassVar[tuple[str, ...]] = tuple(gpi.PRESETS)
     """The presets this family accepts (:data:`mpc_zoo.gpi.PRESETS`)."""
+    setup: GPISetup
 
     def __init__(
         self,
@@ -57,20 +93,12 @@ class GPIController(Controller):
     ) -> None:
         super().__init__(problem)
         self.settings = resolve_settings(preset, **settings)
-        if not isinstance(lookahead, bool | np.bool_):
-            raise ValueError(f"lookahead must be a bool, got {lookahead!r}")
-        try:
-            n_v, n_w = (int(n) for n in lookahead_controls)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(
-                f"lookahead_controls must be two integers, got {lookahead_controls!r}"
-            ) from exc
-        if n_v < 2 or n_w < 2:
-            raise ValueError(f"lookahead_controls must be >= 2 each, got {lookahead_controls!r}")
-        self.lookahead = bool(lookahead)
-        self.lookahead_controls = (n_v, n_w)
-        self.cache = bool(cache)
-        self.progress = progress
+        self.options = GPIControllerOptions(
+            lookahead=lookahead,
+            lookahead_controls=lookahead_controls,
+            cache=cache,
+            progress=progress,
+        )
         self._setup()
 
     # -- set-up --------------------------------------------------------------------------
@@ -81,13 +109,14 @@ class GPIController(Controller):
                 "GPI needs a periodic reference: its MDP is time-periodic, and this "
                 "reference never repeats"
             )
+        options = self.options
         self.mdp: SolvedMDP = load_or_solve(
-            self.problem, self.settings, cache=self.cache, progress=self.progress
+            self.problem, self.settings, cache=options.cache, progress=options.progress
         )
         mdp = self.mdp
         lo, hi = self.problem.u_lower, self.problem.u_upper
-        v = np.linspace(lo[0], hi[0], self.lookahead_controls[0])
-        w = np.linspace(lo[1], hi[1], self.lookahead_controls[1])
+        v = np.linspace(lo[0], hi[0], options.lookahead_controls[0])
+        w = np.linspace(lo[1], hi[1], options.lookahead_controls[1])
         # The grid controls are included so the lookahead never has fewer options.
         v = np.union1d(v, mdp.tables.grids.v)
         w = np.union1d(w, mdp.tables.grids.omega)
@@ -107,29 +136,29 @@ class GPIController(Controller):
         self._xy_together = bool(
             np.array_equal(grids.x, grids.y) and sigma[0] == sigma[1] and stencil[0] == stencil[1]
         )
-        self.setup_info = {
-            "setup_time": time.perf_counter() - start,
-            "build_time": mdp.build_time,
-            "solve_time": mdp.solve_time,
-            "load_time": mdp.load_time,
-            "peak_memory": mdp.peak_memory,
+        self.setup = GPISetup(
+            setup_time=time.perf_counter() - start,
+            build_time=mdp.build_time,
+            solve_time=mdp.solve_time,
+            load_time=mdp.load_time,
+            peak_memory=mdp.peak_memory,
             # What building and solving took when it was done, here or when the cache
             # entry was written: the figures a comparison wants whether or not this run
             # only read the cache.
-            "cold_build_time": mdp.cold_build_time,
-            "cold_solve_time": mdp.cold_solve_time,
-            "cold_setup_time": mdp.cold_setup_time,
-            "cold_peak_memory": mdp.cold_peak_memory,
-            "loaded_from_cache": float(mdp.tables_cached and mdp.solution_cached),
-            "iterations": float(mdp.solution.iterations),
-            "eval_sweeps": float(mdp.solution.eval_sweeps),
-            "value_sweeps": float(mdp.solution.value_sweeps),
-            "bellman_residual": float(mdp.solution.residuals[-1]),
-            "tables_cached": float(mdp.tables_cached),
-            "solution_cached": float(mdp.solution_cached),
-            "table_bytes": float(mdp.tables.nbytes),
-            "n_states": float(np.prod(mdp.tables.shape)),
-        }
+            cold_build_time=mdp.cold_build_time,
+            cold_solve_time=mdp.cold_solve_time,
+            cold_setup_time=mdp.cold_setup_time,
+            cold_peak_memory=mdp.cold_peak_memory,
+            loaded_from_cache=bool(mdp.tables_cached and mdp.solution_cached),
+            iterations=mdp.solution.iterations,
+            eval_sweeps=mdp.solution.eval_sweeps,
+            value_sweeps=mdp.solution.value_sweeps,
+            bellman_residual=float(mdp.solution.residuals[-1]),
+            tables_cached=bool(mdp.tables_cached),
+            solution_cached=bool(mdp.solution_cached),
+            table_bytes=mdp.tables.nbytes,
+            n_states=int(np.prod(mdp.tables.shape)),
+        )
 
     def rebind(self, problem: Problem) -> None:
         """A new problem means a new MDP: rebuild (or load) it."""
@@ -140,7 +169,8 @@ class GPIController(Controller):
     def compute(self, t: int, x: FloatArray) -> StepResult:
         start = time.perf_counter()
         e = error_state(self.problem, t, x)
-        if self.lookahead:
+        lookahead = self.options.lookahead
+        if lookahead:
             u, expected = self._lookahead(t, e)
         else:
             u, expected = self._nearest(t, e)
@@ -150,7 +180,7 @@ class GPIController(Controller):
             status=Status.OK,
             solve_time=elapsed,
             iterations=0,
-            solver_status="lookahead" if self.lookahead else "nearest",
+            solver_status="lookahead" if lookahead else "nearest",
             info={"value": expected},
         )
 

@@ -62,6 +62,7 @@ from mpc_zoo.controllers.qp.backends import QPBackend, backend_class, make_backe
 from mpc_zoo.controllers.qp.compiled_fill import CompiledFill, compiled_fill
 from mpc_zoo.controllers.qp.fill import QPFill
 from mpc_zoo.controllers.qp.structure import QPResult
+from mpc_zoo.controllers.setup import QPSetup
 from mpc_zoo.model import FloatArray, Problem
 from mpc_zoo.validation import MAX_QP_ITERATIONS, MAX_SOLVER_ITERATIONS, integer, real
 
@@ -91,10 +92,55 @@ class _Iterate:
     failed: bool = False
 
 
+@dataclass(frozen=True)
+class SQPOptions:
+    """The options of :class:`SQPController` beside the CEC settings, checked and held as
+    ``controller.options``."""
+
+    mode: str = "rti"
+    """One of :data:`MODES`: ``"rti"``, one QP per step (the real-time iteration), or
+    ``"sqp"``, QPs with a line search until converged."""
+    backend: str = "osqp"
+    """The QP backend's name (:mod:`mpc_zoo.controllers.qp.backends`); an unknown or
+    uninstalled one is refused, listing those installed."""
+    tol: float = 1e-6
+    """Full SQP's convergence tolerance on the step ``max |du|`` (> 0)."""
+    max_sqp_iter: int = 30
+    """Most QPs one full-SQP step solves (in ``1 .. MAX_SOLVER_ITERATIONS``)."""
+    qp_tol: float | None = None
+    """The QP solver's tolerance (> 0); None takes the backend's default for the mode
+    (:attr:`SQPController.qp_tol` is the one in use)."""
+    qp_max_iter: int | None = None
+    """The QP solver's iteration limit (in ``1 .. MAX_QP_ITERATIONS``); None keeps the
+    backend's."""
+    fill: str = "auto"
+    """How each step's QP is written, one of :data:`FILLS`."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        # an unknown or uninstalled backend is a ValueError listing the installed ones
+        backend_class(self.backend)
+        # Frozen: the checked values are stored past the dataclass's __setattr__.
+        checked = object.__setattr__
+        checked(self, "tol", real(self.tol, "tol", 0.0, low_open=True))
+        # The caps bound one step's time (mpc_zoo.validation); checked before the QP is built.
+        max_sqp_iter = integer(self.max_sqp_iter, "max_sqp_iter", 1, MAX_SOLVER_ITERATIONS)
+        checked(self, "max_sqp_iter", max_sqp_iter)
+        if self.qp_tol is not None:
+            checked(self, "qp_tol", real(self.qp_tol, "qp_tol", 0.0, low_open=True))
+        if self.qp_max_iter is not None:
+            qp_max_iter = integer(self.qp_max_iter, "qp_max_iter", 1, MAX_QP_ITERATIONS)
+            checked(self, "qp_max_iter", qp_max_iter)
+        if self.fill not in FILLS:
+            raise ValueError(f"fill must be one of {FILLS}, got {self.fill!r}")
+
+
 class SQPController(PlanningController):
     """Successive-linearisation CEC on sparse QPs (RTI or full SQP)."""
 
     name = "sqp"
+    setup: QPSetup
 
     def __init__(
         self,
@@ -111,30 +157,23 @@ class SQPController(PlanningController):
         **cec_overrides: Any,
     ) -> None:
         super().__init__(problem, preset, cec_overrides)
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        # an unknown or uninstalled backend is a ValueError listing the installed ones
-        backend_type = backend_class(backend)
-        tol = real(tol, "tol", 0.0, low_open=True)
-        # The caps bound one step's time (mpc_zoo.validation); checked before the QP is built.
-        max_sqp_iter = integer(max_sqp_iter, "max_sqp_iter", 1, MAX_SOLVER_ITERATIONS)
-        if qp_tol is not None:
-            qp_tol = real(qp_tol, "qp_tol", 0.0, low_open=True)
-        if qp_max_iter is not None:
-            qp_max_iter = integer(qp_max_iter, "qp_max_iter", 1, MAX_QP_ITERATIONS)
-        if fill not in FILLS:
-            raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
-        self.fill = fill
-        self.mode = mode
-        self.backend_name = backend
-        self.tol = tol
-        self.max_sqp_iter = max_sqp_iter
+        self.options = SQPOptions(
+            mode=mode,
+            backend=backend,
+            tol=tol,
+            max_sqp_iter=max_sqp_iter,
+            qp_tol=qp_tol,
+            qp_max_iter=qp_max_iter,
+            fill=fill,
+        )
+        options = self.options
+        # The backend's own default for the mode where none is given: loose enough for
+        # real time in RTI, tight in SQP so that the step norm can converge below ``tol``.
+        qp_tol = options.qp_tol
         if qp_tol is None:
-            # the backend's own default for the mode: loose enough for real time in RTI,
-            # tight in SQP so that the step norm can converge below ``tol``
-            qp_tol = backend_type.default_tol[mode]
+            qp_tol = backend_class(options.backend).default_tol[options.mode]
         self.qp_tol = float(qp_tol)
-        self.qp_max_iter = qp_max_iter
+        """The QP solver's tolerance in use."""
         self._build()
 
     # -- construction ------------------------------------------------------------------
@@ -144,7 +183,7 @@ class SQPController(PlanningController):
         self.structure = self._qp.structure
         self._layout = self._qp.layout
         self._backend: QPBackend = make_backend(
-            self.backend_name, self.structure, tol=self.qp_tol, max_iter=self.qp_max_iter
+            self.options.backend, self.structure, tol=self.qp_tol, max_iter=self.options.qp_max_iter
         )
         # Solver set-up (OSQP's setup and factorisation, Clarabel's solver object) on a
         # representative instance, so that it is a one-off cost and not the first step's.
@@ -155,24 +194,24 @@ class SQPController(PlanningController):
         self._compiled = self._compiled_fill()
         self._u_lower, self._u_upper = self.problem.u_lower, self.problem.u_upper
         self._last_z: FloatArray | None = None
-        self.setup_info = {
-            "setup_time": time.perf_counter() - start,
-            "n_variables": float(self.structure.n),
-            "n_constraints": float(self.structure.m),
-            "nnz_P": float(self.structure.nnz_P),
-            "nnz_A": float(self.structure.nnz_A),
-            "compiled_fill": float(self._compiled is not None),
-        }
+        self.setup = QPSetup(
+            setup_time=time.perf_counter() - start,
+            n_variables=self.structure.n,
+            n_rows=self.structure.m,
+            nnz_P=self.structure.nnz_P,
+            nnz_A=self.structure.nnz_A,
+            compiled_fill=self._compiled is not None,
+        )
 
     def _compiled_fill(self) -> CompiledFill | None:
         """The compiled fill bound to the backend's arrays, per :data:`FILLS`."""
-        if self.fill == "numpy":
+        if self.options.fill == "numpy":
             return None
         gathers = self._backend.bind()
         compiled = None if gathers is None else compiled_fill(self._qp, self.cec, gathers)
-        if compiled is None and self.fill == "compiled":
+        if compiled is None and self.options.fill == "compiled":
             raise ControllerError(
-                f"fill='compiled' is not available for backend {self.backend_name!r} here "
+                f"fill='compiled' is not available for backend {self.options.backend!r} here "
                 "(it needs the osqp or clarabel backend, a C compiler, the obstacle rows "
                 "of fixed margins or of the default preset, and numbers equal to the numpy "
                 "fill's)"
@@ -272,8 +311,9 @@ class SQPController(PlanningController):
                 # Primal only: a shifted dual start measured slower (OSQP took ~3x the
                 # iterations of a primal-only warm start over an episode).
                 self._backend.set_warm_start(self._last_z[self._layout.var_shift], None)
-        it = _Iterate(nominal=start, outcome="max_sqp_iter" if self.mode == "sqp" else "rti")
-        while it.qp_solves < self.max_sqp_iter:
+        mode = self.options.mode
+        it = _Iterate(nominal=start, outcome="max_sqp_iter" if mode == "sqp" else "rti")
+        while it.qp_solves < self.options.max_sqp_iter:
             it.qp_solves += 1
             res = self._solve_about(t, x, it.nominal, times)
             it.qp_iterations += max(res.iterations, 0)
@@ -282,7 +322,7 @@ class SQPController(PlanningController):
                 it.failed, it.outcome = True, "qp_failed"
                 break
             it.last = res
-            if self.mode == "rti":
+            if mode == "rti":
                 self._accept(x, it, self._controls_of(res.x))
                 break
             if self._sqp_iteration(t, x, it, res):
@@ -309,7 +349,7 @@ class SQPController(PlanningController):
         step_norm = float(np.max(np.abs(du)))
         # Below the QP's own accuracy the predicted decrease is noise: the model cannot
         # improve the nominal any further, which is convergence to that accuracy.
-        if step_norm <= self.tol or predicted <= self.qp_tol * (1.0 + abs(qp_value)):
+        if step_norm <= self.options.tol or predicted <= self.qp_tol * (1.0 + abs(qp_value)):
             it.outcome = "converged"
             if step_norm > 0:
                 self._accept(x, it, new_controls)
@@ -328,7 +368,7 @@ class SQPController(PlanningController):
         self._accept(x, it, controls + alpha * du)
         it.merit = trial_merit
         self._backend.set_warm_start(res.x, res.y)
-        if alpha * step_norm <= self.tol:
+        if alpha * step_norm <= self.options.tol:
             it.outcome = "converged"
             return True
         return False
@@ -336,8 +376,8 @@ class SQPController(PlanningController):
     def _step_result(
         self, t: int, x: FloatArray, start: Nominal, it: _Iterate, times: StepTimes
     ) -> StepResult:
-        status_text = f"{self.backend_name}: {it.statuses[-1] if it.statuses else 'not solved'}"
-        if self.mode == "sqp":
+        status_text = f"{self.options.backend}: {it.statuses[-1] if it.statuses else 'not solved'}"
+        if self.options.mode == "sqp":
             status_text += f"; sqp: {it.outcome}"
         info: dict[str, float] = {
             "sqp_iterations": float(it.qp_solves),
@@ -362,7 +402,7 @@ class SQPController(PlanningController):
             )
         plan = it.nominal
         self.keep_plan(t, plan.states, plan.controls)
-        if self.mode == "sqp":
+        if self.options.mode == "sqp":
             info["merit"] = (
                 it.merit if not math.isnan(it.merit) else self.merit(t, x, plan.controls)
             )

@@ -104,7 +104,7 @@ def measure_timing(names: list[str], seed: int, repeats: int) -> dict[str, Timin
         for name in names:
             ctrl = make_labelled(name)
             frames[name].append(simulate(ctrl, seed=seed).to_frame())
-            setups[name].append(float(ctrl.setup_info.get("setup_time", math.nan)))
+            setups[name].append(ctrl.setup.setup_time)
             close = getattr(ctrl, "close", None)
             if callable(close):  # the acados peer's worker process
                 close()

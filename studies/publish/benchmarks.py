@@ -132,7 +132,7 @@ def nlp_rows(recorder: Recorder, script: ModuleType) -> Rows:
     for label, r in table.items():
         stats = {"median": r["median_ms"], "p95": r["p95_ms"], "max": r["max_ms"]}
         sx = f"{label} (sx)"
-        target = script.TARGETS_17.get(label)
+        target = script.COMPILED_NLP_TARGETS.get(label)
         out.append(
             row(
                 label,

@@ -188,6 +188,32 @@ def publish(studies: Sequence[ReferenceStudy], ctx: Context) -> list[str]:
     return failures
 
 
+def list_studies() -> int:
+    """``--list``: each reference study with what it holds."""
+    for study in REFERENCE_STUDIES:
+        print(f"{study.name:<16} {study.summary}")
+    return 0
+
+
+def run_publication(studies: Sequence[ReferenceStudy], ctx: Context, root: Path) -> int:
+    """Publish ``studies`` into ``ctx.out``, then the results page: the exit status (0
+    done, 1 a study failed, 130 interrupted)."""
+    start = time.perf_counter()
+    try:
+        failures = publish(studies, ctx)
+        note = write_pages(ctx.out, root)
+    except KeyboardInterrupt:
+        print("interrupted: the folders published so far are complete", file=sys.stderr)
+        return 130
+    print(
+        f"{len(studies) - len(failures)} of {len(studies)} studies published under {ctx.out} "
+        f"in {time.perf_counter() - start:.0f} s; {note}"
+    )
+    for line in failures:
+        print(f"failed: {line}", file=sys.stderr)
+    return 1 if failures else 0
+
+
 def run_check(out: Path, studies: Sequence[ReferenceStudy]) -> int:
     lines = stale_folders(out, studies)
     for line in lines:
@@ -203,9 +229,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     root = checkout_root()
     if args.list:
-        for study in REFERENCE_STUDIES:
-            print(f"{study.name:<16} {study.summary}")
-        return 0
+        return list_studies()
     try:
         studies = selected(args.only)
         out = output_root(args.out, args.quick, root)
@@ -218,17 +242,4 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(exc))  # one line, exit 2
     command = (*PUBLISH_COMMAND, *(sys.argv[1:] if argv is None else argv))
     ctx = Context(out, args.quick, executor, args.jobs, command, dirty)
-    start = time.perf_counter()
-    try:
-        failures = publish(studies, ctx)
-        note = write_pages(out, root)
-    except KeyboardInterrupt:
-        print("interrupted: the folders published so far are complete", file=sys.stderr)
-        return 130
-    print(
-        f"{len(studies) - len(failures)} of {len(studies)} studies published under {out} "
-        f"in {time.perf_counter() - start:.0f} s; {note}"
-    )
-    for line in failures:
-        print(f"failed: {line}", file=sys.stderr)
-    return 1 if failures else 0
+    return run_publication(studies, ctx, root)

@@ -49,7 +49,7 @@ def _cold_setup_rows(controller_info: Mapping[str, Mapping[str, Any]]) -> list[l
     built it."""
     rows = []
     for name, info in controller_info.items():
-        setup = dict(info.get("setup_info") or {})
+        setup = dict(info.get("setup") or {})
         if not any(key.startswith("cold_") for key in setup):
             continue
         origin = _setup_origin(setup)
@@ -85,10 +85,11 @@ COLD_SETUP_HEADER = (
 def _setup_details(
     controller_info: Mapping[str, Mapping[str, Any]], exports: TableExports | None = None
 ) -> list[str]:
-    """What controllers reported about their one-off setup, as reported (non-zero keys)."""
+    """What controllers reported about their one-off setup, as reported (non-zero figures
+    of :meth:`~mpc_zoo.controllers.setup.Setup.as_row`)."""
     rows = []
     for name, info in controller_info.items():
-        setup = {k: v for k, v in dict(info.get("setup_info") or {}).items() if v}
+        setup = {k: v for k, v in dict(info.get("setup") or {}).items() if v}
         if setup:
             items = ", ".join(
                 f"{k} = {v / 2**20:.1f} MB"
@@ -102,7 +103,7 @@ def _setup_details(
     return [
         "### Setup details (first run of each controller, as it reported them; times in s)",
         "",
-        *table_lines(ReportTable("setup_details", ["controller", "setup_info"], rows), exports),
+        *table_lines(ReportTable("setup_details", ["controller", "setup"], rows), exports),
         "",
     ]
 

@@ -179,7 +179,7 @@ def run_one(task: RunTask) -> RunOutcome:
                 steps.insert(position, name, value)
         info = {
             "controller_settings": _controller_settings_record(controller),
-            "setup_info": {k: float(v) for k, v in rollout.setup_info.items()},
+            "setup": rollout.setup.as_row(),
         }
     except BaseException as exc:
         if isinstance(exc, KeyboardInterrupt):

@@ -16,8 +16,9 @@ calls as under ``problem.solve``, without its per-call checks and full unpacking
 Timings: ``solve_time`` is the ``perf_counter`` span of the solve call, the solver's
 own reported time is ``solver_reported_time``, ``info["cvxpy_overhead"]`` the difference
 (parameter map, data hand-over, unpacking), ``info["cvxpy_compile"]`` cvxpy's compilation
-time of that call. The first call compiles the problem: that compile is
-``setup_info["setup_time"]`` and counts as that step's ``build_time``, not its solve.
+time of that call. The first call compiles the problem: that compile is the set-up's
+``setup_time`` (:class:`~mpc_zoo.controllers.setup.LTVSetup`) and counts as that step's
+``build_time``, not its solve.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
 import cvxpy as cp
@@ -36,10 +37,12 @@ from mpc_zoo.cec import DEFAULT_PRESET, CECSettings, Nominal
 from mpc_zoo.controllers.base import Status, StepResult
 from mpc_zoo.controllers.ltv.bypass import FastPath, attach_fast_path, forget_solver_state
 from mpc_zoo.controllers.ltv.formulation import CvxpyQP
-from mpc_zoo.controllers.ltv.solvers import WARM_STARTABLE, check_solver
+from mpc_zoo.controllers.ltv.options import LTVOptions
+from mpc_zoo.controllers.ltv.solvers import WARM_STARTABLE
 from mpc_zoo.controllers.ltv.solvers import solver_options as resolve_solver_options
 from mpc_zoo.controllers.planning import PlanningController, StepTimes
 from mpc_zoo.controllers.qp import compiled_fill as qp_fill
+from mpc_zoo.controllers.setup import LTVSetup
 from mpc_zoo.model import FloatArray, Problem
 
 
@@ -67,23 +70,13 @@ class LTVController(PlanningController):
         The tracking problem (default: the course's).
     preset, **cec_overrides:
         The shared CEC settings (:func:`mpc_zoo.cec.resolve_settings`).
-    solver:
-        Any installed cvxpy solver that fits (``fitting_solvers()``), case-insensitive.
-    solver_options:
-        Keyword options passed to the solver through ``problem.solve``.
-    canon_backend:
-        cvxpy's canonicalisation backend ("COO", "CPP", "SCIPY", or ``None`` for cvxpy's
-        choice); it only affects the one-off compile. "COO" compiled this QP fastest
-        (median 48 ms against 67 ms for cvxpy's default on a loaded 2-core machine).
-    fast_path:
-        After the first solve (``problem.solve``, which compiles), re-solve through the
-        compiled problem (:class:`~mpc_zoo.controllers.ltv.bypass.FastPath`): the same
-        solver calls on the same data, without ``problem.solve``'s per-call checks and its
-        full unpacking. False keeps ``problem.solve`` at every step (the benchmark's
-        comparison row).
+    solver, solver_options, canon_backend, fast_path:
+        The :class:`~mpc_zoo.controllers.ltv.options.LTVOptions` fields, checked and held
+        as :attr:`options`.
     """
 
     name: ClassVar[str] = "ltv"
+    setup: LTVSetup
 
     def __init__(
         self,
@@ -96,17 +89,16 @@ class LTVController(PlanningController):
         **cec_overrides: Any,
     ) -> None:
         super().__init__(problem, preset, cec_overrides)
-        if not isinstance(fast_path, bool):
-            raise ValueError(f"fast_path must be True or False, got {fast_path!r}")
-        self.fast_path = fast_path
-        self.solver = check_solver(solver)
-        self.solver_options: dict[str, Any] = resolve_solver_options(self.solver, solver_options)
-        if canon_backend is not None and canon_backend not in ("SCIPY", "CPP", "COO", "NUMPY"):
-            raise ValueError(
-                f"canon_backend must be None, 'SCIPY', 'CPP', 'COO' or 'NUMPY', "
-                f"got {canon_backend!r}"
-            )
-        self.canon_backend = canon_backend
+        self.options = LTVOptions(
+            solver=solver,
+            solver_options={} if solver_options is None else solver_options,
+            canon_backend=canon_backend,
+            fast_path=fast_path,
+        )
+        self.solver_options: dict[str, Any] = resolve_solver_options(
+            self.options.solver, self.options.solver_options
+        )
+        """What the solver is handed: its defaults under :attr:`LTVOptions.solver_options`."""
         self._build()
 
     # -- construction --------------------------------------------------------------------
@@ -120,7 +112,7 @@ class LTVController(PlanningController):
         self._fast: FastPath | None = None
         self._attach_pending = True  # the fast path is set up after the next problem.solve
         self._rollout = qp_fill.compiled_rollout(self.cec)
-        self.setup_info = {"construct_time": time.perf_counter() - start}
+        self.setup = LTVSetup(construct_time=time.perf_counter() - start)
 
     def rollout(self, x: FloatArray, controls: FloatArray) -> FloatArray:
         if self._rollout is not None:
@@ -231,13 +223,14 @@ class LTVController(PlanningController):
         if self._fast is not None:
             return self._solve_fast(self._fast, times)
         first_solve = not self._compiled
+        solver, canon_backend = self.options.solver, self.options.canon_backend
         solve_kwargs: dict[str, Any] = {
-            "solver": self.solver,
-            "warm_start": self.solver in WARM_STARTABLE,
+            "solver": solver,
+            "warm_start": solver in WARM_STARTABLE,
             **self.solver_options,
         }
-        if self.canon_backend is not None:
-            solve_kwargs["canon_backend"] = self.canon_backend
+        if canon_backend is not None:
+            solve_kwargs["canon_backend"] = canon_backend
         message = ""
         start = time.perf_counter()
         try:
@@ -254,14 +247,14 @@ class LTVController(PlanningController):
         # cvxpy's own clock may differ from perf_counter: never more than the call.
         compile_time = min(float(self.cvx_problem.compilation_time or 0.0), wall)
         if first_solve:
-            self.setup_info["setup_time"] = compile_time
+            self.setup = replace(self.setup, setup_time=compile_time)
             times.build += compile_time
             times.solve += wall - compile_time
         else:
             times.solve += wall
         if self._attach_pending:
             self._attach_pending = False
-            if self.fast_path:
+            if self.options.fast_path:
                 self._fast = attach_fast_path(
                     self.cvx_problem,
                     self._vars,

@@ -21,8 +21,8 @@ import numpy as np
 from mpc_zoo import cec
 from mpc_zoo.controllers import nlp_codegen
 from mpc_zoo.controllers.base import Status, StepResult
+from mpc_zoo.controllers.nlp.options import NLPOptions
 from mpc_zoo.controllers.nlp.solver import (
-    SOLVERS,
     BufferedSolver,
     BuiltNLP,
     build_nlp,
@@ -30,8 +30,8 @@ from mpc_zoo.controllers.nlp.solver import (
 )
 from mpc_zoo.controllers.nlp.transcription import Layout
 from mpc_zoo.controllers.planning import PlanningController, StepTimes
+from mpc_zoo.controllers.setup import NLPSetup
 from mpc_zoo.model import CONTROL_DIM, STATE_DIM, FloatArray, Problem
-from mpc_zoo.validation import MAX_SOLVER_ITERATIONS, flag, integer
 
 
 class NLPController(PlanningController):
@@ -43,28 +43,15 @@ class NLPController(PlanningController):
         The tracking problem (default: the course).
     preset:
         A :data:`mpc_zoo.cec.PRESETS` name or a :class:`~mpc_zoo.cec.CECSettings`.
-    solver:
-        ``"ipopt"`` or ``"fatrop"`` (both CasADi plugins).
-    rebuild_each_step:
-        Rebuild the symbolic problem and the ``nlpsol`` every step and start from zeros,
-        as the public course solutions did; for benchmarks only.
-    solver_options:
-        Plugin options passed through (``{"tol": 1e-8}`` for IPOPT's ``ipopt.tol`` ...);
-        they override the defaults of :mod:`mpc_zoo.controllers.nlp.solver`.
-    max_iter:
-        The solver's iteration limit; reaching it counts as a failure (fallback).
-    jit:
-        Evaluate the NLP's functions as compiled C (:mod:`~mpc_zoo.controllers.nlp_codegen`:
-        compiled once per machine, about 2 s, then loaded from the cache): 15-20 % less
-        time per step. ``"auto"`` (default) compiles when a C compiler is found (``$CC``,
-        ``gcc``, ``cc``) and otherwise, or if compiling fails, keeps CasADi's SX virtual
-        machine (with a warning on failure); ``True`` requires the compiler; ``False``
-        never compiles. The rebuild-each-step entry compiles only with ``True``.
+    solver, rebuild_each_step, solver_options, max_iter, jit:
+        The :class:`~mpc_zoo.controllers.nlp.options.NLPOptions` fields, checked and
+        held as :attr:`options`.
     **cec_overrides:
         :class:`~mpc_zoo.cec.CECSettings` fields (horizon, Q, R, q, margin, ...).
     """
 
     name: ClassVar[str] = "nlp"
+    setup: NLPSetup
 
     def __init__(
         self,
@@ -78,43 +65,36 @@ class NLPController(PlanningController):
         **cec_overrides: Any,
     ) -> None:
         super().__init__(problem, preset, cec_overrides)
-        if solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
-        # The iteration cap bounds one step's time (mpc_zoo.validation); the solver's own
-        # max_iter option, which overrides it, is held to the same bound.
-        max_iter = integer(max_iter, "max_iter", 1, MAX_SOLVER_ITERATIONS)
-        if solver_options is not None and not isinstance(solver_options, dict):
-            raise ValueError(f"solver_options must be a dict, got {type(solver_options).__name__}")
-        if solver_options is not None and "max_iter" in solver_options:
-            integer(
-                solver_options["max_iter"], "solver_options['max_iter']", 1, MAX_SOLVER_ITERATIONS
-            )
-        if not (isinstance(jit, bool) or jit == "auto"):
-            raise ValueError(f"jit must be True, False or 'auto', got {jit!r}")
-        self.solver_name = solver
-        self.rebuild_each_step = flag(rebuild_each_step, "rebuild_each_step")
-        self.max_iter = max_iter
-        self.jit = jit
+        self.options = NLPOptions(
+            solver=solver,
+            rebuild_each_step=rebuild_each_step,
+            solver_options={} if solver_options is None else solver_options,
+            max_iter=max_iter,
+            jit=jit,
+        )
         self._compiler = self._choose_compiler()
-        self.solver_options = dict(solver_options or {})
         # The name says which solver this instance runs (one class serves three entries).
-        self.name = f"nlp-{solver}" + ("-rebuild" if self.rebuild_each_step else "")  # type: ignore[misc]
+        self.name = f"nlp-{solver}" + ("-rebuild" if self.options.rebuild_each_step else "")  # type: ignore[misc]
         self.registry_name = self.name
         self._built: BuiltNLP | None = None
         self._forget_warm_start()
         self._build()
-        if self.solver_options:
+        if self.options.solver_options:
             self._probe_options()
 
     # -- building ----------------------------------------------------------------------
     def _plugin_options(self, warm: bool) -> dict[str, Any]:
-        return resolve_plugin_options(self.solver_name, warm, self.max_iter, self.solver_options)
+        options = self.options
+        return resolve_plugin_options(
+            options.solver, warm, options.max_iter, options.solver_options
+        )
 
     def _choose_compiler(self) -> str | None:
-        if self.jit is False or (self.jit == "auto" and self.rebuild_each_step):
+        jit = self.options.jit
+        if jit is False or (jit == "auto" and self.options.rebuild_each_step):
             return None
         compiler = nlp_codegen.find_compiler()
-        if compiler is None and self.jit is True:
+        if compiler is None and jit is True:
             raise ValueError(
                 "jit=True needs a C compiler ($CC, gcc or cc on the PATH) and none was found; "
                 "pass jit='auto' or jit=False to use CasADi's SX virtual machine"
@@ -122,32 +102,35 @@ class NLPController(PlanningController):
         return compiler
 
     def _build(self) -> None:
-        options = self._plugin_options(warm=not self.rebuild_each_step)
+        solver, jit = self.options.solver, self.options.jit
+        options = self._plugin_options(warm=not self.options.rebuild_each_step)
         try:
             try:
-                built = build_nlp(self.cec, self.solver_name, options, self._compiler)
+                built = build_nlp(self.cec, solver, options, self._compiler)
             except nlp_codegen.CompileError as exc:
-                if self.jit is True:
+                if jit is True:
                     raise ValueError(f"jit=True: compiling the NLP failed: {exc}") from exc
                 warnings.warn(
-                    f"compiling the {self.solver_name} NLP failed, using CasADi's SX virtual "
+                    f"compiling the {solver} NLP failed, using CasADi's SX virtual "
                     f"machine instead (slower; jit=False silences this): {exc}",
                     RuntimeWarning,
                     stacklevel=3,
                 )
                 self._compiler = None
-                built = build_nlp(self.cec, self.solver_name, options, None)
+                built = build_nlp(self.cec, solver, options, None)
         except RuntimeError as exc:  # CasADi rejects an unknown plugin option here
             raise ValueError(
-                f"could not build the {self.solver_name} NLP with solver_options="
-                f"{self.solver_options} and jit={self.jit}: {exc}"
+                f"could not build the {solver} NLP with solver_options="
+                f"{self.options.solver_options} and jit={jit}: {exc}"
             ) from exc
         self._built = built
-        self.setup_info["setup_time"] = built.build_time
-        self.setup_info["n_variables"] = float(built.layout.n_w)
-        self.setup_info["n_constraints"] = float(built.layout.n_g)
-        self.setup_info["compiled"] = float(built.compiled)
-        self.setup_info["compile_time"] = built.compile_time
+        self.setup = NLPSetup(
+            setup_time=built.build_time,
+            n_variables=built.layout.n_w,
+            n_g=built.layout.n_g,
+            compiled=built.compiled,
+            compile_time=built.compile_time,
+        )
 
     def _probe_options(self) -> None:
         """FATROP checks its options only when called, and IPOPT checks option values
@@ -159,11 +142,12 @@ class NLPController(PlanningController):
         try:
             stats = self._built.call.solve()
         except RuntimeError as exc:
-            raise ValueError(f"solver_options rejected by {self.solver_name}: {exc}") from exc
+            raise ValueError(f"solver_options rejected by {self.options.solver}: {exc}") from exc
         status = str(stats.get("return_status", ""))
         if status == "Invalid_Option":
             raise ValueError(
-                f"solver_options rejected by {self.solver_name} ({status}): {self.solver_options}"
+                f"solver_options rejected by {self.options.solver} ({status}): "
+                f"{self.options.solver_options}"
             )
 
     def _fill_inputs(self, t: int, x: FloatArray, guess: FloatArray) -> None:
@@ -217,7 +201,7 @@ class NLPController(PlanningController):
     def _initial_guess(self, t: int, x: FloatArray) -> FloatArray:
         assert self._built is not None
         lay = self._built.layout
-        if self.rebuild_each_step:
+        if self.options.rebuild_each_step:
             return np.zeros(lay.n_w)
         if self._prev_w is not None:
             guess = self._shifted_primal(self._prev_w, lay)
@@ -237,13 +221,14 @@ class NLPController(PlanningController):
 
     def _prepare(self, t: int, x: FloatArray) -> BuiltNLP:
         """Rebuild if asked to, then write the step's inputs and warm start."""
-        if self.rebuild_each_step:
+        if self.options.rebuild_each_step:
             self._build()
         built = self._built
         assert built is not None
         self._fill_inputs(t, x, self._initial_guess(t, x))
         warm_duals = self._prev_lam_w is not None and self._prev_lam_g is not None
-        if self.solver_name == "ipopt" and not self.rebuild_each_step and warm_duals:
+        ipopt = self.options.solver == "ipopt"
+        if ipopt and not self.options.rebuild_each_step and warm_duals:
             # lam_x holds the multipliers of the control, slack and map (position) bounds;
             # each sits at its variable's index, so the stage shift moves them all.
             assert self._prev_lam_w is not None and self._prev_lam_g is not None
@@ -261,7 +246,7 @@ class NLPController(PlanningController):
             return False, -1, f"exception: {exc}"
         iterations = int(stats.get("iter_count", -1))
         solver_status = str(stats.get("return_status", ""))
-        if self.solver_name == "fatrop":  # FATROP's own status is a bare integer flag
+        if self.options.solver == "fatrop":  # FATROP's own status is a bare integer flag
             solver_status = f"fatrop flag {solver_status} ({stats.get('unified_return_status')})"
         success = bool(stats.get("success", False)) and bool(np.all(np.isfinite(call.x)))
         return success, iterations, solver_status
@@ -280,7 +265,8 @@ class NLPController(PlanningController):
             built = self._prepare(t, x)
         call, lay = built.call, built.layout
         success, iterations, solver_status = self._solve_once(call, times)
-        if not success and self.cec.settings.hard_obstacles and not self.rebuild_each_step:
+        rebuilding = self.options.rebuild_each_step
+        if not success and self.cec.settings.hard_obstacles and not rebuilding:
             # A warm start that cuts through an obstacle can leave the solver at a point of
             # local infeasibility of the hard rows; standing still is always feasible, so
             # one retry from there, without multipliers, before falling back.
@@ -294,13 +280,13 @@ class NLPController(PlanningController):
             return self.fall_back(
                 t,
                 x,
-                f"{self.solver_name} failed ({solver_status})",
+                f"{self.options.solver} failed ({solver_status})",
                 times,
                 iterations=iterations,
                 solver_status=solver_status,
             )
         self._prev_w = w_opt
-        if self.solver_name == "ipopt":  # FATROP takes no multiplier warm start
+        if self.options.solver == "ipopt":  # FATROP takes no multiplier warm start
             self._prev_lam_w = call.lam_x.copy()
             self._prev_lam_g = call.lam_g.copy()
         plan_states, plan_controls = w_opt[lay.x_index], w_opt[lay.u_index]

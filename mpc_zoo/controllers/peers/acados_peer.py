@@ -8,9 +8,10 @@ process there (:mod:`~mpc_zoo.controllers.peers.acados_worker`): the setup (the 
 problem's numbers) goes once as JSON, then each step is one fixed-size request of float64
 (the state, the reference window, the map bounds, the initial guess) and one reply (the
 plan). The generated and compiled solver is cached per machine, keyed by a hash of the
-setup, like the project's compiled NLP: ``setup_info["compile_time"]`` is the code
-generation and compilation (0 when the build was reused), ``setup_info["setup_time"]``
-everything up to the first step, the worker's start included.
+setup, like the project's compiled NLP: the set-up's ``compile_time``
+(:class:`~mpc_zoo.controllers.setup.PeerSetup`) is the code generation and compilation
+(0 when the build was reused), its ``setup_time`` everything up to the first step, the
+worker's start included.
 
 The problem is the shared one (:class:`~mpc_zoo.cec.CECProblem`'s numbers):
 the state cost as the squared residuals ``(p - r, 1 - cos(theta - alpha))`` weighted by
@@ -212,7 +213,7 @@ class AcadosController(PeerController):
             "worker_build": acados_worker.BUILD_VERSION,
         }
 
-    def build(self) -> dict[str, float]:
+    def build(self) -> float | None:
         reason = acados_env.unavailable_reason()
         if reason is not None:
             raise ControllerError(
@@ -228,7 +229,7 @@ class AcadosController(PeerController):
         self._finalizer = weakref.finalize(self, _close_worker, worker.process, worker.log)
         horizon = self.settings.horizon
         self._request = np.zeros(acados_worker.request_size(horizon))
-        return {"compile_time": float(worker.reply["compile_time"])}
+        return float(worker.reply["compile_time"])
 
     def close(self) -> None:
         """End the worker process (also done when the controller is collected)."""

@@ -21,6 +21,7 @@ from mpc_zoo import cec
 from mpc_zoo.cec import Nominal
 from mpc_zoo.controllers.base import ControllerError, Status, StepResult
 from mpc_zoo.controllers.planning import PlanningController, StepTimes
+from mpc_zoo.controllers.setup import PeerSetup
 from mpc_zoo.model import CONTROL_DIM, STATE_DIM, FloatArray, Problem
 
 PEERS_INSTALL_HINT = 'pip install -e ".[peers]"'
@@ -67,13 +68,14 @@ class PeerController(PlanningController):
     """A receding-horizon peer: the shared problem, plan and failure policy
     (:class:`~mpc_zoo.controllers.planning.PlanningController`) around a toolkit.
 
-    Subclasses build their toolkit's solver in :meth:`build` (timed into
-    ``setup_info["setup_time"]``, apart from step time) and solve one step in
+    Subclasses build their toolkit's solver in :meth:`build` (timed into the set-up's
+    ``setup_time``, apart from step time) and solve one step in
     :meth:`solve`, timing their own spans with the :class:`StepTimes` they are given and
     returning the plan or raising :class:`PeerSolveError`.
     """
 
     name: ClassVar[str] = "peer"
+    setup: PeerSetup
 
     def __init__(
         self,
@@ -101,8 +103,10 @@ class PeerController(PlanningController):
             )
 
     # -- to implement ------------------------------------------------------------------
-    def build(self) -> dict[str, float]:
-        """Build the toolkit's solver for ``self.cec``; extra setup figures to report."""
+    def build(self) -> float | None:
+        """Build the toolkit's solver for ``self.cec``; the seconds it spent generating and
+        compiling C code (:attr:`PeerSetup.compile_time
+        <mpc_zoo.controllers.setup.PeerSetup.compile_time>`), None if it compiles none."""
         raise NotImplementedError
 
     def solve(self, t: int, x: FloatArray, nominal: Nominal, times: StepTimes) -> PeerSolution:
@@ -115,9 +119,8 @@ class PeerController(PlanningController):
     # -- the shared machinery ----------------------------------------------------------
     def _timed_build(self) -> None:
         start = time.perf_counter()
-        extra = self.build()
-        self.setup_info["setup_time"] = time.perf_counter() - start
-        self.setup_info.update(extra)
+        compile_time = self.build()
+        self.setup = PeerSetup(setup_time=time.perf_counter() - start, compile_time=compile_time)
 
     def on_rebind(self) -> None:
         self._check_supported()

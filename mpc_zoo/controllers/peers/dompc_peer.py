@@ -88,7 +88,7 @@ class DoMPCController(PeerController):
         self._tvp: Any = None
         super().__init__(problem, preset, **cec_overrides)
 
-    def build(self) -> dict[str, float]:
+    def build(self) -> float | None:
         import casadi as ca
 
         do_mpc = import_do_mpc()
@@ -162,7 +162,7 @@ class DoMPCController(PeerController):
             mpc.setup()
         self._mpc = mpc
         self.forget_warm_start()
-        return {}
+        return None
 
     def forget_warm_start(self) -> None:
         """do-mpc's own start: its initial guess (the state everywhere, ``set_initial_guess``)

@@ -79,7 +79,7 @@ class RockitController(PeerController):
         super().__init__(problem, preset, **cec_overrides)
         self.registry_name = self.name
 
-    def build(self) -> dict[str, float]:
+    def build(self) -> float | None:
         import casadi as ca
         from rockit import MultipleShooting, Ocp
 
@@ -153,7 +153,7 @@ class RockitController(PeerController):
             ],
             [states, controls, slacks, ocp.value(ocp.objective)],
         )
-        return {}
+        return None
 
     def _solver_options(self) -> dict[str, Any]:
         common = {"expand": True, "print_time": False, "error_on_fail": False}
