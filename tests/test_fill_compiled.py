@@ -9,7 +9,7 @@ import pytest
 from mpc_zoo.controllers import ccompile
 from mpc_zoo.controllers.base import ControllerError
 from mpc_zoo.controllers.qp import compiled_fill
-from mpc_zoo.controllers.qp.backends import installed_backends
+from mpc_zoo.controllers.qp.backends import BACKENDS, installed_backends
 from mpc_zoo.controllers.sqp import SQPController
 from mpc_zoo.model import Problem
 from mpc_zoo.simulate import simulate
@@ -137,7 +137,7 @@ def test_where_the_compiled_fill_does_not_apply_auto_keeps_numpy():
         for preset in PRESETS:
             ctrl = SQPController(Problem(), preset=preset, fill="auto")
             assert ctrl.setup.compiled_fill is True
-    others = [b for b in installed_backends() if b not in ("osqp", "clarabel")]
+    others = [b for b in installed_backends() if b not in BACKENDS]  # the qpsolvers-routed ones
     if others:
         ctrl = SQPController(Problem(), backend=others[0], fill="auto")
         assert ctrl.setup.compiled_fill is False

@@ -212,7 +212,7 @@ class SQPController(PlanningController):
         if compiled is None and self.options.fill == "compiled":
             raise ControllerError(
                 f"fill='compiled' is not available for backend {self.options.backend!r} here "
-                "(it needs the osqp or clarabel backend, a C compiler, the obstacle rows "
+                "(it needs a native backend that binds its arrays, a C compiler, the obstacle rows "
                 "of fixed margins or of the default preset, and numbers equal to the numpy "
                 "fill's)"
             )

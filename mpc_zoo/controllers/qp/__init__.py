@@ -6,6 +6,8 @@
   from the shared linearisation;
 - :mod:`~mpc_zoo.controllers.qp.compiled_fill`: the same fill in compiled C (``fill.c``),
   writing straight into a backend's own arrays;
+- :mod:`~mpc_zoo.controllers.qp.condense`: the QP condensed to its controls and slacks
+  (the states solved out through the dynamics), for dense solvers;
 - :mod:`~mpc_zoo.controllers.qp.backends`: every QP solver behind one API, one module per
   native backend, looked up by name in one table.
 """

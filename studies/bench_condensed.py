@@ -1,0 +1,243 @@
+"""Time per control step of RTI on the condensed QP (DAQP, warm-started active set).
+
+One full episode (240 steps, seed 10, common random numbers) of ``rti-condensed-daqp``
+(the states eliminated, DAQP warm-started from the last active set shifted by one stage),
+of the same controller warm-started from the unshifted active set (``warm=keep``) and
+cold (``warm=cold``), and of ``rti-osqp`` and ``rti-daqp`` (DAQP on the sparse QP) as
+same-run baselines. Per step it reports the median / p95 / max of the whole step as the
+controller interface measured it (``step``), of the build (the compiled fill, the
+condensing and DAQP's data update: ``build``) and of the solver call (``solve``), in
+milliseconds, the solver's own reported time, the rest of the step (Python) and the QP
+iterations. The tracking error is compared with ``rti-daqp``'s on seeds 0-19::
+
+    python -m studies.bench_condensed
+    python -m studies.bench_condensed --seed 3 --accuracy-seeds 10
+    python -m studies.bench_condensed --scenario obstacles-none   # or a TOML file
+
+The targets (set on the course problem): median step <= 0.10 ms and <= 0.5 x the
+same-run ``rti-osqp``'s, p95 step <= 0.2 ms, and the mean aligned error over the accuracy
+seeds within two standard errors (of ``rti-daqp``'s mean) of ``rti-daqp``'s.
+
+Timings on a shared 2-core machine are noisy and inflated; compare controllers run in
+the same invocation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo.controllers.family import Family, Look
+from mpc_zoo.metrics import percentiles
+from mpc_zoo.scenarios import Scenario
+from studies.bench_common import (
+    bench_parser,
+    controllers_or_exit,
+    course_note,
+    print_lines,
+    scenario_or_exit,
+)
+from studies.cli import StudyArgumentParser, add_scenario_argument
+
+CONDENSED = "rti-condensed-daqp"
+CONDENSED_SPEC = controllers.ControllerSpec(
+    name=CONDENSED,
+    factory="mpc_zoo.controllers.sqp:SQPController",
+    description="real-time iteration: the QP condensed (states eliminated) to a dense QP in "
+    "the controls and slacks, DAQP warm-started from the last active set shifted by one stage",
+    family=Family.SQP,
+    look=Look("#ed0dd9", "d", filled=False),
+    requires=("daqp",),
+    settings={"mode": "rti", "backend": "condensed-daqp"},
+    install_hint="pip install daqp",
+    benchmark_only=True,
+)
+"""The condensed row, registered by this benchmark (and its tests) only: it joins the
+catalog once it is recorded in the golden records of every machine kind and published
+in the reference results; until then a catalog entry would leave both incomplete."""
+BASELINES: tuple[str, ...] = ("rti-osqp", "rti-daqp")
+WARM_VARIANTS: tuple[str, ...] = ("keep", "cold")
+"""The warm starts run beside the registered one (the active set shifted by one stage)."""
+STEP_TARGETS: dict[str, float] = {"median": 0.10, "p95": 0.2}
+"""Whole-step targets of the condensed row, in ms."""
+OSQP_RATIO_TARGET = 0.5
+"""The condensed row's median step at most this times the same-run rti-osqp's."""
+ACCURACY_SE = 2.0
+"""The condensed row's mean aligned error within this many standard errors of rti-daqp's."""
+Run = tuple[str, str | None]
+"""A controller's name and the warm start its backend is set to (None: as registered)."""
+
+
+def label_of(run: Run) -> str:
+    name, warm = run
+    return name if warm is None else f"{name} warm={warm}"
+
+
+def make(run: Run, scen: Scenario) -> controllers.Controller:
+    """The controller of ``run`` on the scenario's problem. The warm start is the
+    backend's own setting, which the controller does not expose: it is set on its backend."""
+    name, warm = run
+    controllers.register(CONDENSED_SPEC, overwrite=True)
+    controller = controllers.make(name, problem=scen.problem)
+    if warm is not None:
+        controller._backend.warm_start_mode = warm  # type: ignore[attr-defined]
+    return controller
+
+
+def bench(run: Run, seed: int, scen: Scenario) -> dict[str, float | str]:
+    """One episode of ``run``; per-step timing percentiles in milliseconds."""
+    rollout = scen.episode(make(run, scen), seed)
+    frame = rollout.to_frame()
+    metrics = rollout.metrics()
+    row: dict[str, float | str] = {"controller": label_of(run)}
+    for column, label in (("step_time", "step"), ("build_time", "build"), ("solve_time", "solve")):
+        stats = percentiles(frame[column].to_numpy() * 1e3)
+        for key in ("median", "p95", "max"):
+            row[f"{label}_{key}"] = stats[key]
+    reported = frame["solver_reported_time"].to_numpy() * 1e3
+    row["solver_own_median"] = (
+        float(np.nanmedian(reported)) if np.isfinite(reported).any() else np.nan
+    )
+    rest = frame["step_time"] - frame["build_time"] - frame["solve_time"]
+    row["rest_median"] = float(np.median(rest.to_numpy() * 1e3))
+    iterations = frame["iterations"].to_numpy(dtype=float)
+    row["qp_iter_median"] = float(np.median(iterations))
+    row["qp_iter_mean"] = float(np.mean(iterations))
+    row["qp_iter_max"] = float(np.max(iterations))
+    row["fallbacks"] = float(metrics["n_fallback"] + metrics["n_failed"])
+    row["collisions"] = float(metrics["collision_steps"])
+    row["aligned_err"] = float(metrics["aligned_error_trans"])
+    row["total_s"] = float(frame["step_time"].sum())
+    return row
+
+
+def aligned_errors(name: str, seeds: range, scen: Scenario) -> np.ndarray:
+    """The aligned tracking error of one episode per seed."""
+    controller = make((name, None), scen)
+    return np.array(
+        [float(scen.episode(controller, seed).metrics()["aligned_error_trans"]) for seed in seeds]
+    )
+
+
+def _verdict(value: float, limit: float, unit: str = " ms") -> str:
+    met = value <= limit
+    return f"{value:.3f}{unit} {'<=' if met else '>'} {limit:g}{unit}: " + (
+        "met" if met else "MISSED"
+    )
+
+
+def step_target_lines(table: pd.DataFrame) -> list[str]:
+    """The step-time targets of the condensed row and its ratios to the same-run rows."""
+    if CONDENSED not in table.index:
+        return []
+    row = table.loc[CONDENSED]
+    lines = [
+        f"target {CONDENSED} {key} step: " + _verdict(float(row[f"step_{key}"]), limit)
+        for key, limit in STEP_TARGETS.items()
+    ]
+    for base in BASELINES:
+        if base not in table.index:
+            continue
+        ratios = {
+            key: float(row[f"step_{key}"]) / float(table.loc[base, f"step_{key}"])
+            for key in ("median", "p95")
+        }
+        text = f"ratio {CONDENSED} / same-run {base}: median {ratios['median']:.2f}, "
+        text += f"p95 {ratios['p95']:.2f}"
+        if base == "rti-osqp":
+            text += "; target median ratio " + _verdict(ratios["median"], OSQP_RATIO_TARGET, "")
+        lines.append(text)
+    return lines
+
+
+def accuracy_line(condensed: np.ndarray, reference: np.ndarray, seeds: range) -> str:
+    """The accuracy target: the condensed mean within ``ACCURACY_SE`` standard errors of
+    rti-daqp's mean (its standard error: the sample deviation over sqrt(seeds))."""
+    se = float(np.std(reference, ddof=1) / math.sqrt(reference.size)) if reference.size > 1 else 0
+    diff = float(condensed.mean() - reference.mean())
+    met = abs(diff) <= ACCURACY_SE * se
+    return (
+        f"target {CONDENSED} aligned error, seeds {seeds.start}-{seeds.stop - 1}: mean "
+        f"{condensed.mean():.4f} vs rti-daqp {reference.mean():.4f} (its SE {se:.4f}); "
+        f"|difference| {abs(diff):.4f} {'<=' if met else '>'} {ACCURACY_SE:g} SE "
+        f"{ACCURACY_SE * se:.4f}: " + ("met" if met else "MISSED")
+    )
+
+
+def build_parser() -> StudyArgumentParser:
+    parser = bench_parser("studies.bench_condensed", __doc__)
+    parser.add_argument("--seed", type=int, default=10, help="the timed episode's seed")
+    parser.add_argument(
+        "--accuracy-seeds",
+        type=int,
+        default=20,
+        metavar="N",
+        help="seeds 0..N-1 for the tracking-error comparison (0 skips it; default 20)",
+    )
+    parser.add_argument(
+        "--no-warm-variants",
+        action="store_true",
+        help="skip the warm=keep and warm=cold rows",
+    )
+    add_scenario_argument(parser)
+    return parser
+
+
+def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[Run]:
+    """The timed episodes; a one-line error and exit 2 for a bad argument first."""
+    controllers_or_exit(parser, [CONDENSED, *BASELINES])
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    if args.accuracy_seeds < 0:
+        parser.error(f"--accuracy-seeds must be >= 0, got {args.accuracy_seeds}")
+    runs: list[Run] = [(CONDENSED, None)]
+    if not args.no_warm_variants:
+        runs += [(CONDENSED, warm) for warm in WARM_VARIANTS]
+    return runs + [(name, None) for name in BASELINES]
+
+
+def run_table(runs: list[Run], seed: int, scen: Scenario) -> pd.DataFrame:
+    """One episode per run, in order (progress on stderr): the table, a row per run."""
+    rows = []
+    for index, run in enumerate(runs, start=1):
+        rows.append(bench(run, seed, scen))
+        print(f"  [{index}/{len(runs)}] {label_of(run)}: done", file=sys.stderr, flush=True)
+    return pd.DataFrame(rows).set_index("controller")
+
+
+def print_report(table: pd.DataFrame, scen: Scenario, args: argparse.Namespace) -> None:
+    """The scenario line, the table, the step targets and the accuracy target."""
+    noise = scen.noise_for("crn")
+    print(
+        f"scenario {scen.name}: {scen.problem.n_steps} steps, noise {noise}, plant noise "
+        f"scale {scen.noise_scale:g}" + course_note(scen)
+    )
+    print(f"time per step in ms over one episode (seed {args.seed}); total_s = sum of steps")
+    with pd.option_context("display.width", 250, "display.max_columns", 40):
+        print(table.to_string(float_format=lambda v: f"{v:.3f}"))
+    print_lines(step_target_lines(table))
+    if args.accuracy_seeds:
+        seeds = range(args.accuracy_seeds)
+        errors: dict[str, Any] = {
+            n: aligned_errors(n, seeds, scen) for n in (CONDENSED, "rti-daqp")
+        }
+        print(accuracy_line(errors[CONDENSED], errors["rti-daqp"], seeds))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    runs = planned_runs(args, parser)
+    scen = scenario_or_exit(parser, args.scenario)
+    print_report(run_table(runs, args.seed, scen), scen, args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
