@@ -14,6 +14,7 @@ from __future__ import annotations
 from mpc_zoo.controllers.qp.backends.base import Gather, QPBackend
 from mpc_zoo.controllers.qp.backends.clarabel import ClarabelBackend
 from mpc_zoo.controllers.qp.backends.condensed_daqp import CondensedDAQPBackend
+from mpc_zoo.controllers.qp.backends.hpipm import HPIPMBackend
 from mpc_zoo.controllers.qp.backends.osqp import OSQPBackend
 from mpc_zoo.controllers.qp.backends.qpsolvers import QPSolversBackend
 from mpc_zoo.controllers.qp.structure import QPStructure
@@ -36,6 +37,7 @@ BACKENDS: dict[str, type[QPBackend]] = {
         OSQPBackend,
         ClarabelBackend,
         CondensedDAQPBackend,
+        HPIPMBackend,
     )
 }
 """The native backends, by name, in the order :func:`installed_backends` lists them."""

@@ -1,0 +1,240 @@
+"""Time per control step of RTI on HPIPM (Riccati interior point, CasADi's conic plugin).
+
+One full episode (240 steps, seed 10, common random numbers) of ``rti-hpipm`` (the QP in
+its stage form on HPIPM, :mod:`mpc_zoo.controllers.qp.backends.hpipm`), of ``rti-osqp``
+and of ``rti-osqp`` at ``qp_tol=1e-7`` (the accuracy-matched row: OSQP solved as tightly
+as its SQP mode does) as same-run baselines, and of ``peer-acados-rti`` where it is
+available. Per step it reports the median / p95 / max of the whole step as the
+controller interface measured it (``step``), of the build (``build``) and of the solver
+call (``solve``), in milliseconds, the solver's own reported time, the rest of the step
+(Python) and the QP iterations. The tracking error is compared with the accuracy-matched
+row's on seeds 0-19::
+
+    python -m studies.bench_hpipm
+    python -m studies.bench_hpipm --seed 3 --accuracy-seeds 10
+    python -m studies.bench_hpipm --scenario obstacles-none   # or a TOML file
+
+The targets (set on the course problem): median step at most 0.6 x the same-run
+``rti-osqp qp_tol=1e-7``'s, the mean aligned error over the accuracy seeds no higher than
+the accuracy-matched row's by more than two of its standard errors, and (measured only
+where acados is installed) median step at most 0.3 x the same-run ``peer-acados-rti``'s.
+
+Timings on a shared 2-core machine are noisy and inflated; compare controllers run in
+the same invocation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+import mpc_zoo.controllers as controllers
+from mpc_zoo.controllers.family import Family, Look
+from mpc_zoo.metrics import percentiles
+from mpc_zoo.scenarios import Scenario
+from studies.bench_common import (
+    bench_parser,
+    controllers_or_exit,
+    course_note,
+    print_lines,
+    scenario_or_exit,
+)
+from studies.cli import StudyArgumentParser, add_scenario_argument
+
+HPIPM = "rti-hpipm"
+HPIPM_SPEC = controllers.ControllerSpec(
+    name=HPIPM,
+    factory="mpc_zoo.controllers.sqp:SQPController",
+    description="real-time iteration: the QP in its stage form on HPIPM (Riccati-based "
+    "interior point, through CasADi's conic plugin)",
+    family=Family.SQP,
+    look=Look("#005555", "8", filled=False),
+    requires=("casadi",),
+    settings={"mode": "rti", "backend": "hpipm"},
+    install_hint="pip install 'casadi>=3.6' (its wheels ship the hpipm plugin)",
+    benchmark_only=True,
+)
+"""The HPIPM row, registered by this benchmark (and its tests) only: it joins the catalog
+once it is recorded in the golden records of every machine kind and published in the
+reference results; until then a catalog entry would leave both incomplete."""
+OSQP = "rti-osqp"
+MATCHED_TOL = 1e-7
+"""The QP tolerance of the accuracy-matched OSQP row."""
+ACADOS = "peer-acados-rti"
+MATCHED_RATIO_TARGET = 0.6
+"""rti-hpipm's median step at most this times the same-run accuracy-matched row's."""
+ACADOS_RATIO_TARGET = 0.3
+"""rti-hpipm's median step at most this times the same-run peer-acados-rti's."""
+ACCURACY_SE = 2.0
+"""rti-hpipm's mean aligned error at most this many standard errors above the matched row's."""
+Run = tuple[str, float | None]
+"""A controller's name and the QP tolerance it is given (None: its own)."""
+MATCHED: Run = (OSQP, MATCHED_TOL)
+
+
+def label_of(run: Run) -> str:
+    name, tol = run
+    return name if tol is None else f"{name} qp_tol={tol:g}"
+
+
+def make(run: Run, scen: Scenario) -> controllers.Controller:
+    """The controller of ``run`` on the scenario's problem."""
+    name, tol = run
+    controllers.register(HPIPM_SPEC, overwrite=True)
+    settings: dict[str, Any] = {} if tol is None else {"qp_tol": tol}
+    return controllers.make(name, problem=scen.problem, **settings)
+
+
+def bench(run: Run, seed: int, scen: Scenario) -> dict[str, float | str]:
+    """One episode of ``run``; per-step timing percentiles in milliseconds."""
+    rollout = scen.episode(make(run, scen), seed)
+    frame = rollout.to_frame()
+    metrics = rollout.metrics()
+    row: dict[str, float | str] = {"controller": label_of(run)}
+    for column, label in (("step_time", "step"), ("build_time", "build"), ("solve_time", "solve")):
+        stats = percentiles(frame[column].to_numpy() * 1e3)
+        for key in ("median", "p95", "max"):
+            row[f"{label}_{key}"] = stats[key]
+    reported = frame["solver_reported_time"].to_numpy() * 1e3
+    row["solver_own_median"] = (
+        float(np.nanmedian(reported)) if np.isfinite(reported).any() else np.nan
+    )
+    rest = frame["step_time"] - frame["build_time"] - frame["solve_time"]
+    row["rest_median"] = float(np.median(rest.to_numpy() * 1e3))
+    iterations = frame["iterations"].to_numpy(dtype=float)
+    row["qp_iter_median"] = float(np.median(iterations))
+    row["qp_iter_max"] = float(np.max(iterations))
+    row["fallbacks"] = float(metrics["n_fallback"] + metrics["n_failed"])
+    row["collisions"] = float(metrics["collision_steps"])
+    row["aligned_err"] = float(metrics["aligned_error_trans"])
+    row["total_s"] = float(frame["step_time"].sum())
+    return row
+
+
+def aligned_errors(run: Run, seeds: range, scen: Scenario) -> np.ndarray:
+    """The aligned tracking error of one episode per seed."""
+    controller = make(run, scen)
+    return np.array(
+        [float(scen.episode(controller, seed).metrics()["aligned_error_trans"]) for seed in seeds]
+    )
+
+
+def _ratio_verdict(ratio: float, limit: float) -> str:
+    met = ratio <= limit
+    return f"{ratio:.3f} {'<=' if met else '>'} {limit:g}: " + ("met" if met else "MISSED")
+
+
+def step_target_lines(table: pd.DataFrame, acados: bool) -> list[str]:
+    """rti-hpipm's ratios to the same-run rows and the step-time targets."""
+    if HPIPM not in table.index:
+        return []
+    row = table.loc[HPIPM]
+    lines = []
+    for base in (OSQP, label_of(MATCHED), ACADOS):
+        if base not in table.index:
+            continue
+        ratios = {
+            key: float(row[f"step_{key}"]) / float(table.loc[base, f"step_{key}"])
+            for key in ("median", "p95")
+        }
+        text = f"ratio {HPIPM} / same-run {base}: median {ratios['median']:.2f}, "
+        text += f"p95 {ratios['p95']:.2f}"
+        if base == label_of(MATCHED):
+            text += "; target median ratio " + _ratio_verdict(
+                ratios["median"], MATCHED_RATIO_TARGET
+            )
+        if base == ACADOS:
+            text += "; target median ratio " + _ratio_verdict(ratios["median"], ACADOS_RATIO_TARGET)
+        lines.append(text)
+    if not acados:
+        lines.append(
+            f"target {HPIPM} median step <= {ACADOS_RATIO_TARGET:g} x same-run {ACADOS}: "
+            f"not measured ({ACADOS} needs acados, not installed here)"
+        )
+    return lines
+
+
+def accuracy_line(hpipm: np.ndarray, reference: np.ndarray, seeds: range) -> str:
+    """The accuracy target: rti-hpipm's mean at most ``ACCURACY_SE`` standard errors (of
+    the matched row's mean: its sample deviation over sqrt(seeds)) above the matched row's."""
+    se = float(np.std(reference, ddof=1) / math.sqrt(reference.size)) if reference.size > 1 else 0
+    diff = float(hpipm.mean() - reference.mean())
+    met = diff <= ACCURACY_SE * se
+    return (
+        f"target {HPIPM} aligned error, seeds {seeds.start}-{seeds.stop - 1}: mean "
+        f"{hpipm.mean():.4f} vs {label_of(MATCHED)} {reference.mean():.4f} (its SE {se:.4f}); "
+        f"difference {diff:+.4f} {'<=' if met else '>'} {ACCURACY_SE:g} SE "
+        f"{ACCURACY_SE * se:.4f}: " + ("met" if met else "MISSED")
+    )
+
+
+def build_parser() -> StudyArgumentParser:
+    parser = bench_parser("studies.bench_hpipm", __doc__)
+    parser.add_argument("--seed", type=int, default=10, help="the timed episode's seed")
+    parser.add_argument(
+        "--accuracy-seeds",
+        type=int,
+        default=20,
+        metavar="N",
+        help="seeds 0..N-1 for the tracking-error comparison (0 skips it; default 20)",
+    )
+    add_scenario_argument(parser)
+    return parser
+
+
+def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[Run]:
+    """The timed episodes; a one-line error and exit 2 for a bad argument first."""
+    controllers.register(HPIPM_SPEC, overwrite=True)
+    controllers_or_exit(parser, [HPIPM, OSQP])
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    if args.accuracy_seeds < 0:
+        parser.error(f"--accuracy-seeds must be >= 0, got {args.accuracy_seeds}")
+    runs: list[Run] = [(HPIPM, None), (OSQP, None), MATCHED]
+    if ACADOS in controllers.available():
+        runs.append((ACADOS, None))
+    return runs
+
+
+def run_table(runs: list[Run], seed: int, scen: Scenario) -> pd.DataFrame:
+    """One episode per run, in order (progress on stderr): the table, a row per run."""
+    rows = []
+    for index, run in enumerate(runs, start=1):
+        rows.append(bench(run, seed, scen))
+        print(f"  [{index}/{len(runs)}] {label_of(run)}: done", file=sys.stderr, flush=True)
+    return pd.DataFrame(rows).set_index("controller")
+
+
+def print_report(table: pd.DataFrame, scen: Scenario, args: argparse.Namespace) -> None:
+    """The scenario line, the table, the step targets and the accuracy target."""
+    noise = scen.noise_for("crn")
+    print(
+        f"scenario {scen.name}: {scen.problem.n_steps} steps, noise {noise}, plant noise "
+        f"scale {scen.noise_scale:g}" + course_note(scen)
+    )
+    print(f"time per step in ms over one episode (seed {args.seed}); total_s = sum of steps")
+    with pd.option_context("display.width", 250, "display.max_columns", 40):
+        print(table.to_string(float_format=lambda v: f"{v:.3f}"))
+    print_lines(step_target_lines(table, acados=ACADOS in table.index))
+    if args.accuracy_seeds:
+        seeds = range(args.accuracy_seeds)
+        errors = {run: aligned_errors(run, seeds, scen) for run in ((HPIPM, None), MATCHED)}
+        print(accuracy_line(errors[(HPIPM, None)], errors[MATCHED], seeds))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    runs = planned_runs(args, parser)
+    scen = scenario_or_exit(parser, args.scenario)
+    print_report(run_table(runs, args.seed, scen), scen, args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
