@@ -272,13 +272,15 @@ def test_ctrl_c_is_one_line_exit_130_and_resume_finishes(executor: str, tmp_path
     )
     runs_csv = tmp_path / "out" / "solver_shootout-course.partial" / "runs.csv"
     try:
-        deadline = time.monotonic() + 120
+        # a guard against a hang, not a speed check: a dask cluster on a loaded 2-core
+        # machine takes minutes to start
+        deadline = time.monotonic() + 600
         # seed 0 is recorded, seed 1 is blocked: interrupt now
         while not (runs_csv.exists() and len(runs_csv.read_text().splitlines()) == 2):
             assert child.poll() is None and time.monotonic() < deadline
             time.sleep(0.05)
         os.killpg(child.pid, signal.SIGINT)  # Ctrl-C: to the whole group, workers too
-        _, err = child.communicate(timeout=60)
+        _, err = child.communicate(timeout=300)
     finally:
         if child.poll() is None:
             child.kill()
@@ -297,7 +299,7 @@ def test_ctrl_c_is_one_line_exit_130_and_resume_finishes(executor: str, tmp_path
         cwd=REPO,
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=600,
         check=False,
     )
     assert resumed.returncode == 0, resumed.stderr
