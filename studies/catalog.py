@@ -51,6 +51,11 @@ CATALOG: tuple[Entry, ...] = (
         "the cartesian product of named settings, over seeds",
     ),
     Entry(
+        "scaling",
+        "studies.scaling",
+        "how each method's step time grows with the horizon and the obstacle count",
+    ),
+    Entry(
         "tracking",
         "studies.tracking",
         "closed-loop error and safety over a range of seeds: a table, nothing written",
