@@ -198,7 +198,7 @@ def _capped_cases(name: str, setting: str, needed: Callable[[StepResult], int]) 
         _, t, state = case
         free = controllers.make(name)
         cap = needed(free.step(t, state)) - 1
-        limit = getattr(free, setting)
+        limit = getattr(free.options, setting)
         if cap < 1 or (limit is not None and cap + 1 >= limit):
             continue
 
