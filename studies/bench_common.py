@@ -7,9 +7,17 @@ Each check refuses a bad argument as the study CLIs do, in one line with exit 2
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+import math
+import sys
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any, TypeVar
 
+import numpy as np
+import pandas as pd
+
+from mpc_zoo.metrics import percentiles
 from mpc_zoo.scenarios import Scenario, load_scenario
+from mpc_zoo.simulate import Rollout
 from studies.cli import StudyArgumentParser, UsageError, check_controllers
 
 OFF_COURSE_NOTE = "; the targets are set on the course problem"
@@ -49,3 +57,64 @@ def print_lines(lines: Iterable[str], indent: str = "") -> None:
     """Each line (a target and its verdict) on its own, after ``indent``."""
     for line in lines:
         print(f"{indent}{line}")
+
+
+Run = TypeVar("Run")
+
+
+def timing_columns(frame: pd.DataFrame) -> dict[str, float]:
+    """An episode's per-step times in ms: median, p95 and max of the step, its build and
+    its solve spans, the solver's own clock (NaN where it reports none) and the rest of
+    the step."""
+    row: dict[str, float] = {}
+    for column, label in (("step_time", "step"), ("build_time", "build"), ("solve_time", "solve")):
+        stats = percentiles(frame[column].to_numpy() * 1e3)
+        for key in ("median", "p95", "max"):
+            row[f"{label}_{key}"] = stats[key]
+    reported = frame["solver_reported_time"].to_numpy() * 1e3
+    row["solver_own_median"] = (
+        float(np.nanmedian(reported)) if np.isfinite(reported).any() else np.nan
+    )
+    rest = frame["step_time"] - frame["build_time"] - frame["solve_time"]
+    row["rest_median"] = float(np.median(rest.to_numpy() * 1e3))
+    return row
+
+
+def outcome_columns(rollout: Rollout) -> dict[str, float]:
+    """What an episode's control did: fallback and failed steps, collision steps, and
+    the aligned tracking error."""
+    metrics = rollout.metrics()
+    return {
+        "fallbacks": float(metrics["n_fallback"] + metrics["n_failed"]),
+        "collisions": float(metrics["collision_steps"]),
+        "aligned_err": float(metrics["aligned_error_trans"]),
+    }
+
+
+def run_table(
+    runs: Sequence[Run], bench: Callable[[Run], dict[str, Any]], label: Callable[[Run], str]
+) -> pd.DataFrame:
+    """One episode per run, in order (progress on stderr): the table, a row per run."""
+    rows = []
+    for index, run in enumerate(runs, start=1):
+        rows.append(bench(run))
+        print(f"  [{index}/{len(runs)}] {label(run)}: done", file=sys.stderr, flush=True)
+    return pd.DataFrame(rows).set_index("controller")
+
+
+def print_episode_table(table: pd.DataFrame, scenario: Scenario, seed: int) -> None:
+    """The scenario line, then the table of one timed episode per row."""
+    print(
+        f"scenario {scenario.name}: {scenario.problem.n_steps} steps, noise "
+        f"{scenario.noise_for('crn')}, plant noise scale {scenario.noise_scale:g}"
+        + course_note(scenario)
+    )
+    print(f"time per step in ms over one episode (seed {seed}); total_s = sum of steps")
+    with pd.option_context("display.width", 250, "display.max_columns", 40):
+        print(table.to_string(float_format=lambda v: f"{v:.3f}"))
+
+
+def standard_error(values: np.ndarray) -> float:
+    """The standard error of the mean of ``values`` (sample deviation over sqrt(n); 0 for
+    fewer than two)."""
+    return float(np.std(values, ddof=1) / math.sqrt(values.size)) if values.size > 1 else 0.0

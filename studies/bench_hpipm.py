@@ -26,7 +26,6 @@ the same invocation.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from typing import Any
 
@@ -35,14 +34,17 @@ import pandas as pd
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.family import Family, Look
-from mpc_zoo.metrics import percentiles
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
     bench_parser,
     controllers_or_exit,
-    course_note,
+    outcome_columns,
+    print_episode_table,
     print_lines,
+    run_table,
     scenario_or_exit,
+    standard_error,
+    timing_columns,
 )
 from studies.cli import StudyArgumentParser, add_scenario_argument
 
@@ -94,24 +96,11 @@ def bench(run: Run, seed: int, scen: Scenario) -> dict[str, float | str]:
     """One episode of ``run``; per-step timing percentiles in milliseconds."""
     rollout = scen.episode(make(run, scen), seed)
     frame = rollout.to_frame()
-    metrics = rollout.metrics()
-    row: dict[str, float | str] = {"controller": label_of(run)}
-    for column, label in (("step_time", "step"), ("build_time", "build"), ("solve_time", "solve")):
-        stats = percentiles(frame[column].to_numpy() * 1e3)
-        for key in ("median", "p95", "max"):
-            row[f"{label}_{key}"] = stats[key]
-    reported = frame["solver_reported_time"].to_numpy() * 1e3
-    row["solver_own_median"] = (
-        float(np.nanmedian(reported)) if np.isfinite(reported).any() else np.nan
-    )
-    rest = frame["step_time"] - frame["build_time"] - frame["solve_time"]
-    row["rest_median"] = float(np.median(rest.to_numpy() * 1e3))
+    row: dict[str, float | str] = {"controller": label_of(run), **timing_columns(frame)}
     iterations = frame["iterations"].to_numpy(dtype=float)
     row["qp_iter_median"] = float(np.median(iterations))
     row["qp_iter_max"] = float(np.max(iterations))
-    row["fallbacks"] = float(metrics["n_fallback"] + metrics["n_failed"])
-    row["collisions"] = float(metrics["collision_steps"])
-    row["aligned_err"] = float(metrics["aligned_error_trans"])
+    row.update(outcome_columns(rollout))
     row["total_s"] = float(frame["step_time"].sum())
     return row
 
@@ -162,7 +151,7 @@ def step_target_lines(table: pd.DataFrame, acados: bool) -> list[str]:
 def accuracy_line(hpipm: np.ndarray, reference: np.ndarray, seeds: range) -> str:
     """The accuracy target: rti-hpipm's mean at most ``ACCURACY_SE`` standard errors (of
     the matched row's mean: its sample deviation over sqrt(seeds)) above the matched row's."""
-    se = float(np.std(reference, ddof=1) / math.sqrt(reference.size)) if reference.size > 1 else 0
+    se = standard_error(reference)
     diff = float(hpipm.mean() - reference.mean())
     met = diff <= ACCURACY_SE * se
     return (
@@ -201,25 +190,9 @@ def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[
     return runs
 
 
-def run_table(runs: list[Run], seed: int, scen: Scenario) -> pd.DataFrame:
-    """One episode per run, in order (progress on stderr): the table, a row per run."""
-    rows = []
-    for index, run in enumerate(runs, start=1):
-        rows.append(bench(run, seed, scen))
-        print(f"  [{index}/{len(runs)}] {label_of(run)}: done", file=sys.stderr, flush=True)
-    return pd.DataFrame(rows).set_index("controller")
-
-
 def print_report(table: pd.DataFrame, scen: Scenario, args: argparse.Namespace) -> None:
     """The scenario line, the table, the step targets and the accuracy target."""
-    noise = scen.noise_for("crn")
-    print(
-        f"scenario {scen.name}: {scen.problem.n_steps} steps, noise {noise}, plant noise "
-        f"scale {scen.noise_scale:g}" + course_note(scen)
-    )
-    print(f"time per step in ms over one episode (seed {args.seed}); total_s = sum of steps")
-    with pd.option_context("display.width", 250, "display.max_columns", 40):
-        print(table.to_string(float_format=lambda v: f"{v:.3f}"))
+    print_episode_table(table, scen, args.seed)
     print_lines(step_target_lines(table, acados=ACADOS in table.index))
     if args.accuracy_seeds:
         seeds = range(args.accuracy_seeds)
@@ -232,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     runs = planned_runs(args, parser)
     scen = scenario_or_exit(parser, args.scenario)
-    print_report(run_table(runs, args.seed, scen), scen, args)
+    table = run_table(runs, lambda run: bench(run, args.seed, scen), label_of)
+    print_report(table, scen, args)
     return 0
 
 

@@ -36,9 +36,15 @@ import mpc_zoo.controllers as controllers
 from mpc_zoo.cec import resolve_settings
 from mpc_zoo.controllers.registry import spec
 from mpc_zoo.controllers.setup import QPSetup
-from mpc_zoo.metrics import percentiles
 from mpc_zoo.scenarios import Scenario, load_scenario
-from studies.bench_common import bench_parser, controllers_or_exit, print_lines, scenario_or_exit
+from studies.bench_common import (
+    bench_parser,
+    controllers_or_exit,
+    outcome_columns,
+    print_lines,
+    scenario_or_exit,
+    timing_columns,
+)
 from studies.cli import StudyArgumentParser, add_scenario_argument
 
 # The step-time targets (ms, whole step including the build), checked in the printout.
@@ -71,22 +77,10 @@ def bench(
     controller = controllers.make(name, problem=scen.problem, **settings)
     rollout = scen.episode(controller, seed)
     frame = rollout.to_frame()
-    metrics = rollout.metrics()
     label = name + (BASELINE_SUFFIX if settings.get("fill") == "numpy" else "")
     if "preset" in settings:
         label += f" preset={settings['preset']}"
-    row: dict[str, float | str] = {"controller": label}
-    for column, label in (("step_time", "step"), ("build_time", "build"), ("solve_time", "solve")):
-        stats = percentiles(frame[column].to_numpy() * 1e3)
-        for key in ("median", "p95", "max"):
-            row[f"{label}_{key}"] = stats[key]
-    reported = frame["solver_reported_time"].to_numpy() * 1e3
-    row["solver_own_median"] = (
-        float(np.nanmedian(reported)) if np.isfinite(reported).any() else np.nan
-    )
-    row["rest_median"] = float(
-        np.median((frame["step_time"] - frame["build_time"] - frame["solve_time"]).to_numpy() * 1e3)
-    )
+    row: dict[str, float | str] = {"controller": label, **timing_columns(frame)}
     setup = controller.setup
     row["compiled_fill"] = float(setup.compiled_fill) if isinstance(setup, QPSetup) else np.nan
     row["total_s"] = float(frame["step_time"].sum())
@@ -95,9 +89,7 @@ def bench(
     row["sqp_iter_median"] = float(
         np.median([r.info.get("sqp_iterations", np.nan) for r in rollout.results])
     )
-    row["fallbacks"] = float(metrics["n_fallback"] + metrics["n_failed"])
-    row["collisions"] = float(metrics["collision_steps"])
-    row["aligned_err"] = float(metrics["aligned_error_trans"])
+    row.update(outcome_columns(rollout))
     return row
 
 

@@ -265,3 +265,17 @@ def test_the_benchmark_says_met_or_missed_and_refuses_bad_arguments(
     assert excinfo.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--accuracy-seeds must be >= 0" in err[0]
+
+
+def test_the_benchmark_registers_its_row_before_checking_it() -> None:
+    """``python -m studies.bench_condensed`` names a row the catalog does not hold: it
+    registers it before its argument checks, not only when it builds the controller."""
+    from studies import bench_condensed
+
+    controllers.unregister(NAME)
+    try:
+        parser = bench_condensed.build_parser()
+        runs = bench_condensed.planned_runs(parser.parse_args([]), parser)
+        assert runs[0] == (NAME, None)
+    finally:
+        controllers.register(CONDENSED_SPEC, overwrite=True)
