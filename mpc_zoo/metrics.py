@@ -6,11 +6,13 @@ depends on the model alone (``simulate`` imports it, never the other way round).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from mpc_zoo.model import (
     FloatArray,
@@ -23,6 +25,7 @@ from mpc_zoo.model import (
     step,
     wrap_angle,
 )
+from mpc_zoo.presets import COST_WEIGHTS, DEFAULT_PRESET
 from mpc_zoo.risk import step_collision_probability
 
 if TYPE_CHECKING:
@@ -71,6 +74,96 @@ def _time(what: str) -> str:
     return f"{what}, in seconds (the report shows milliseconds)"
 
 
+SHARED_PRESET = DEFAULT_PRESET
+"""The preset whose cost weights define the shared cost (``shared_discounted_cost``): the
+default of every family, so the weights the default controllers plan with."""
+
+FULL_HORIZON_WEIGHT = 0.99
+"""The share of the infinite discounted weight ``1 / (1 - gamma)`` that a start's
+remaining steps must carry to count in ``shared_discounted_cost_avg``."""
+
+
+def shared_weights(problem: Problem) -> Problem:
+    """``problem`` with the shared preset's cost weights (:data:`SHARED_PRESET`): each of
+    ``Q``, ``R``, ``q``, ``gamma`` that the preset sets replaces the problem's, the others
+    stay the problem's, as every family resolves them (``mpc_zoo.presets``)."""
+    weights = COST_WEIGHTS[SHARED_PRESET].stage_fields()
+    return replace(problem, **{k: v for k, v in weights.items() if v is not None})
+
+
+def shared_weights_text() -> str:
+    """The shared weights in words (``Q = 10 I, R = 0.05 I, q = 5, gamma the problem's``),
+    for a column's description and a report's text."""
+    weights = COST_WEIGHTS[SHARED_PRESET].stage_fields()
+    shown = [
+        f"{name} = {_matrix_text(value)}" for name, value in weights.items() if value is not None
+    ]
+    unset = [name for name, value in weights.items() if value is None]
+    return ", ".join(shown) + (f", {' and '.join(unset)} the problem's" if unset else "")
+
+
+def _matrix_text(value: object) -> str:
+    """A weight as the description writes it: ``10 I`` for a multiple of the identity."""
+    array = np.asarray(value, dtype=float)
+    if array.ndim == 2 and np.array_equal(array, array[0, 0] * np.eye(len(array))):
+        return f"{array[0, 0]:g} I"
+    return f"{array.tolist()}" if array.ndim else f"{float(array):g}"
+
+
+def discounted_tail_sums(costs: ArrayLike, gamma: float) -> FloatArray:
+    """``V_s = sum_{t >= s} gamma^(t-s) c_t`` for every start ``s`` of the stage costs
+    ``c`` (1-D), in one reverse pass of ``V_s = c_s + gamma V_{s+1}`` (a first-order
+    filter, which never forms ``gamma^t`` and so never underflows on a long episode);
+    ``gamma`` in (0, 1]."""
+    from scipy.signal import lfilter  # only here: the metrics load without scipy.signal
+
+    values = np.asarray(costs, dtype=float)
+    if values.ndim != 1:
+        raise ValueError(f"costs must be one-dimensional, got shape {values.shape}")
+    if not 0.0 < gamma <= 1.0:
+        raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
+    if values.size == 0:
+        return values.copy()
+    tails = lfilter([1.0], [1.0, -float(gamma)], values[::-1])[::-1]
+    return np.ascontiguousarray(tails, dtype=float)
+
+
+def full_horizon_steps(gamma: float, weight: float = FULL_HORIZON_WEIGHT) -> int | None:
+    """The fewest steps ``k`` whose discounted weight ``1 - gamma^k`` is at least
+    ``weight`` of the infinite sum's (``gamma^k <= 1 - weight``); None for ``gamma = 1``,
+    whose sum has no such horizon."""
+    if not 0.0 < gamma <= 1.0:
+        raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
+    if not 0.0 < weight < 1.0:
+        raise ValueError(f"weight must be in (0, 1), got {weight!r}")
+    if gamma == 1.0:
+        return None
+    steps = max(1, math.ceil(math.log(1.0 - weight) / math.log(gamma)))
+    while gamma**steps > 1.0 - weight:  # the logarithms' rounding, either way
+        steps += 1
+    while steps > 1 and gamma ** (steps - 1) <= 1.0 - weight:
+        steps -= 1
+    return steps
+
+
+def start_averaged_cost(costs: ArrayLike, gamma: float) -> float:
+    """The mean over the starts ``s`` of :func:`discounted_tail_sums`, over the starts
+    with :func:`full_horizon_steps` steps or more ahead (``s <= n - H``); NaN when there
+    is none (a short episode, or ``gamma = 1``)."""
+    return _start_average(discounted_tail_sums(costs, gamma), gamma)
+
+
+def _start_average(tails: FloatArray, gamma: float) -> float:
+    horizon = full_horizon_steps(gamma)
+    if horizon is None or tails.size < horizon:
+        return float("nan")
+    return float(tails[: tails.size - horizon + 1].mean())
+
+
+_course_gamma = Problem().gamma
+_course_horizon = full_horizon_steps(_course_gamma) or 0
+
+
 METRICS: dict[str, Column] = {
     "course_error_trans": Column(
         "float64",
@@ -99,8 +192,33 @@ METRICS: dict[str, Column] = {
     "discounted_cost": Column(
         "float64",
         "1",
-        "sum over the steps of gamma^t times the stage cost of (e_t, u_t) with the problem's "
-        "weights Q, q and R (docs/problem.md)",
+        "the problem-weight cost: sum over the steps t = 0 .. n-1 of gamma^t l(e_t, u_t) with "
+        "the problem's own Q, R, q and gamma (the course's Q = R = I, q = 1, gamma = 0.95 "
+        "unless the scenario sets others; docs/problem.md), which no default controller "
+        "plans with (shared_discounted_cost is the cost under the weights they do)",
+    ),
+    "shared_discounted_cost": Column(
+        "float64",
+        "1",
+        "the shared cost, the objective the default controllers minimise: sum over the steps "
+        "t = 0 .. n-1 of gamma^t l(e_t, u_t) with the shared default preset's weights "
+        f"(mpc_zoo.presets.COST_WEIGHTS[{SHARED_PRESET!r}]: {shared_weights_text()}). l is "
+        "the stage cost alone, "
+        "p~' Q p~ + q (1 - cos th~)^2 + u' R u: a CEC horizon's terminal weight stands in "
+        "for the cost beyond it, which this sum measures, and the obstacle penalties (CEC's "
+        "slack, GPI's collision cost) are left out, since collisions have their own columns",
+    ),
+    "shared_discounted_cost_avg": Column(
+        "float64",
+        "1",
+        "the shared cost started at every time s, sum over t >= s of gamma^(t-s) l(e_t, u_t) "
+        "with shared_discounted_cost's weights, averaged over the starts s whose remaining "
+        f"steps n - s carry at least {100 * FULL_HORIZON_WEIGHT:g} % of the infinite "
+        f"discounted weight (gamma^(n-s) <= {1 - FULL_HORIZON_WEIGHT:g}: s <= n - "
+        f"{_course_horizon} at gamma = {_course_gamma:g}), so that no start's sum is cut short "
+        "by the episode's end; NaN where no start has that many steps ahead (an episode of "
+        f"at most {_course_horizon - 1} steps at gamma = {_course_gamma:g}) or where gamma = 1 "
+        "(an undiscounted sum has no such horizon)",
     ),
     "collision_steps": Column(
         "int64", "steps", "steps whose next state x_{t+1} lies inside an obstacle"
@@ -221,6 +339,11 @@ def rollout_metrics(rollout: Episode) -> dict[str, float]:
     (:func:`mpc_zoo.risk.step_collision_probability`): the same expectation as
     ``collision_steps`` with far less spread (NaN where the position noise is not
     isotropic, 0 without noise).
+    ``discounted_cost`` weighs the stage cost with the problem's own weights;
+    ``shared_discounted_cost`` with the shared preset's (:func:`shared_weights`), the
+    objective the default controllers minimise, and ``shared_discounted_cost_avg`` is
+    that sum started at every time of the episode, averaged over the starts with a full
+    horizon ahead (:func:`start_averaged_cost`).
     """
     from mpc_zoo.controllers.base import Status  # loaded already when a rollout exists
 
@@ -239,6 +362,9 @@ def rollout_metrics(rollout: Episode) -> dict[str, float]:
     errors = error_state(problem, np.arange(n), states[:n])
     discounts = problem.gamma ** np.arange(n)
     discounted = float(np.sum(discounts * stage_cost(problem, errors, rollout.controls)))
+    # the objective the default controllers minimise, from every start at once
+    shared = shared_weights(problem)
+    shared_tails = discounted_tail_sums(stage_cost(shared, errors, rollout.controls), shared.gamma)
 
     clearance = signed_distance(problem, nxt)
     statuses = [r.status for r in rollout.results]
@@ -259,6 +385,8 @@ def rollout_metrics(rollout: Episode) -> dict[str, float]:
         "rms_pos_error": float(np.sqrt(np.mean(aligned_trans**2))),
         "max_pos_error": float(aligned_trans.max()),
         "discounted_cost": discounted,
+        "shared_discounted_cost": float(shared_tails[0]),
+        "shared_discounted_cost_avg": _start_average(shared_tails, shared.gamma),
         "collision_steps": int(np.sum(clearance < 0.0)),
         "max_penetration": float(max(0.0, -clearance.min())),
         "min_clearance": float(clearance.min()),

@@ -27,6 +27,7 @@ from pathlib import Path
 import pandas as pd
 
 from mpc_zoo.fileio import replaced_atomically
+from mpc_zoo.metrics import SHARED_PRESET, shared_weights_text
 from studies.report.results_tables import (
     BENCHMARK_COLUMNS,
     SAFETY_COLUMNS,
@@ -103,14 +104,20 @@ def _section(
     results_dir: Path,
     page_dir: Path,
     render: Callable[[pd.DataFrame], str],
-    note: str = "",
+    note: str | Callable[[pd.DataFrame], str] = "",
 ) -> str:
-    """A section's body: the table and its citation, or "not yet published"."""
+    """A section's body: the note (text, or made from the file), the table and its
+    citation, or "not yet published"."""
     path = source.path(results_dir)
     if not path.is_file():
         return _not_published(source)
-    table = render(pd.read_csv(path))
-    parts = [note, table, _citation(source, results_dir, page_dir)]
+    frame = pd.read_csv(path)
+    table = render(frame)
+    parts = [
+        note(frame) if callable(note) else note,
+        table,
+        _citation(source, results_dir, page_dir),
+    ]
     return "\n\n".join(p for p in parts if p)
 
 
@@ -123,6 +130,22 @@ HEADLINE_NOTE = (
     "the safety study measures the risk over thousands of episodes."
 )
 
+SHARED_COST_NOTE = (
+    "The shared discounted cost is the objective the default controllers minimise: the "
+    f"realised sum of gamma^t times the stage cost under the `{SHARED_PRESET}` preset's "
+    f"weights ({shared_weights_text()}) from t = 0; its start average is that sum started "
+    "at every step with a full discounted horizon ahead, averaged over those starts "
+    "(`docs/columns.md` says each exactly)."
+)
+"""The headline's sentence on the shared cost, where the file records it."""
+
+
+def headline_note(frame: pd.DataFrame) -> str:
+    """The headline's note, with :data:`SHARED_COST_NOTE` where ``frame`` has the shared
+    cost (a file made before it renders as it always did)."""
+    shared = any(c.startswith("shared_discounted_cost") for c in frame.columns)
+    return f"{HEADLINE_NOTE} {SHARED_COST_NOTE}" if shared else HEADLINE_NOTE
+
 
 def render_headline(results_dir: Path, page_dir: Path | None = None) -> str:
     """The headline table (the course shootout's summary, the peers left out) with its
@@ -130,7 +153,7 @@ def render_headline(results_dir: Path, page_dir: Path | None = None) -> str:
     root, ``results_dir``'s parent, where the README lies)."""
     results_dir = Path(results_dir)
     page_dir = results_dir.parent if page_dir is None else Path(page_dir)
-    return _section(SHOOTOUT, results_dir, page_dir, headline_table, HEADLINE_NOTE)
+    return _section(SHOOTOUT, results_dir, page_dir, headline_table, headline_note)
 
 
 def render_results_page(results_dir: Path, page_dir: Path | None = None) -> str:

@@ -130,6 +130,17 @@ HEADLINE_COLUMNS: tuple[Column, ...] = (
         ("aligned_error_trans_mean",),
         lambda r: _spread(r, "aligned_error_trans_mean", "aligned_error_trans_std"),
     ),
+    # shown only for a file made since the shared cost is recorded
+    Column(
+        "shared disc. cost",
+        ("shared_discounted_cost_mean",),
+        lambda r: _spread(r, "shared_discounted_cost_mean", "shared_discounted_cost_std"),
+    ),
+    Column(
+        "shared disc. cost, start avg",
+        ("shared_discounted_cost_avg_mean",),
+        lambda r: _spread(r, "shared_discounted_cost_avg_mean", "shared_discounted_cost_avg_std"),
+    ),
     Column("course error", ("course_error_trans_mean",), _fixed("course_error_trans_mean")),
     Column(
         "collision steps",

@@ -17,6 +17,7 @@ from typing import Any
 
 import pandas as pd
 
+from mpc_zoo.metrics import SHARED_PRESET, shared_weights_text
 from mpc_zoo.model import Problem
 from studies.report.provenance import Provenance
 from studies.report.tables import (
@@ -179,7 +180,14 @@ def accuracy_section(
         f"({NOT_MEASURED}: not measured, e.g. the spread of a single seed). The *aligned* "
         "error (x_{t+1} against r_{t+1}) is the honest tracking error, the *course* error "
         "(x_{t+1} against r_t) is the figure public write-ups of this problem quote "
-        f"({PROBLEM_DOC}). Collision and outside-map steps are totals over all seeds, the "
+        f"({PROBLEM_DOC}). The *shared* discounted cost is the objective the default "
+        "controllers minimise: the realised sum of gamma^t times the stage cost under the "
+        f"`{SHARED_PRESET}` preset's weights ({shared_weights_text()}), from t = 0; its "
+        "*start avg* is the same sum started at every step with a full discounted horizon "
+        "ahead, averaged over those starts. The cost under the *problem weights* is the "
+        "same sum from t = 0 under the problem's own weights, which no default controller "
+        "plans with (docs/columns.md says each column exactly). Collision and outside-map "
+        "steps are totals over all seeds, the "
         "clearance the smallest over all seeds (negative: inside an obstacle). "
         "Impossible-state steps are steps whose current state was already inside an "
         "obstacle or outside the map, flagged by the controller.",

@@ -347,10 +347,12 @@ ACCURACY_HEADER = (
     "controller",
     "aligned trans [m]",
     "aligned rot [rad]",
+    "shared disc. cost",
+    "shared disc. cost, start avg",
     "course trans [m]",
     "course rot [rad]",
     "RMS pos [m]",
-    "disc. cost",
+    "disc. cost, problem weights",
     "collision steps",
     "min clearance [m]",
     "outside map",
@@ -382,11 +384,19 @@ RELIABILITY_HEADER = (
 )
 
 
+def _mean_std(row: Any, metric: str) -> tuple[Any, Any]:
+    """A metric's mean and spread in a summary row; None where the row has neither."""
+    return getattr(row, f"{metric}_mean", None), getattr(row, f"{metric}_std", None)
+
+
 def _accuracy_row(name: str, row: Any) -> list[str]:
     return [
         f"`{name}`",
         format_spread(row.aligned_error_trans_mean, row.aligned_error_trans_std),
         format_spread(row.aligned_error_rot_mean, row.aligned_error_rot_std),
+        # a summary read from a file made before the shared cost has no such column
+        format_spread(*_mean_std(row, "shared_discounted_cost")),
+        format_spread(*_mean_std(row, "shared_discounted_cost_avg")),
         format_spread(row.course_error_trans_mean, row.course_error_trans_std),
         format_spread(row.course_error_rot_mean, row.course_error_rot_std),
         format_spread(row.rms_pos_error_mean, row.rms_pos_error_std, 3),

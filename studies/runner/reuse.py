@@ -14,6 +14,7 @@ steps).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,7 +22,14 @@ from pathlib import Path
 import pandas as pd
 
 from studies.runner.folder import StudyFolder
-from studies.runner.schema import RUN_KEY, RUN_OK, coerce, empty_table, run_schema
+from studies.runner.schema import (
+    RUN_KEY,
+    RUN_OK,
+    SHARED_COST_COLUMNS,
+    coerce,
+    empty_table,
+    run_schema,
+)
 from studies.runner.store import RUNS_FILE, RunStore
 from studies.runner.study import comparable_runs
 from studies.runner.tasks import RunTask, run_one
@@ -34,10 +42,13 @@ REPRODUCED_COLUMNS: tuple[str, ...] = (
     "aligned_error_rot",
     "course_error_trans",
     "discounted_cost",
+    *SHARED_COST_COLUMNS,
     "n_fallback",
     "n_failed",
 )
 """The outcome columns a rerun must reproduce exactly (timings never do)."""
+
+log = logging.getLogger(__name__)
 
 
 class CarriedRunsDiffer(ValueError):
@@ -87,7 +98,9 @@ def check_source(folder: Path, kind: str, parts: Sequence[str], option: str = "-
 def carried_runs(sources: Sequence[Path | str], tasks: Sequence[RunTask]) -> pd.DataFrame:
     """The successful runs stored in the part folders ``sources`` that are runs of
     ``tasks`` (same key, settings, length and noise mode); the first folder holding a
-    key wins. A folder without a run table is an error naming it."""
+    key wins. A folder without a run table is an error naming it. Rows whose table
+    predates the shared-cost columns (:data:`~studies.runner.schema.SHARED_COST_COLUMNS`)
+    are left out, with a warning, so that their runs are made again."""
     schema = run_schema()
     key = list(RUN_KEY)
     frames: list[pd.DataFrame] = []
@@ -98,6 +111,18 @@ def carried_runs(sources: Sequence[Path | str], tasks: Sequence[RunTask]) -> pd.
             raise CarriedRunsDiffer(f"--reuse {source}: no run table ({store.runs_path.name})")
         table = store.load_runs()
         table = comparable_runs(table[table["status"] == RUN_OK], tasks, key)
+        # A successful run always records the shared cost, so NaN there means a table
+        # made before the column: carried, such a run would show a cost never measured
+        # beside measured ones, so it is run again.
+        predating = table["shared_discounted_cost"].isna()
+        if predating.any():
+            log.warning(
+                "--reuse %s: %d run(s) predate the columns %s; they are run afresh",
+                source,
+                int(predating.sum()),
+                ", ".join(SHARED_COST_COLUMNS),
+            )
+            table = table[~predating]
         if table.empty:  # none of this study's runs here; table[[]] would drop the columns
             continue
         fresh = [k not in seen for k in table[key].itertuples(index=False, name=None)]

@@ -34,6 +34,7 @@ __all__ = [
     "RUN_KEY",
     "RUN_OK",
     "RUN_SCHEMA",
+    "SHARED_COST_COLUMNS",
     "STATUS_CATEGORIES",
     "STEP_COLUMNS",
     "STEP_SCHEMA",
@@ -224,8 +225,18 @@ OPTIONAL_RUN_COLUMNS: dict[str, object] = {
     "first_exception": "",
     "exception_steps": pd.NA,
     "cold": False,
+    "shared_discounted_cost": float("nan"),
+    "shared_discounted_cost_avg": float("nan"),
 }
-"""Run columns a table may lack (tables written before they were recorded)."""
+"""Run columns a table may lack (tables written before they were recorded), with the
+value that stands for "not recorded". A successful run always records
+``shared_discounted_cost``, so NaN there in a successful row means its table predates the
+column: the summary gives no mean over such rows (:mod:`studies.runner.summary`) and
+``--reuse`` reruns them (:mod:`studies.runner.reuse`)."""
+
+SHARED_COST_COLUMNS: tuple[str, ...] = ("shared_discounted_cost", "shared_discounted_cost_avg")
+"""The cost under the weights the default controllers plan with
+(:data:`mpc_zoo.metrics.METRICS`): optional run columns, NaN in tables made before them."""
 
 
 def run_schema(extra: Mapping[str, str] | None = None) -> dict[str, str]:

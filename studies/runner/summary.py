@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -10,7 +11,14 @@ import numpy as np
 import pandas as pd
 
 from mpc_zoo.metrics import METRICS
-from studies.runner.schema import RUN_FAILED, RUN_KEY, RUN_OK, Column, dtypes
+from studies.runner.schema import (
+    RUN_FAILED,
+    RUN_KEY,
+    RUN_OK,
+    SHARED_COST_COLUMNS,
+    Column,
+    dtypes,
+)
 
 
 def _over_runs(metric: str, how: str) -> str:
@@ -23,6 +31,12 @@ def _pooled_time(what: str) -> str:
         f"{what} pooled over every warm step (t >= 1) of the successful runs (without the "
         "steps table: the per-run figures' median), in seconds (the report shows milliseconds)"
     )
+
+
+_EVERY_RUN = (
+    "; NaN unless every successful run has a value, so that it is never a figure over some "
+    "of the seeds only (a run table made before the column has none)"
+)
 
 
 def _spread(metric: str, unit: str | None = None) -> dict[str, Column]:
@@ -54,6 +68,11 @@ SUMMARY_TABLE: dict[str, Column] = {
     **_spread("aligned_error_rot"),
     **_spread("rms_pos_error"),
     **_spread("discounted_cost"),
+    **{
+        name: dataclasses.replace(column, description=column.description + _EVERY_RUN)
+        for metric in SHARED_COST_COLUMNS
+        for name, column in _spread(metric).items()
+    },
     "collision_steps_total": Column("int64", "steps", _over_runs("collision_steps", "sum")),
     "max_penetration": Column("float64", "m", _over_runs("max_penetration", "largest")),
     "min_clearance": Column("float64", "m", _over_runs("min_clearance", "smallest")),
@@ -132,6 +151,7 @@ MEAN_COLUMNS: tuple[str, ...] = (
     "aligned_error_rot",
     "rms_pos_error",
     "discounted_cost",
+    *SHARED_COST_COLUMNS,
 )
 """Per-run metrics summarised as mean and standard deviation over seeds."""
 
@@ -227,7 +247,12 @@ def summarise(
         )
 
         def stat(column: str, how: str, frame: pd.DataFrame = ok) -> float:
-            values = frame[column].astype(float).dropna()
+            if column not in frame:  # a table from before the column
+                return math.nan
+            values = frame[column].astype(float)
+            if column in SHARED_COST_COLUMNS and values.isna().any():
+                return math.nan  # some runs lack it: a mean over the others would mislead
+            values = values.dropna()
             if values.empty:
                 return math.nan
             if how == "std":
