@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers.family import Family, Look
+from mpc_zoo.controllers.provisional import CONDENSED_SPEC as PROVISIONAL_CONDENSED
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
     bench_parser,
@@ -47,22 +47,10 @@ from studies.bench_common import (
 )
 from studies.cli import StudyArgumentParser, add_scenario_argument
 
-CONDENSED = "rti-condensed-daqp"
-CONDENSED_SPEC = controllers.ControllerSpec(
-    name=CONDENSED,
-    factory="mpc_zoo.controllers.sqp:SQPController",
-    description="real-time iteration: the QP condensed (states eliminated) to a dense QP in "
-    "the controls and slacks, DAQP warm-started from the last active set shifted by one stage",
-    family=Family.SQP,
-    look=Look("#ed0dd9", "d", filled=False),
-    requires=("daqp",),
-    settings={"mode": "rti", "backend": "condensed-daqp"},
-    install_hint="pip install daqp",
-    benchmark_only=True,
-)
-"""The condensed row, registered by this benchmark (and its tests) only: it joins the
-catalog once it is recorded in the golden records of every machine kind and published
-in the reference results; until then a catalog entry would leave both incomplete."""
+CONDENSED_SPEC = PROVISIONAL_CONDENSED
+"""The condensed row, a provisional one (:mod:`mpc_zoo.controllers.provisional`):
+registered by this benchmark and its tests only."""
+CONDENSED = CONDENSED_SPEC.name
 BASELINES: tuple[str, ...] = ("rti-osqp", "rti-daqp")
 WARM_VARIANTS: tuple[str, ...] = ("keep", "cold")
 """The warm starts run beside the registered one (the active set shifted by one stage)."""

@@ -40,7 +40,7 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers.ltv.cvxpygen import LTV_CVXPYGEN, LTV_CVXPYGEN_SPEC
+from mpc_zoo.controllers.provisional import LTV_CVXPYGEN_SPEC
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
     bench_parser,
@@ -54,6 +54,7 @@ from studies.bench_common import (
 )
 from studies.cli import StudyArgumentParser, add_scenario_argument
 
+LTV_CVXPYGEN = LTV_CVXPYGEN_SPEC.name
 OSQP = "ltv-osqp"
 RATIO_TARGET = 0.3
 """ltv-cvxpygen's median step at most this times the same-run ltv-osqp's."""
@@ -63,7 +64,7 @@ its standard errors."""
 _SETUP_SCRIPT = """
 import json, sys
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers.ltv.cvxpygen import LTV_CVXPYGEN_SPEC
+from mpc_zoo.controllers.provisional import LTV_CVXPYGEN_SPEC
 from mpc_zoo.scenarios import load_scenario
 controllers.register(LTV_CVXPYGEN_SPEC, overwrite=True)
 ctrl = controllers.make(LTV_CVXPYGEN_SPEC.name, problem=load_scenario(sys.argv[1]).problem)

@@ -33,7 +33,7 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers.family import Family, Look
+from mpc_zoo.controllers.provisional import HPIPM_SPEC as PROVISIONAL_HPIPM
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
     bench_parser,
@@ -48,22 +48,10 @@ from studies.bench_common import (
 )
 from studies.cli import StudyArgumentParser, add_scenario_argument
 
-HPIPM = "rti-hpipm"
-HPIPM_SPEC = controllers.ControllerSpec(
-    name=HPIPM,
-    factory="mpc_zoo.controllers.sqp:SQPController",
-    description="real-time iteration: the QP in its stage form on HPIPM (Riccati-based "
-    "interior point, through CasADi's conic plugin)",
-    family=Family.SQP,
-    look=Look("#005555", "8", filled=False),
-    requires=("casadi",),
-    settings={"mode": "rti", "backend": "hpipm"},
-    install_hint="pip install 'casadi>=3.6' (its wheels ship the hpipm plugin)",
-    benchmark_only=True,
-)
-"""The HPIPM row, registered by this benchmark (and its tests) only: it joins the catalog
-once it is recorded in the golden records of every machine kind and published in the
-reference results; until then a catalog entry would leave both incomplete."""
+HPIPM_SPEC = PROVISIONAL_HPIPM
+HPIPM = HPIPM_SPEC.name
+"""The HPIPM row, a provisional one (:mod:`mpc_zoo.controllers.provisional`): registered
+by this benchmark and its tests only."""
 OSQP = "rti-osqp"
 MATCHED_TOL = 1e-7
 """The QP tolerance of the accuracy-matched OSQP row."""

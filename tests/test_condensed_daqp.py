@@ -14,6 +14,7 @@ import pytest
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.base import Status
+from mpc_zoo.controllers.provisional import CONDENSED_SPEC
 from mpc_zoo.controllers.qp.backends import installed_backends
 from mpc_zoo.controllers.qp.backends.condensed_daqp import CondensedDAQPBackend
 from mpc_zoo.controllers.qp.condense import Condenser, cec_layout
@@ -21,7 +22,6 @@ from mpc_zoo.controllers.qp.structure import QPData
 from mpc_zoo.controllers.sqp import SQPController
 from mpc_zoo.model import Problem
 from mpc_zoo.simulate import simulate
-from studies.bench_condensed import CONDENSED_SPEC
 
 pytest.importorskip("daqp")
 

@@ -21,6 +21,7 @@ if not casadi.has_conic("hpipm"):
 
 import mpc_zoo.controllers as controllers  # noqa: E402
 from mpc_zoo.controllers.base import Status  # noqa: E402
+from mpc_zoo.controllers.provisional import HPIPM_SPEC  # noqa: E402
 from mpc_zoo.controllers.qp.backends import hpipm, installed_backends  # noqa: E402
 from mpc_zoo.controllers.qp.backends.hpipm import HPIPMBackend  # noqa: E402
 from mpc_zoo.controllers.qp.stages import stage_form  # noqa: E402
@@ -28,7 +29,6 @@ from mpc_zoo.controllers.qp.structure import QPData  # noqa: E402
 from mpc_zoo.controllers.sqp import SQPController  # noqa: E402
 from mpc_zoo.model import Problem  # noqa: E402
 from mpc_zoo.simulate import simulate  # noqa: E402
-from studies.bench_hpipm import HPIPM_SPEC  # noqa: E402
 
 NAME = HPIPM_SPEC.name
 # Fixed states of the course (step, state), as tests/test_condensed_daqp.py has them.

@@ -25,11 +25,8 @@ import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.base import Status
 from mpc_zoo.controllers.ccompile import CompileError
 from mpc_zoo.controllers.ltv import LTVController, codegen, generated
-from mpc_zoo.controllers.ltv.cvxpygen import (
-    LTV_CVXPYGEN_SPEC,
-    CvxpygenOptions,
-    LTVCvxpygenController,
-)
+from mpc_zoo.controllers.ltv.cvxpygen import CvxpygenOptions, LTVCvxpygenController
+from mpc_zoo.controllers.provisional import LTV_CVXPYGEN_SPEC
 from mpc_zoo.model import Problem
 from mpc_zoo.simulate import simulate
 

@@ -35,7 +35,10 @@ def _write(root: Path, frame: pd.DataFrame) -> Path:
 
 def test_timing_columns_are_recognised() -> None:
     assert is_timing("wall_time") and is_timing("step_time_p95") and is_timing("peak_memory_mb")
-    assert is_timing("cold")
+    assert is_timing("cold") and is_timing("setup [s]") and is_timing("step median [ms]")
+    assert is_timing("step median, project / peer") and is_timing("breakdown_rest_median")
+    assert not is_timing("n_steps") and not is_timing("first_exception")
+    assert not is_timing("error_ratio") and is_timing("step_median_ratio")
     assert not is_timing("aligned_error_trans") and not is_timing("collision_steps")
 
 

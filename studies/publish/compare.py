@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -23,11 +24,24 @@ from pathlib import Path
 
 import pandas as pd
 
-TIMING_WORDS = ("time", "memory", "_ms", "_s_", "wall")
-"""A column whose name holds one of these measures a clock or memory use."""
-TIMING_NAMES = frozenset({"cold", "attempts", "date", "speedup", "ratio", "time_ratio"})
-"""Columns that depend on which worker ran first, on retries after a timeout, on the
-date, or on timing ratios."""
+TIMING_TOKENS = frozenset(
+    {
+        *("time", "times", "wall", "memory", "setup", "build", "solve", "solver"),
+        *("breakdown", "rest", "fill", "speedup", "met", "cold", "attempts"),
+        *("date", "s", "ms", "us", "mb"),
+    }
+)
+"""A column whose name holds one of these words measures a clock or memory, or says
+whether a speed target was met, which worker ran first, how often a run was retried
+after a timeout, or when."""
+TIMING_NAMES = frozenset({"ratio"})
+"""Whole names that are timings: the peer comparison's time ratio (an error ratio says
+``error_ratio``)."""
+STEP_STATISTICS = frozenset({"median", "p95", "max", "mean", "first"})
+"""``step`` with one of these is a step-time statistic (``collision_steps`` is a count)."""
+UNMATCHED_TABLES = frozenset({"provenance.csv"})
+"""Tables that say how, where and when a folder was made (its command line, date and
+duration), not what it found: not compared."""
 KEY_CANDIDATES = (
     ("controller", "scenario", "seed", "noise_mode", "noise_scale"),
     ("controller", "scenario", "noise_mode"),
@@ -42,8 +56,13 @@ FLOAT_RTOL = 0.0
 
 
 def is_timing(column: str) -> bool:
-    name = column.lower()
-    return name in TIMING_NAMES or any(word in name for word in TIMING_WORDS)
+    """Whether the column ``column`` measures time or memory (by the words of its name)."""
+    if column in TIMING_NAMES:
+        return True
+    tokens = set(re.split(r"[^a-z0-9]+", column.lower())) - {""}
+    if tokens & TIMING_TOKENS:
+        return True
+    return "step" in tokens and bool(tokens & STEP_STATISTICS)
 
 
 @dataclass(frozen=True)
@@ -117,7 +136,7 @@ def compare_roots(a: Path, b: Path, subset: bool = False) -> tuple[list[Differen
     """The differences between the CSV tables both roots hold, and how many were compared."""
     ta, tb = tables_under(a), tables_under(b)
     out: list[Difference] = []
-    common = sorted(set(ta) & set(tb))
+    common = sorted(n for n in set(ta) & set(tb) if Path(n).name not in UNMATCHED_TABLES)
     for name in common:
         out += compare_tables(name, pd.read_csv(ta[name]), pd.read_csv(tb[name]), subset)
     return out, len(common)

@@ -86,11 +86,14 @@ Mutation = Callable[[str], object]
 
 def pinned_controllers() -> list[str]:
     import mpc_zoo.controllers as controllers
+    from mpc_zoo.controllers.provisional import PROVISIONAL
 
+    # A provisional row has no record on the other machine kinds yet: that is what
+    # keeps it out of the catalog (mpc_zoo.controllers.provisional).
     return [
         n
         for n in controllers.available(include_benchmark=True)
-        if controllers.spec(n).family != PEER_FAMILY
+        if controllers.spec(n).family != PEER_FAMILY and n not in PROVISIONAL
     ]
 
 

@@ -16,7 +16,7 @@ start both take the same iterations to the same plan (to about 1e-11 on the test
 states, ``tests/test_ltv_cvxpygen.py``). A status other than ``solved`` (or a
 non-finite solution) falls back to the shifted plan as the LTV controller does.
 
-The row is registered by the benchmark and the tests only (:data:`LTV_CVXPYGEN_SPEC`),
+Its row, ``ltv-cvxpygen``, is a provisional one (:mod:`mpc_zoo.controllers.provisional`),
 through the import gate :mod:`~mpc_zoo.controllers.ltv.cvxpygen_gate`, which lists it as
 unavailable, with the reason, where no C/C++ compiler or cmake is found.
 """
@@ -32,10 +32,8 @@ from typing import Any, ClassVar
 import cvxpy as cp
 
 from mpc_zoo.cec import DEFAULT_PRESET, CECSettings
-from mpc_zoo.controllers.family import Family, Look
 from mpc_zoo.controllers.ltv.codegen import (
     CODEGEN_SOLVERS,
-    INSTALL_HINT,
     CodegenError,
     cached_entry,
     toolchain_problem,
@@ -44,7 +42,6 @@ from mpc_zoo.controllers.ltv.controller import LTVController, _SolveOutcome
 from mpc_zoo.controllers.ltv.generated import GeneratedSolver
 from mpc_zoo.controllers.ltv.solvers import solver_options as resolve_solver_options
 from mpc_zoo.controllers.planning import StepTimes
-from mpc_zoo.controllers.registry import ControllerSpec
 from mpc_zoo.controllers.setup import LTVSetup
 from mpc_zoo.model import Problem
 
@@ -219,18 +216,3 @@ class LTVCvxpygenController(LTVController):
         return outcome
 
 
-LTV_CVXPYGEN = "ltv-cvxpygen"
-LTV_CVXPYGEN_SPEC = ControllerSpec(
-    name=LTV_CVXPYGEN,
-    factory="mpc_zoo.controllers.ltv.cvxpygen_gate:LTVCvxpygenController",
-    description="CEC as ltv-osqp's cvxpy LTV-MPC QP, generated to C by cvxpygen (OSQP, "
-    "ltv-osqp's settings), compiled once per problem into the cache",
-    family=Family.LTV,
-    look=Look("#6a3d9a", "d", filled=False),
-    requires=("cvxpy", "osqp", "cvxpygen"),
-    settings={"solver": "OSQP"},
-    install_hint=f"{INSTALL_HINT}, with a C and a C++ compiler and cmake",
-    benchmark_only=True,
-)
-"""The row, registered by its benchmark (``studies.bench_cvxpygen``) and its tests only:
-it joins the catalog once it is recorded in the golden records of every machine kind."""

@@ -1,0 +1,76 @@
+"""The provisional rows: controllers that work and are measured, but are not yet in the
+catalog.
+
+A catalog row joins the golden records on every machine kind the project checks
+(``tests/golden/``, docs/reproducibility.md) and the published reference results. A row
+built on a machine of one kind can be neither until it has been recorded on the others,
+so it waits here: each spec is complete (factory, family, look, requirements, install
+hint, test settings), ``benchmark_only``, and registered only on request, by its
+benchmark script, its tests, or a study run with
+``--plugin mpc_zoo.controllers.provisional_rows``. Moving a spec from
+:data:`PROVISIONAL` to the catalog is the whole promotion.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from mpc_zoo.controllers.family import Family, Look
+from mpc_zoo.controllers.registry import ControllerSpec, register
+
+HPIPM_SPEC = ControllerSpec(
+    name="rti-hpipm",
+    factory="mpc_zoo.controllers.sqp:SQPController",
+    description="real-time iteration: the QP in its stage form on HPIPM (Riccati-based "
+    "interior point, through CasADi's conic plugin)",
+    family=Family.SQP,
+    look=Look("#005555", "8", filled=False),
+    requires=("casadi",),
+    settings={"mode": "rti", "backend": "hpipm"},
+    install_hint="pip install 'casadi>=3.6' (its wheels ship the hpipm plugin)",
+    benchmark_only=True,
+)
+CONDENSED_SPEC = ControllerSpec(
+    name="rti-condensed-daqp",
+    factory="mpc_zoo.controllers.sqp:SQPController",
+    description="real-time iteration: the QP condensed (states eliminated) to a dense QP in "
+    "the controls and slacks, DAQP warm-started from the last active set shifted by one stage",
+    family=Family.SQP,
+    look=Look("#ed0dd9", "d", filled=False),
+    requires=("daqp",),
+    settings={"mode": "rti", "backend": "condensed-daqp"},
+    install_hint="pip install daqp",
+    benchmark_only=True,
+)
+LTV_CVXPYGEN_SPEC = ControllerSpec(
+    name="ltv-cvxpygen",
+    factory="mpc_zoo.controllers.ltv.cvxpygen_gate:LTVCvxpygenController",
+    description="CEC as ltv-osqp's cvxpy LTV-MPC QP, generated to C by cvxpygen (OSQP, "
+    "ltv-osqp's settings), compiled once per problem into the cache",
+    family=Family.LTV,
+    look=Look("#6a3d9a", "d", filled=False),
+    requires=("cvxpy", "osqp", "cvxpygen"),
+    settings={"solver": "OSQP"},
+    install_hint='pip install -e ".[codegen]", with a C and a C++ compiler and cmake',
+    benchmark_only=True,
+)
+
+PROVISIONAL: dict[str, ControllerSpec] = {
+    spec.name: spec for spec in (HPIPM_SPEC, CONDENSED_SPEC, LTV_CVXPYGEN_SPEC)
+}
+"""Every provisional row, by name."""
+
+
+def register_provisional(names: Iterable[str] | None = None) -> list[str]:
+    """Register the provisional rows ``names`` (all when None), replacing an earlier
+    registration of the same name; the names registered. An unknown name is a
+    ValueError naming the known ones."""
+    wanted = list(PROVISIONAL) if names is None else list(names)
+    unknown = [n for n in wanted if n not in PROVISIONAL]
+    if unknown:
+        raise ValueError(
+            f"unknown provisional rows {unknown}; known: {', '.join(sorted(PROVISIONAL))}"
+        )
+    for name in wanted:
+        register(PROVISIONAL[name], overwrite=True)
+    return wanted
