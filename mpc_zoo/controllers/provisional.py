@@ -54,9 +54,23 @@ LTV_CVXPYGEN_SPEC = ControllerSpec(
     install_hint='pip install -e ".[codegen]", with a C and a C++ compiler and cmake',
     benchmark_only=True,
 )
+CEC_GPI_SPEC = ControllerSpec(
+    name="cec-gpi",
+    factory="mpc_zoo.controllers.nlp.cec_gpi:CECGPIController",
+    description="the CEC NLP over 5 steps (FATROP) closed by GPI's value function (the "
+    "fine tuned-weight MDP, cubic interpolant) as its terminal cost",
+    family=Family.NLP,
+    look=Look("#5a7d9a", "s", filled=False),
+    requires=("casadi", "scipy", "tqdm"),
+    settings={"horizon": 5},
+    install_hint="pip install casadi scipy tqdm",
+    benchmark_only=True,
+    needs_periodic_reference=True,
+    test_settings={"gpi_preset": "tiny", "cache": False, "progress": False, "jit": False},
+)
 
 PROVISIONAL: dict[str, ControllerSpec] = {
-    spec.name: spec for spec in (HPIPM_SPEC, CONDENSED_SPEC, LTV_CVXPYGEN_SPEC)
+    spec.name: spec for spec in (HPIPM_SPEC, CONDENSED_SPEC, LTV_CVXPYGEN_SPEC, CEC_GPI_SPEC)
 }
 """Every provisional row, by name."""
 

@@ -28,7 +28,7 @@ from mpc_zoo.controllers.nlp.solver import (
     build_nlp,
     resolve_plugin_options,
 )
-from mpc_zoo.controllers.nlp.transcription import Layout
+from mpc_zoo.controllers.nlp.transcription import Layout, TerminalTerm
 from mpc_zoo.controllers.planning import PlanningController, StepTimes
 from mpc_zoo.controllers.setup import NLPSetup
 from mpc_zoo.model import CONTROL_DIM, STATE_DIM, FloatArray, Problem
@@ -101,12 +101,19 @@ class NLPController(PlanningController):
             )
         return compiler
 
+    def extra_terminal_term(self) -> TerminalTerm | None:
+        """A cost on x_T beside the shared problem's (None here: the problem's own terms
+        only); a subclass that returns one also writes its parameters in
+        :meth:`_fill_inputs`."""
+        return None
+
     def _build(self) -> None:
         solver, jit = self.options.solver, self.options.jit
         options = self._plugin_options(warm=not self.options.rebuild_each_step)
+        extra = self.extra_terminal_term()
         try:
             try:
-                built = build_nlp(self.cec, solver, options, self._compiler)
+                built = build_nlp(self.cec, solver, options, self._compiler, extra)
             except nlp_codegen.CompileError as exc:
                 if jit is True:
                     raise ValueError(f"jit=True: compiling the NLP failed: {exc}") from exc
@@ -117,7 +124,7 @@ class NLPController(PlanningController):
                     stacklevel=3,
                 )
                 self._compiler = None
-                built = build_nlp(self.cec, solver, options, None)
+                built = build_nlp(self.cec, solver, options, None, extra)
         except RuntimeError as exc:  # CasADi rejects an unknown plugin option here
             raise ValueError(
                 f"could not build the {solver} NLP with solver_options="
@@ -160,7 +167,8 @@ class NLPController(PlanningController):
         call = built.call
         call.x0[:] = guess
         call.p[:STATE_DIM] = x
-        call.p[STATE_DIM:] = self.cec.reference_parameters(t)
+        window = slice(STATE_DIM, STATE_DIM * (built.layout.horizon + 1))
+        call.p[window] = self.cec.reference_parameters(t)
         lower, upper = self.cec.map_bounds(x)
         call.lbx[built.layout.pos_index] = lower
         call.ubx[built.layout.pos_index] = upper

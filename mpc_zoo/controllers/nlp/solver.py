@@ -18,7 +18,13 @@ import numpy as np
 
 from mpc_zoo.cec import CECProblem
 from mpc_zoo.controllers import nlp_codegen
-from mpc_zoo.controllers.nlp.transcription import Layout, SymbolicNLP, layout, symbolic_nlp
+from mpc_zoo.controllers.nlp.transcription import (
+    Layout,
+    SymbolicNLP,
+    TerminalTerm,
+    layout,
+    symbolic_nlp,
+)
 
 SOLVERS: tuple[str, ...] = ("ipopt", "fatrop")
 """The CasADi plugins an :class:`~mpc_zoo.controllers.nlp.NLPController` runs."""
@@ -207,15 +213,17 @@ def build_nlp(
     solver: str,
     plugin_options: dict[str, Any],
     compiler: str | None = None,
+    extra: TerminalTerm | None = None,
 ) -> BuiltNLP:
     """Build the parametric CEC NLP and its ``nlpsol`` (the one-off, expensive part).
 
     With a C ``compiler``, the solver evaluates the NLP's functions as compiled C from
     :mod:`mpc_zoo.controllers.nlp_codegen` (compiled once, then loaded from the cache);
-    without, in CasADi's SX virtual machine."""
+    without, in CasADi's SX virtual machine. An ``extra`` terminal term joins the cost of
+    x_T (:func:`~mpc_zoo.controllers.nlp.transcription.symbolic_nlp`)."""
     start = time.perf_counter()
     lay = layout(problem.horizon, problem.n_obstacles, problem.settings.hard_obstacles)
-    nlp = symbolic_nlp(problem, lay)
+    nlp = symbolic_nlp(problem, lay, extra)
     opts = _solver_options(solver, lay, plugin_options)
     function, compile_time = _nlpsol(nlp, solver, opts, compiler)
     call = BufferedSolver(function, lay.n_w, int(nlp.p.shape[0]), lay.n_g)

@@ -24,7 +24,7 @@ The costs and constraints are the symbolic ones of
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -107,6 +107,20 @@ def layout(horizon: int, n_obs: int, hard_obstacles: bool = False) -> Layout:
     )
 
 
+class TerminalTerm(Protocol):
+    """An extra cost on x_T beside the problem's own terms, with parameters of its own
+    (appended to ``p`` after the reference window, written by the controller each step)."""
+
+    @property
+    def n_parameters(self) -> int:
+        """How many parameters the term reads."""
+        ...
+
+    def symbolic(self, x: Any, r: Any, parameters: Any) -> Any:
+        """The cost of x_T against its reference r_{t+T}, given the term's parameters."""
+        ...
+
+
 @dataclass
 class SymbolicNLP:
     """The NLP in CasADi's terms: variables ``w``, parameters ``p`` (the state and the
@@ -118,17 +132,21 @@ class SymbolicNLP:
     g: Any
 
 
-def symbolic_nlp(problem: CECProblem, lay: Layout) -> SymbolicNLP:
+def symbolic_nlp(
+    problem: CECProblem, lay: Layout, extra: TerminalTerm | None = None
+) -> SymbolicNLP:
     """Lay the shared problem's symbolic costs and constraints out over the stages of
     ``lay``: for k = 0..T the dynamics gap x_{k+1} - f(x_k, u_k) (k < T), then stage k's
-    path rows (x_0 - x for k = 0, the obstacles for k >= 1)."""
+    path rows (x_0 - x for k = 0, the obstacles for k >= 1). An ``extra`` terminal term is
+    added to the cost of x_T, its parameters after the reference window in ``p``."""
     import casadi as ca
 
     T = lay.horizon
+    n_extra = 0 if extra is None else extra.n_parameters
     w = ca.SX.sym("w", lay.n_w)
-    p = ca.SX.sym("p", STATE_DIM + STATE_DIM * T)
+    p = ca.SX.sym("p", STATE_DIM + STATE_DIM * T + n_extra)
     x_now = p[:STATE_DIM]
-    refs = ca.reshape(p[STATE_DIM:], STATE_DIM, T)  # column i is r_{t+i+1}
+    refs = ca.reshape(p[STATE_DIM : STATE_DIM * (T + 1)], STATE_DIM, T)  # column i: r_{t+i+1}
 
     def x(k: int) -> Any:
         return w[int(lay.x_index[k, 0]) : int(lay.x_index[k, 0]) + STATE_DIM]
@@ -155,6 +173,8 @@ def symbolic_nlp(problem: CECProblem, lay: Layout) -> SymbolicNLP:
         terminal = problem.terminal_cost_symbolic(x(k), r_k) if k == T else None
         if terminal is not None:
             cost += terminal
+        if k == T and extra is not None:
+            cost += extra.symbolic(x(k), r_k, p[STATE_DIM * (T + 1) :])
         path = problem.obstacle_constraints_symbolic(k - 1, x(k), s(k))
         if lay.core_g_index.shape[1]:
             path += problem.obstacle_core_symbolic(x(k))
