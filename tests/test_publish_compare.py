@@ -75,3 +75,16 @@ def test_bad_input_is_one_line_and_exit_2(
     (tmp_path / "x").mkdir()
     assert main([str(tmp_path / "x"), str(tmp_path / "x")]) == 2
     assert "no CSV table" in capsys.readouterr().err
+
+
+def test_only_restricts_the_comparison_to_the_named_tables(tmp_path: Path) -> None:
+    a = _write(tmp_path / "a", _runs([0, 1, 2]))
+    b = _write(tmp_path / "b", _runs([1]))
+    pd.DataFrame({"controller": ["rti-osqp"], "aligned_error_mean": [1.0]}).to_csv(
+        a / "suite" / "summary.csv", index=False
+    )
+    pd.DataFrame({"controller": ["rti-osqp"], "aligned_error_mean": [2.0]}).to_csv(
+        b / "suite" / "summary.csv", index=False
+    )
+    assert compare_roots(a, b, subset=True)[1] == 2  # the summary differs: other seeds
+    assert compare_roots(a, b, subset=True, only=["runs.csv"]) == ([], 1)

@@ -132,11 +132,18 @@ def tables_under(root: Path) -> dict[str, Path]:
     return {str(p.relative_to(root)): p for p in sorted(root.rglob("*.csv"))}
 
 
-def compare_roots(a: Path, b: Path, subset: bool = False) -> tuple[list[Difference], int]:
-    """The differences between the CSV tables both roots hold, and how many were compared."""
+def compare_roots(
+    a: Path, b: Path, subset: bool = False, only: Sequence[str] = ()
+) -> tuple[list[Difference], int]:
+    """The differences between the CSV tables both roots hold (those whose file name is
+    in ``only``, when given), and how many were compared."""
     ta, tb = tables_under(a), tables_under(b)
     out: list[Difference] = []
-    common = sorted(n for n in set(ta) & set(tb) if Path(n).name not in UNMATCHED_TABLES)
+    common = sorted(
+        n
+        for n in set(ta) & set(tb)
+        if Path(n).name not in UNMATCHED_TABLES and (not only or Path(n).name in only)
+    )
     for name in common:
         out += compare_tables(name, pd.read_csv(ta[name]), pd.read_csv(tb[name]), subset)
     return out, len(common)
@@ -153,6 +160,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--subset", action="store_true", help="B reruns part of A's runs: compare B's rows only"
     )
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        default=(),
+        metavar="FILE",
+        help="compare the tables of these file names only (e.g. runs.csv: a subset rerun's "
+        "summaries cover other seeds)",
+    )
     parser.add_argument("--limit", type=int, default=20, help="differences printed at most")
     return parser
 
@@ -163,7 +178,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not root.is_dir():
             print(f"error: {root} is not a folder", file=sys.stderr)
             return 2
-    differences, n = compare_roots(args.a, args.b, args.subset)
+    differences, n = compare_roots(args.a, args.b, args.subset, args.only)
     if n == 0:
         print(f"error: {args.a} and {args.b} hold no CSV table in common", file=sys.stderr)
         return 2
