@@ -38,11 +38,18 @@ AXES: tuple[str, ...] = (HORIZON_AXIS, OBSTACLE_AXIS)
 
 DEFAULT_CONTROLLERS: tuple[str, ...] = (
     *("rti-osqp", "rti-clarabel", "rti-daqp", "sqp-osqp"),
+    *("rti-hpipm", "rti-condensed-daqp"),
     *("nlp-ipopt", "nlp-fatrop", "ltv-osqp", "ltv-clarabel"),
 )
 """The methods compared by default (those installed here): sparse QPs inside real-time
-iteration and full SQP, the multiple-shooting NLP on IPOPT and on FATROP, and the cvxpy
-LTV-MPC QP."""
+iteration and full SQP, the Riccati interior point on the stage structure (HPIPM) and
+the condensed dense QP on DAQP (both provisional rows, :mod:`mpc_zoo.controllers.provisional`,
+registered through :data:`PROVISIONAL_PLUGIN`), the multiple-shooting NLP on IPOPT and on
+FATROP, and the cvxpy LTV-MPC QP. ``ltv-cvxpygen`` is left to ``--controllers``: it
+generates and compiles C once per problem shape, about a minute for each of the cells."""
+PROVISIONAL_PLUGIN = "mpc_zoo.controllers.provisional_rows"
+"""The plugin every scaling study loads, in this process and its workers, so that the
+provisional rows can be named."""
 DEFAULT_HORIZONS: tuple[int, ...] = (5, 10, 15, 20, 30, 45, 60)
 DEFAULT_OBSTACLES: tuple[int, ...] = (0, 2, 6, 12)
 DEFAULT_OBSTACLE_HORIZON = 15
@@ -237,7 +244,8 @@ QUICK = Profile(QUICK_HORIZONS, QUICK_OBSTACLES, QUICK_SEEDS, QUICK_STEPS)
 def plan_from_args(args: argparse.Namespace) -> ScalingPlan:
     """The study the arguments describe, checked before anything runs."""
     cli.check_numbers(args)
-    plugins = cli.load_plugins(args.plugin)  # first: they register the names checked next
+    # first: they register the names checked next
+    plugins = cli.load_plugins([PROVISIONAL_PLUGIN, *(args.plugin or ())])
     names = _controllers(args)
     profile = QUICK if args.quick else FULL
     horizons = parse_counts(
