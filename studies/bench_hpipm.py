@@ -13,6 +13,7 @@ row's on seeds 0-19::
     python -m studies.bench_hpipm
     python -m studies.bench_hpipm --seed 3 --accuracy-seeds 10
     python -m studies.bench_hpipm --scenario obstacles-none   # or a TOML file
+    python -m studies.bench_hpipm --sqp      # full SQP too: sqp-hpipm, sqp-osqp, sqp-clarabel
 
 The targets (set on the course problem): median step at most 0.6 x the same-run
 ``rti-osqp qp_tol=1e-7``'s, the mean aligned error over the accuracy seeds no higher than
@@ -34,6 +35,7 @@ import pandas as pd
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.provisional import HPIPM_SPEC as PROVISIONAL_HPIPM
+from mpc_zoo.controllers.provisional import SQP_HPIPM_SPEC
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
     bench_parser,
@@ -65,6 +67,10 @@ ACCURACY_SE = 2.0
 Run = tuple[str, float | None]
 """A controller's name and the QP tolerance it is given (None: its own)."""
 MATCHED: Run = (OSQP, MATCHED_TOL)
+SQP_HPIPM = SQP_HPIPM_SPEC.name
+SQP_BASELINES: tuple[str, ...] = ("sqp-osqp", "sqp-clarabel")
+"""The same-run rows ``--sqp`` compares sqp-hpipm with (no target: full SQP is no real-time
+row)."""
 
 
 def label_of(run: Run) -> str:
@@ -76,6 +82,7 @@ def make(run: Run, scen: Scenario) -> controllers.Controller:
     """The controller of ``run`` on the scenario's problem."""
     name, tol = run
     controllers.register(HPIPM_SPEC, overwrite=True)
+    controllers.register(SQP_HPIPM_SPEC, overwrite=True)
     settings: dict[str, Any] = {} if tol is None else {"qp_tol": tol}
     return controllers.make(name, problem=scen.problem, **settings)
 
@@ -136,6 +143,24 @@ def step_target_lines(table: pd.DataFrame, acados: bool) -> list[str]:
     return lines
 
 
+def sqp_ratio_lines(table: pd.DataFrame) -> list[str]:
+    """sqp-hpipm's step ratios to the same-run full-SQP rows (none without ``--sqp``)."""
+    if SQP_HPIPM not in table.index:
+        return []
+    row = table.loc[SQP_HPIPM]
+    lines = []
+    for base in SQP_BASELINES:
+        ratios = [
+            float(row[f"step_{key}"]) / float(table.loc[base, f"step_{key}"])
+            for key in ("median", "p95", "max")
+        ]
+        lines.append(
+            f"ratio {SQP_HPIPM} / same-run {base}: median {ratios[0]:.2f}, p95 {ratios[1]:.2f}, "
+            f"max {ratios[2]:.2f}"
+        )
+    return lines
+
+
 def accuracy_line(hpipm: np.ndarray, reference: np.ndarray, seeds: range) -> str:
     """The accuracy target: rti-hpipm's mean at most ``ACCURACY_SE`` standard errors (of
     the matched row's mean: its sample deviation over sqrt(seeds)) above the matched row's."""
@@ -161,6 +186,11 @@ def build_parser() -> StudyArgumentParser:
         help="seeds 0..N-1 for the tracking-error comparison (0 skips it; default 20)",
     )
     add_scenario_argument(parser)
+    parser.add_argument(
+        "--sqp",
+        action="store_true",
+        help=f"also time full SQP: {SQP_HPIPM} against {' and '.join(SQP_BASELINES)}",
+    )
     return parser
 
 
@@ -175,6 +205,10 @@ def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[
     runs: list[Run] = [(HPIPM, None), (OSQP, None), MATCHED]
     if ACADOS in controllers.available():
         runs.append((ACADOS, None))
+    if args.sqp:
+        controllers.register(SQP_HPIPM_SPEC, overwrite=True)
+        controllers_or_exit(parser, [SQP_HPIPM, *SQP_BASELINES])
+        runs += [(name, None) for name in (SQP_HPIPM, *SQP_BASELINES)]
     return runs
 
 
@@ -182,6 +216,7 @@ def print_report(table: pd.DataFrame, scen: Scenario, args: argparse.Namespace) 
     """The scenario line, the table, the step targets and the accuracy target."""
     print_episode_table(table, scen, args.seed)
     print_lines(step_target_lines(table, acados=ACADOS in table.index))
+    print_lines(sqp_ratio_lines(table))
     if args.accuracy_seeds:
         seeds = range(args.accuracy_seeds)
         errors = {run: aligned_errors(run, seeds, scen) for run in ((HPIPM, None), MATCHED)}

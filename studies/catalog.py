@@ -56,6 +56,11 @@ CATALOG: tuple[Entry, ...] = (
         "how each method's step time grows with the horizon and the obstacle count",
     ),
     Entry(
+        "gpi_refinement",
+        "studies.gpi_refinement",
+        "GPI's accuracy, objective, build time and memory against its grid, beside CEC",
+    ),
+    Entry(
         "tracking",
         "studies.tracking",
         "closed-loop error and safety over a range of seeds: a table, nothing written",

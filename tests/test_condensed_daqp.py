@@ -75,7 +75,7 @@ def registered() -> Iterator[None]:
     """The row as its benchmark registers it (it is not in the catalog yet)."""
     controllers.register(CONDENSED_SPEC, overwrite=True)
     yield
-    controllers.unregister(NAME)
+    # left registered, as tests/conftest.py registers every provisional row for every test
 
 
 def test_the_registered_row_and_the_condensed_size(condensed: SQPController) -> None:

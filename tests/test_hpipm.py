@@ -64,7 +64,7 @@ def registered() -> Iterator[None]:
     """The row as its benchmark registers it (it is not in the catalog yet)."""
     controllers.register(HPIPM_SPEC, overwrite=True)
     yield
-    controllers.unregister(NAME)
+    # left registered, as tests/conftest.py registers every provisional row for every test
 
 
 def _data(ctrl: SQPController, case: str) -> QPData:
@@ -204,7 +204,9 @@ def test_the_boxes_are_bounded_below_the_plugins_infinity(
     assert HPIPMBackend(ours.structure).solve(data).ok
     monkeypatch.setattr(hpipm, "INFINITY", 1e8)
     stalled = HPIPMBackend(ours.structure, max_iter=30).solve(data)
-    assert not stalled.ok and stalled.status == "iteration limit" and stalled.x is None
+    # the robust-mode retry of a stalled solve stalls too
+    assert not stalled.ok and stalled.x is None
+    assert stalled.status == "iteration limit, retried in robust mode: iteration limit"
 
 
 def test_the_conic_is_called_directly_never_inside_an_mx_function(

@@ -69,7 +69,7 @@ def registered() -> Iterator[None]:
     """The row as its benchmark registers it (it is not in the catalog)."""
     controllers.register(LTV_CVXPYGEN_SPEC, overwrite=True)
     yield
-    controllers.unregister(NAME)
+    # left registered, as tests/conftest.py registers every provisional row for every test
 
 
 def test_the_first_build_generates_into_the_cache(

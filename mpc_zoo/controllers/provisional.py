@@ -48,7 +48,7 @@ LTV_CVXPYGEN_SPEC = ControllerSpec(
     description="CEC as ltv-osqp's cvxpy LTV-MPC QP, generated to C by cvxpygen (OSQP, "
     "ltv-osqp's settings), compiled once per problem into the cache",
     family=Family.LTV,
-    look=Look("#6a3d9a", "d", filled=False),
+    look=Look("#789687", "x", filled=True),
     requires=("cvxpy", "osqp", "cvxpygen"),
     settings={"solver": "OSQP"},
     install_hint='pip install -e ".[codegen]", with a C and a C++ compiler and cmake',
@@ -60,7 +60,7 @@ CEC_GPI_SPEC = ControllerSpec(
     description="the CEC NLP over 5 steps (FATROP) closed by GPI's value function (the "
     "fine tuned-weight MDP, cubic interpolant) as its terminal cost",
     family=Family.NLP,
-    look=Look("#5a7d9a", "s", filled=False),
+    look=Look("#5a0f5a", "*", filled=False),
     requires=("casadi", "scipy", "tqdm"),
     settings={"horizon": 5},
     install_hint="pip install casadi scipy tqdm",
@@ -68,9 +68,58 @@ CEC_GPI_SPEC = ControllerSpec(
     needs_periodic_reference=True,
     test_settings={"gpi_preset": "tiny", "cache": False, "progress": False, "jit": False},
 )
+SQP_HPIPM_SPEC = ControllerSpec(
+    name="sqp-hpipm",
+    factory="mpc_zoo.controllers.sqp:SQPController",
+    description="full SQP to convergence (L1-merit line search), the QPs in their stage "
+    "form on HPIPM (CasADi's conic plugin), warm-started across iterations and steps",
+    family=Family.SQP,
+    look=Look("#544e54", "H", filled=False),
+    requires=("casadi",),
+    settings={"mode": "sqp", "backend": "hpipm"},
+    install_hint="pip install 'casadi>=3.6' (its wheels ship the hpipm plugin)",
+    benchmark_only=True,
+)
+FATROP_C_SPEC = ControllerSpec(
+    name="nlp-fatrop-c",
+    factory="mpc_zoo.controllers.nlp.fatrop_gate:GeneratedFatropController",
+    description="CEC as nlp-fatrop's full NLP, FATROP's nlpsol generated to C by CasADi and "
+    "compiled once per problem into the cache",
+    family=Family.NLP,
+    look=Look("#0db8f1", "X", filled=False),
+    requires=("casadi",),
+    install_hint="pip install casadi, with a C compiler (the casadi wheel ships FATROP's "
+    "header and libraries)",
+    benchmark_only=True,
+)
+GPI_CONTINUOUS_SPEC = ControllerSpec(
+    name="gpi-continuous",
+    factory="mpc_zoo.controllers.gpi_continuous:GPIContinuousController",
+    description="value iteration on the interpolated value (100x41x41x24, Gauss-Hermite "
+    "5x5x1, 11x21 backup controls, collisions charged by their probability at the next "
+    "position), tuned weights; lookahead over the continuous controls from the best of "
+    "6x11 candidates by a local 13x13 lattice search",
+    family=Family.GPI,
+    look=Look("#ff4b1e", "P", filled=False),
+    requires=("scipy",),
+    install_hint="pip install scipy",
+    settings={"preset": "tuned"},
+    benchmark_only=True,
+    needs_periodic_reference=True,
+    test_settings={"preset": "tiny", "cache": False},
+)
 
 PROVISIONAL: dict[str, ControllerSpec] = {
-    spec.name: spec for spec in (HPIPM_SPEC, CONDENSED_SPEC, LTV_CVXPYGEN_SPEC, CEC_GPI_SPEC)
+    spec.name: spec
+    for spec in (
+        HPIPM_SPEC,
+        SQP_HPIPM_SPEC,
+        CONDENSED_SPEC,
+        LTV_CVXPYGEN_SPEC,
+        CEC_GPI_SPEC,
+        GPI_CONTINUOUS_SPEC,
+        FATROP_C_SPEC,
+    )
 }
 """Every provisional row, by name."""
 

@@ -214,5 +214,3 @@ class LTVCvxpygenController(LTVController):
         outcome = _SolveOutcome(status, "", solution.iterations, info)
         outcome.states, outcome.controls = solution.states, solution.controls
         return outcome
-
-

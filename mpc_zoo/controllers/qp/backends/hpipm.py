@@ -29,7 +29,10 @@ controls to 1e-5.
 
 Status: HPIPM's return status 0 is a solution; every other (iteration cap, minimum step
 length, NaN, inconsistent equalities; an infeasible QP ends in one of them, as HPIPM
-detects no infeasibility) is a failed solve without a solution.
+detects no infeasibility) is a failed solve without a solution. A solve that stops at the
+iteration cap or the minimum step length is tried once more in :data:`RETRY_MODE` from
+the same start before it counts as failed: warm-started "speed" solves stall so on some
+of full SQP's QPs near convergence, which "robust" solves.
 """
 
 from __future__ import annotations
@@ -52,6 +55,14 @@ MODES: tuple[str, ...] = ("speed", "speed_abs", "balance", "robust")
 """HPIPM's solver modes (``d_ocp_qp_ipm_arg_set_default``). The default, "speed", stops on
 the residuals; "speed_abs" stops on the duality measure alone, which left controls up to
 2e-2 off at steps with an active slack (the L1 penalty's kink) over 40 closed-loop steps."""
+RETRY_MODE = "robust"
+"""The mode of the one retry after a solve that stops at the iteration cap or the minimum
+step length. Over two full-SQP episodes (seeds 0 and 1, the SQP default tolerance 1e-9)
+"speed" stalled at the cap on 9 of 3949 warm-started QPs, each near the end of a step's
+SQP iterations, and the retry solved every one (8-14 iterations); without it those steps
+fell back. The real-time iteration's QPs (seeds 0, 1 and 10) never stalled."""
+RETRIED_STATUSES: tuple[int, ...] = (1, 2)
+"""The return statuses a retry follows: the iteration cap and the minimum step length."""
 STATUSES: dict[int, str] = {
     0: "success",
     1: "iteration limit",
@@ -126,6 +137,14 @@ class HPIPMBackend(QPBackend):
             },
         }
         self.solver: Any = casadi.conic("hpipm_qp", "hpipm", {"h": H_sp, "a": A_sp}, options)
+        self.retry_solver: Any = None
+        """The same conic in :data:`RETRY_MODE`, for the retry of a stalled solve (None
+        when ``mode`` is that mode already)."""
+        if mode != RETRY_MODE:
+            retry_options = {**options, "hpipm": {**options["hpipm"], "mode": RETRY_MODE}}
+            self.retry_solver = casadi.conic(
+                "hpipm_qp_retry", "hpipm", {"h": H_sp, "a": A_sp}, retry_options
+            )
         # The buffers the conic reads and writes, set once (numpy owns them).
         self._h = np.zeros(form.H_src.size)
         self._a_all = np.zeros(form.A_src.size + nb)
@@ -180,8 +199,13 @@ class HPIPMBackend(QPBackend):
         self._load(data)
         if not np.all(self._coef > 0):
             raise ValueError("the hpipm backend needs positive single-entry row coefficients")
-        # One solve, so that the plugin's lazy set-up is not the first step's.
+        # One solve, so that the plugin's lazy set-up is not the first step's (nor the
+        # first retry's).
         self._solve(time.perf_counter())
+        if self.retry_solver is not None:
+            buffer, evaluate = self._buffer(self.retry_solver)  # evaluate needs buffer alive
+            evaluate()
+            del buffer
         self.reset()
 
     def bind(self) -> list[Gather]:
@@ -208,13 +232,14 @@ class HPIPMBackend(QPBackend):
         np.take(data.u, form.box_rows, out=self._box_u)
         np.clip(self._lu_all, -INFINITY, INFINITY, out=self._lu_all)
 
-    def _buffer(self) -> tuple[Any, Any]:
+    def _buffer(self, solver: Any = None) -> tuple[Any, Any]:
         """A new evaluation buffer of the conic on this backend's arrays. A buffer
         evaluated a second time solves the QP of its first evaluation again (the plugin
         keeps its converted data in the buffer's memory), so every solve takes a new one
         (measured on a loaded 2-core machine: a new buffer adds ~40 us to an evaluation
-        of ~260 us; a direct call on DM inputs took ~580 us)."""
-        buffer, evaluate = self.solver.buffer()
+        of ~260 us; a direct call on DM inputs took ~580 us). ``solver`` defaults to
+        :attr:`solver`."""
+        buffer, evaluate = (self.solver if solver is None else solver).buffer()
         for index, view in self._args:
             buffer.set_arg(index, view)
         for index, view in self._results:
@@ -248,9 +273,23 @@ class HPIPMBackend(QPBackend):
         stats = buffer.stats()
         status = int(stats["return_status"])
         iterations = int(stats["iter_count"])
+        retried = ""
+        if status in RETRIED_STATUSES and self.retry_solver is not None:
+            # The same QP from the same start (x0 is written only after a solution).
+            retried = f"{STATUSES[status]}, retried in {RETRY_MODE} mode: "
+            buffer, evaluate = self._buffer(self.retry_solver)
+            prep += time.perf_counter() - begin
+            begin = time.perf_counter()
+            evaluate()
+            solve_time += time.perf_counter() - begin
+            begin = time.perf_counter()
+            stats = buffer.stats()
+            status = int(stats["return_status"])
+            iterations += int(stats["iter_count"])
         x: FloatArray | None = None
         ok = status == 0 and bool(np.all(np.isfinite(self._x)))
         text = STATUSES.get(status, f"status {status}") if ok or status else STATUSES[3]
+        text = retried + text
         if ok:
             x = form.expand(self._x)
             if self.warm_start_primal:
