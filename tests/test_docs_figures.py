@@ -117,7 +117,10 @@ def test_a_commit_that_is_not_in_the_history_is_no_source() -> None:
     if not _history_available():
         pytest.skip("a shallow clone: commits cannot be resolved")
     assert sources("made at deadbee1", check_commits=True) == []
-    head = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
-    ).stdout.strip()
-    assert sources(f"made at {head}", check_commits=True) == [head]
+    # A short hash of digits only reads as a number, not a commit: take the newest
+    # commit whose short hash has a letter.
+    hashes = subprocess.run(
+        ["git", "log", "--format=%h", "-n", "50"], cwd=ROOT, capture_output=True, text=True
+    ).stdout.split()
+    commit = next(h for h in hashes if not h.isdigit())
+    assert sources(f"made at {commit}", check_commits=True) == [commit]

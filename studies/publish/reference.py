@@ -148,8 +148,16 @@ def benchmark_entries() -> list[Entry]:
     MDP ``bench_gpi`` builds."""
     from studies import bench_nlp
 
-    # bench_qp: the sqp family, benchmark-only entries included
-    names = [n for n in controllers.registered() if controllers.spec(n).family == "sqp"]
+    from mpc_zoo.controllers.provisional import PROVISIONAL
+
+    # bench_qp: the sqp family, benchmark-only entries included; the provisional rows
+    # are registered only on request (their own benchmarks time them), so a process
+    # that registered them, such as the test session, still describes the same table
+    names = [
+        n
+        for n in controllers.registered()
+        if controllers.spec(n).family == "sqp" and n not in PROVISIONAL
+    ]
     names += list(bench_nlp.DEFAULT_CONTROLLERS)
     names += [n for n in controllers.registered(include_benchmark=False) if n.startswith("ltv-")]
     names.append("gpi-lookahead")
