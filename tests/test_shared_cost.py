@@ -201,17 +201,18 @@ def test_a_table_made_before_the_columns_still_summarises_and_renders(tmp_path: 
     assert dict(zip(table.header, table.rows[0], strict=True))["shared disc. cost"] == NOT_MEASURED
 
 
-def test_the_committed_run_table_loads_with_the_columns_not_recorded() -> None:
-    store = RunStore(ROOT / "results" / "shootout-course", write_steps=False)
-    runs = store.load_runs()
-    assert len(runs) > 0 and (runs["status"] == "ok").any()
+def test_a_run_table_made_before_the_columns_loads_and_summarises(tmp_path: Path) -> None:
+    """The committed shootout's run table without the shared-cost columns, as every table
+    made before them is: it loads with NaN there and summarises as before."""
+    committed = RunStore(ROOT / "results" / "shootout-course", write_steps=False).load_runs()
+    older = committed.drop(columns=[c for c in SHARED_COST_COLUMNS if c in committed])
+    older.to_csv(tmp_path / "runs.csv", index=False)
+    runs = RunStore(tmp_path, write_steps=False).load_runs()
+    assert len(runs) == len(committed) and (runs["status"] == "ok").any()
     assert runs[list(SHARED_COST_COLUMNS)].isna().all().all()
     summary = summarise(runs)
-    committed = pd.read_csv(store.directory / "summary.csv", index_col="controller")
     pd.testing.assert_series_equal(
-        summary["aligned_error_trans_mean"],
-        committed.loc[summary.index, "aligned_error_trans_mean"],
-        check_names=False,
+        summary["aligned_error_trans_mean"], summarise(committed)["aligned_error_trans_mean"]
     )
     assert summary[f"{SHARED}_mean"].isna().all()
 

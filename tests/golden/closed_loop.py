@@ -63,11 +63,13 @@ shared problem."""
 
 def golden_cases() -> list[tuple[str, str, int]]:
     import mpc_zoo.controllers as controllers
+    from mpc_zoo.controllers.provisional import PROVISIONAL
 
     cases = []
     for name in controllers.available(include_benchmark=True):
         spec = controllers.spec(name)
-        if spec.family == PEER_FAMILY:
+        # A provisional row has no record on the other machine kinds yet (open_loop.py).
+        if spec.family == PEER_FAMILY or name in PROVISIONAL:
             continue
         seeds = BENCHMARK_ONLY_SEEDS if spec.benchmark_only else SEEDS
         cases += [(name, mode, seed) for mode in NOISE_MODES for seed in seeds]
