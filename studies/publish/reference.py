@@ -146,9 +146,8 @@ def gpi_label(preset: str) -> str:
 def benchmark_entries() -> list[Entry]:
     """The controllers the benchmark scripts time by default, and the GPI presets whose
     MDP ``bench_gpi`` builds."""
-    from studies import bench_nlp
-
     from mpc_zoo.controllers.provisional import PROVISIONAL
+    from studies import bench_nlp
 
     # bench_qp: the sqp family, benchmark-only entries included; the provisional rows
     # are registered only on request (their own benchmarks time them), so a process
