@@ -8,7 +8,7 @@ weights) that the tables, the solver and the cache key read.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -252,10 +252,55 @@ def bind(problem: Problem, settings: GPISettings) -> tuple[Problem, GPISettings]
     and ``gamma`` replaced where the settings set them) and settings with ``n_t`` and
     ``position_range`` filled.
     """
+    weighted, n_t = bind_time_and_weights(problem, settings, "GPI", "MDP")
+    bound = replace(settings, n_t=n_t, position_range=position_range(problem, settings))
+    return weighted, bound
+
+
+class GridFields(Protocol):
+    """The fields every GPI settings class shares for its binding to a problem (read
+    only: the settings are frozen)."""
+
+    @property
+    def n_t(self) -> int | None: ...
+
+    @property
+    def n_x(self) -> int: ...
+
+    @property
+    def n_y(self) -> int: ...
+
+    @property
+    def n_theta(self) -> int: ...
+
+    @property
+    def position_range(self) -> float | None: ...
+
+    @property
+    def Q(self) -> tuple[tuple[float, float], tuple[float, float]] | None: ...
+
+    @property
+    def R(self) -> tuple[tuple[float, float], tuple[float, float]] | None: ...
+
+    @property
+    def q(self) -> float | None: ...
+
+    @property
+    def gamma(self) -> float | None: ...
+
+
+def bind_time_and_weights(
+    problem: Problem, settings: GridFields, solver: str, solved: str
+) -> tuple[Problem, int]:
+    """The problem with the settings' cost weights, and the time points of the grid
+    (the reference's period unless ``n_t`` sets a multiple of it), checked: ``solver``
+    ("GPI") names who needs the periodic reference in the errors, ``solved`` ("MDP")
+    what is time-periodic and infinite-horizon."""
     period = problem.reference_period
     if period is None:
         raise ValueError(
-            "GPI needs a periodic reference (its MDP is time-periodic); this one never repeats"
+            f"{solver} needs a periodic reference (its {solved} is time-periodic); "
+            "this one never repeats"
         )
     n_t = settings.n_t if settings.n_t is not None else period
     if n_t % period != 0:
@@ -268,12 +313,11 @@ def bind(problem: Problem, settings: GPISettings) -> tuple[Problem, GPISettings]
         if getattr(settings, name) is not None
     }
     if problem.gamma >= 1.0 and "gamma" not in costs:
-        raise ValueError("gamma must be < 1 for the infinite-horizon MDP; set gamma")
-    bound = replace(settings, n_t=n_t, position_range=position_range(problem, settings))
-    return replace(problem, **costs), bound
+        raise ValueError(f"gamma must be < 1 for the infinite-horizon {solved}; set gamma")
+    return replace(problem, **costs), n_t
 
 
-def position_range(problem: Problem, settings: GPISettings) -> float:
+def position_range(problem: Problem, settings: GridFields) -> float:
     """The settings' ``position_range``, or half the map's larger side when it is None."""
     if settings.position_range is not None:
         return settings.position_range

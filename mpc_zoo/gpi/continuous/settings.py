@@ -12,7 +12,13 @@ from typing import Any
 
 import numpy as np
 
-from mpc_zoo.gpi.settings import MAX_GPI_ITERATIONS, MAX_GRID_CONTROLS, check_grid_size
+from mpc_zoo.gpi.settings import (
+    MAX_GPI_ITERATIONS,
+    MAX_GRID_CONTROLS,
+    bind_time_and_weights,
+    check_grid_size,
+    position_range,
+)
 from mpc_zoo.model import Problem, _as_matrix
 from mpc_zoo.presets import COST_WEIGHTS, DEFAULT_PRESET, resolve_preset
 from mpc_zoo.validation import describe, integer, real
@@ -182,26 +188,6 @@ def bind_continuous(
     """The problem whose weights the value uses (``Q``, ``R``, ``q`` and ``gamma``
     replaced where the settings set them) and settings with ``n_t`` and
     ``position_range`` filled."""
-    period = problem.reference_period
-    if period is None:
-        raise ValueError(
-            "continuous GPI needs a periodic reference (its value is time-periodic); "
-            "this one never repeats"
-        )
-    n_t = settings.n_t if settings.n_t is not None else period
-    if n_t % period != 0:
-        raise ValueError(f"n_t must be a multiple of the reference period {period}, got {n_t}")
-    check_grid_size(n_t, settings.n_x, settings.n_y, settings.n_theta)
-    costs = {
-        name: getattr(settings, name)
-        for name in ("Q", "R", "q", "gamma")
-        if getattr(settings, name) is not None
-    }
-    if problem.gamma >= 1.0 and "gamma" not in costs:
-        raise ValueError("gamma must be < 1 for the infinite-horizon value; set gamma")
-    half_width = settings.position_range
-    if half_width is None:
-        half_width = 0.5 * max(
-            hi - lo for lo, hi in zip(problem.map_min, problem.map_max, strict=True)
-        )
-    return replace(problem, **costs), replace(settings, n_t=n_t, position_range=half_width)
+    weighted, n_t = bind_time_and_weights(problem, settings, "continuous GPI", "value")
+    half_width = position_range(problem, settings)
+    return weighted, replace(settings, n_t=n_t, position_range=half_width)
