@@ -14,11 +14,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import mpc_zoo.controllers as controllers
 from mpc_zoo.model import Problem
 from studies import cli
 from studies.cli import UsageError
-from studies.runner import RunTask, StudyConfig, freeze_settings, scenario
+from studies.runner import RunTask, cell_task, freeze_settings, scenario
 from studies.runner.schema import Column
 from studies.study import RunPlan
 
@@ -157,30 +156,6 @@ class RefinementPlan(RunPlan):
     n_t: int = 0
 
 
-def _task(
-    config: StudyConfig,
-    problem: Problem,
-    name: str,
-    settings: dict[str, Any],
-    tags: tuple[tuple[str, Any], ...],
-    seed: int,
-) -> RunTask:
-    scen = scenario(config.scenario)
-    return RunTask(
-        spec=controllers.spec(name),
-        settings=freeze_settings(settings),
-        scenario=scen.name,
-        problem=problem,
-        noise_mode=scen.noise_for(config.noise_mode),
-        noise_scale=scen.noise_scale,
-        seed=seed,
-        n_steps=config.n_steps,
-        tags=tags,
-        with_steps=False,
-        plugins=config.plugins,
-    )
-
-
 def plan_from_args(args: argparse.Namespace) -> RefinementPlan:
     """The study the arguments describe, checked before anything runs."""
     cli.check_numbers(args)
@@ -230,12 +205,15 @@ def plan_from_args(args: argparse.Namespace) -> RefinementPlan:
                 ("n_states", size.n_states(n_t)),
             )
             tasks += [
-                _task(config, problem, method.controller, settings, tags, s) for s in config.seeds
+                cell_task(config, scen, method.controller, settings, s, problem, tags)
+                for s in config.seeds
             ]
     if not args.no_reference:
         tags = (("method", REFERENCE_METHOD), ("grid", NO_GRID), ("n_states", 0))
         settings = config.controller_settings(REFERENCE)
-        tasks += [_task(config, problem, REFERENCE, settings, tags, s) for s in config.seeds]
+        tasks += [
+            cell_task(config, scen, REFERENCE, settings, s, problem, tags) for s in config.seeds
+        ]
     extra = {
         "sizes": [s.label for s in sizes],
         "methods": [m.label for m in methods],

@@ -78,7 +78,14 @@ from studies.runner.schema import (
 from studies.runner.store import RunStore, StoreIntegrityError, has_parquet
 from studies.runner.study import StudyResult, comparable_runs, run_study, run_tasks
 from studies.runner.summary import SUMMARY_COLUMNS, summarise
-from studies.runner.tasks import RunOutcome, RunTask, failed_outcome, run_one, study_tasks
+from studies.runner.tasks import (
+    RunOutcome,
+    RunTask,
+    cell_task,
+    failed_outcome,
+    run_one,
+    study_tasks,
+)
 
 __all__ = [
     "DASK_INSTALL_HINT",
@@ -110,6 +117,7 @@ __all__ = [
     "StudyResult",
     "accepts_setting",
     "carried_runs",
+    "cell_task",
     "check_carried",
     "check_scheduler",
     "check_schema",

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,6 +35,7 @@ import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.base import Status, describe_exception
 from mpc_zoo.metrics import METRIC_COLUMNS
 from mpc_zoo.model import Problem
+from mpc_zoo.scenarios import Scenario
 from mpc_zoo.simulate import Rollout, simulate
 from studies.runner.config import StudyConfig, freeze_settings, scenario, settings_json
 from studies.runner.schema import RUN_FAILED, RUN_OK
@@ -196,6 +198,34 @@ def run_one(task: RunTask) -> RunOutcome:
     )
     row["settings_digest"] = settings_digest(info["controller_settings"])
     return RunOutcome(row=row, steps=None if error else steps, info=info)
+
+
+def cell_task(
+    config: StudyConfig,
+    scen: Scenario,
+    name: str,
+    settings: Mapping[str, Any],
+    seed: int,
+    problem: Problem,
+    tags: tuple[tuple[str, Any], ...],
+) -> RunTask:
+    """One run of a study whose cells vary the problem or the settings (the scaling and
+    GPI refinement studies): ``name`` with ``settings`` on ``problem`` (the scenario's
+    own, or one made from it), noise as the scenario and ``config`` set it, the cell's
+    ``tags`` as extra key columns, and no per-step table."""
+    return RunTask(
+        spec=controllers.spec(name),
+        settings=freeze_settings(dict(settings)),
+        scenario=scen.name,
+        problem=problem,
+        noise_mode=scen.noise_for(config.noise_mode),
+        noise_scale=scen.noise_scale,
+        seed=seed,
+        n_steps=config.n_steps,
+        tags=tags,
+        with_steps=False,
+        plugins=config.plugins,
+    )
 
 
 def study_tasks(config: StudyConfig) -> list[RunTask]:

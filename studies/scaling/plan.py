@@ -27,7 +27,7 @@ from mpc_zoo.model import Obstacle, Problem, reference
 from mpc_zoo.validation import MAX_HORIZON
 from studies import cli
 from studies.cli import UsageError
-from studies.runner import RunTask, Scenario, StudyConfig, freeze_settings, scenario
+from studies.runner import RunTask, Scenario, StudyConfig, cell_task, scenario
 from studies.runner.schema import Column
 from studies.study import RunPlan
 
@@ -180,19 +180,7 @@ def _task(
 ) -> RunTask:
     settings = {**config.controller_settings(name), "horizon": horizon}
     tags = (("axis", axis), ("horizon", horizon), ("n_obstacles", len(problem.obstacles)))
-    return RunTask(
-        spec=controllers.spec(name),
-        settings=freeze_settings(settings),
-        scenario=scen.name,
-        problem=problem,
-        noise_mode=scen.noise_for(config.noise_mode),
-        noise_scale=scen.noise_scale,
-        seed=seed,
-        n_steps=config.n_steps,
-        tags=tags,
-        with_steps=False,
-        plugins=config.plugins,
-    )
+    return cell_task(config, scen, name, settings, seed, problem, tags)
 
 
 def scaling_tasks(
