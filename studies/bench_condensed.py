@@ -2,21 +2,23 @@
 
 One full episode (240 steps, seed 10, common random numbers) of ``rti-condensed-daqp``
 (the states eliminated, DAQP warm-started from the last active set shifted by one stage),
-of the same controller warm-started from the unshifted active set (``warm=keep``) and
-cold (``warm=cold``), and of ``rti-osqp`` and ``rti-daqp`` (DAQP on the sparse QP) as
-same-run baselines. Per step it reports the median / p95 / max of the whole step as the
-controller interface measured it (``step``), of the build (the compiled fill, the
-condensing and DAQP's data update: ``build``) and of the solver call (``solve``), in
-milliseconds, the solver's own reported time, the rest of the step (Python) and the QP
-iterations. The tracking error is compared with ``rti-daqp``'s on seeds 0-19::
+of ``rti-condensed-daqp-c`` (the same step in one compiled call; listed unavailable with
+the reason where it cannot be built), of the numpy row warm-started from the unshifted
+active set (``warm=keep``) and cold (``warm=cold``), and of ``rti-osqp`` and ``rti-daqp``
+(DAQP on the sparse QP) as same-run baselines. Per step it reports the median / p95 /
+max of the whole step as the controller interface measured it (``step``), of the build
+(the fill, the condensing and DAQP's data update: ``build``) and of the solver call
+(``solve``), in milliseconds, the solver's own reported time, the rest of the step
+(Python) and the QP iterations. The tracking error is compared with ``rti-daqp``'s on seeds 0-19::
 
     python -m studies.bench_condensed
     python -m studies.bench_condensed --seed 3 --accuracy-seeds 10
     python -m studies.bench_condensed --scenario obstacles-none   # or a TOML file
 
-The targets (set on the course problem): median step <= 0.10 ms and <= 0.5 x the
-same-run ``rti-osqp``'s, p95 step <= 0.2 ms, and the mean aligned error over the accuracy
-seeds within two standard errors (of ``rti-daqp``'s mean) of ``rti-daqp``'s.
+The targets of each condensed row (set on the course problem): median step <= 0.10 ms
+and <= 0.5 x the same-run ``rti-osqp``'s, p95 step <= 0.2 ms, and the mean aligned error
+over the accuracy seeds within two standard errors (of ``rti-daqp``'s mean) of
+``rti-daqp``'s; the last line names the faster of the two.
 
 Timings on a shared 2-core machine are noisy and inflated; compare controllers run in
 the same invocation.
@@ -32,7 +34,9 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
+from mpc_zoo.controllers.provisional import CONDENSED_C_SPEC
 from mpc_zoo.controllers.provisional import CONDENSED_SPEC as PROVISIONAL_CONDENSED
+from mpc_zoo.controllers.qp.condensed_step import toolchain_problem
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
     bench_parser,
@@ -51,6 +55,8 @@ CONDENSED_SPEC = PROVISIONAL_CONDENSED
 """The condensed row, a provisional one (:mod:`mpc_zoo.controllers.provisional`):
 registered by this benchmark and its tests only."""
 CONDENSED = CONDENSED_SPEC.name
+COMPILED = CONDENSED_C_SPEC.name
+"""The same row with its whole step one compiled call (provisional too)."""
 BASELINES: tuple[str, ...] = ("rti-osqp", "rti-daqp")
 WARM_VARIANTS: tuple[str, ...] = ("keep", "cold")
 """The warm starts run beside the registered one (the active set shifted by one stage)."""
@@ -73,7 +79,7 @@ def make(run: Run, scen: Scenario) -> controllers.Controller:
     """The controller of ``run`` on the scenario's problem. The warm start is the
     backend's own setting, which the controller does not expose: it is set on its backend."""
     name, warm = run
-    controllers.register(CONDENSED_SPEC, overwrite=True)
+    _register()
     controller = controllers.make(name, problem=scen.problem)
     if warm is not None:
         controller._backend.warm_start_mode = warm  # type: ignore[attr-defined]
@@ -109,13 +115,29 @@ def _verdict(value: float, limit: float, unit: str = " ms") -> str:
     )
 
 
+def _register() -> None:
+    for spec in (CONDENSED_SPEC, CONDENSED_C_SPEC):
+        controllers.register(spec, overwrite=True)
+
+
 def step_target_lines(table: pd.DataFrame) -> list[str]:
-    """The step-time targets of the condensed row and its ratios to the same-run rows."""
-    if CONDENSED not in table.index:
-        return []
-    row = table.loc[CONDENSED]
+    """The step-time targets of each condensed row, its ratios to the same-run rows, and
+    which condensed row is the fastest (by median step)."""
+    rows = [name for name in (COMPILED, CONDENSED) if name in table.index]
+    lines = [line for name in rows for line in _row_target_lines(table, name)]
+    if len(rows) > 1:
+        fastest = min(rows, key=lambda name: float(table.loc[name, "step_median"]))
+        lines.append(
+            f"fastest condensed row: {fastest} (median step "
+            f"{float(table.loc[fastest, 'step_median']):.3f} ms)"
+        )
+    return lines
+
+
+def _row_target_lines(table: pd.DataFrame, name: str) -> list[str]:
+    row = table.loc[name]
     lines = [
-        f"target {CONDENSED} {key} step: " + _verdict(float(row[f"step_{key}"]), limit)
+        f"target {name} {key} step: " + _verdict(float(row[f"step_{key}"]), limit)
         for key, limit in STEP_TARGETS.items()
     ]
     for base in BASELINES:
@@ -125,7 +147,7 @@ def step_target_lines(table: pd.DataFrame) -> list[str]:
             key: float(row[f"step_{key}"]) / float(table.loc[base, f"step_{key}"])
             for key in ("median", "p95")
         }
-        text = f"ratio {CONDENSED} / same-run {base}: median {ratios['median']:.2f}, "
+        text = f"ratio {name} / same-run {base}: median {ratios['median']:.2f}, "
         text += f"p95 {ratios['p95']:.2f}"
         if base == "rti-osqp":
             text += "; target median ratio " + _verdict(ratios["median"], OSQP_RATIO_TARGET, "")
@@ -133,14 +155,17 @@ def step_target_lines(table: pd.DataFrame) -> list[str]:
     return lines
 
 
-def accuracy_line(condensed: np.ndarray, reference: np.ndarray, seeds: range) -> str:
-    """The accuracy target: the condensed mean within ``ACCURACY_SE`` standard errors of
-    rti-daqp's mean (its standard error: the sample deviation over sqrt(seeds))."""
+def accuracy_line(
+    condensed: np.ndarray, reference: np.ndarray, seeds: range, name: str = CONDENSED
+) -> str:
+    """The accuracy target: the condensed row ``name``'s mean within ``ACCURACY_SE``
+    standard errors of rti-daqp's mean (its standard error: the sample deviation over
+    sqrt(seeds))."""
     se = standard_error(reference)
     diff = float(condensed.mean() - reference.mean())
     met = abs(diff) <= ACCURACY_SE * se
     return (
-        f"target {CONDENSED} aligned error, seeds {seeds.start}-{seeds.stop - 1}: mean "
+        f"target {name} aligned error, seeds {seeds.start}-{seeds.stop - 1}: mean "
         f"{condensed.mean():.4f} vs rti-daqp {reference.mean():.4f} (its SE {se:.4f}); "
         f"|difference| {abs(diff):.4f} {'<=' if met else '>'} {ACCURACY_SE:g} SE "
         f"{ACCURACY_SE * se:.4f}: " + ("met" if met else "MISSED")
@@ -168,13 +193,18 @@ def build_parser() -> StudyArgumentParser:
 
 def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[Run]:
     """The timed episodes; a one-line error and exit 2 for a bad argument first."""
-    controllers.register(CONDENSED_SPEC, overwrite=True)
+    _register()
     controllers_or_exit(parser, [CONDENSED, *BASELINES])
     if args.seed < 0:
         parser.error(f"--seed must be >= 0, got {args.seed}")
     if args.accuracy_seeds < 0:
         parser.error(f"--accuracy-seeds must be >= 0, got {args.accuracy_seeds}")
     runs: list[Run] = [(CONDENSED, None)]
+    if COMPILED in controllers.available(include_benchmark=True):
+        runs.append((COMPILED, None))
+    else:
+        reason = toolchain_problem() or "its module failed to import"
+        print(f"{COMPILED}: not available here ({reason}); the numpy row is timed alone")
     if not args.no_warm_variants:
         runs += [(CONDENSED, warm) for warm in WARM_VARIANTS]
     return runs + [(name, None) for name in BASELINES]
@@ -186,10 +216,10 @@ def print_report(table: pd.DataFrame, scen: Scenario, args: argparse.Namespace) 
     print_lines(step_target_lines(table))
     if args.accuracy_seeds:
         seeds = range(args.accuracy_seeds)
-        errors: dict[str, Any] = {
-            n: aligned_errors(n, seeds, scen) for n in (CONDENSED, "rti-daqp")
-        }
-        print(accuracy_line(errors[CONDENSED], errors["rti-daqp"], seeds))
+        rows = [name for name in (COMPILED, CONDENSED) if name in table.index]
+        errors: dict[str, Any] = {n: aligned_errors(n, seeds, scen) for n in (*rows, "rti-daqp")}
+        for name in rows:
+            print(accuracy_line(errors[name], errors["rti-daqp"], seeds, name))
 
 
 def main(argv: list[str] | None = None) -> int:

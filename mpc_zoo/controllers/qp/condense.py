@@ -45,6 +45,8 @@ STATE_DIM = 3
 CONTROL_DIM = 2
 INFINITY = 1e30
 """Infinite row sides as the gathers write them (DAQP's infinity)."""
+FORTRAN_BLOCKS: tuple[str, ...] = ("E", "Eu")
+"""The blocks stored column by column (what BLAS's triangular solve reads)."""
 TRSM_BLOCK = 1000
 """Most right-hand-side entries of one triangular solve call. OpenBLAS splits a solve of
 1024 or more over threads, which on these sizes costs far more than the solve (measured
@@ -226,7 +228,7 @@ class Condenser:
         for name, source, shape, (index, sign) in specs:
             size = int(np.prod(shape))
             segment = self._buffer[start : start + size]
-            self.views[name] = segment.reshape(shape, order="F" if name in ("E", "Eu") else "C")
+            self.views[name] = segment.reshape(shape, order="F" if name in FORTRAN_BLOCKS else "C")
             self.offsets[name] = start
             last = self.blocks[-1] if self.blocks else None
             if last is not None and last.source == source:
@@ -282,6 +284,23 @@ class Condenser:
         position[order] = np.arange(order.size)
         shifted = position[row_shift[order]]
         return np.where(shifted >= 0, shifted, np.arange(order.size))
+
+    @property
+    def buffer(self) -> FloatArray:
+        """The one buffer every block is a view of (what the gathers write)."""
+        return self._buffer
+
+    def pattern(self, name: str) -> np.ndarray:
+        """Where the block ``name`` (a key of :attr:`views`) can be non-zero: the entries
+        its gather reads (a structural zero has sign 0), in the view's shape and order."""
+        view = self.views[name]
+        start = self.offsets[name]
+        signs = np.zeros(self._buffer.size)
+        for block in self.blocks:
+            offset = (block.dest.ctypes.data - self._buffer.ctypes.data) // self._buffer.itemsize
+            signs[offset : offset + block.dest.size] = block.sign
+        flat = signs[start : start + view.size] != 0
+        return flat.reshape(view.shape, order="F" if name in FORTRAN_BLOCKS else "C")
 
     def load(self, data: QPData) -> None:
         """Write the blocks from ``data`` in numpy (what the compiled fill does in C)."""
