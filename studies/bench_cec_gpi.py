@@ -11,10 +11,13 @@ step time in milliseconds over every step of every episode, the ratio of the med
     python -m studies.bench_cec_gpi
     python -m studies.bench_cec_gpi --seeds 20 --ablation
 
+``cec-gpi`` is the row's own settings: T = 5 and its MDP with ``collision_cost`` 30
+(:mod:`mpc_zoo.controllers.nlp.cec_gpi`, "The value's collision cost").
 ``--ablation`` adds what the value buys: ``cec-gpi`` at T = 3 and T = 8, ``cec-gpi`` on
-the ``tuned`` GPI preset's coarser grid, and the plain CEC NLP at T = 5 (its own
-quadratic terminal cost, no value) on FATROP and on IPOPT, and ``nlp-fatrop`` at its own
-horizon (the same solver as ``cec-gpi`` without the short horizon and the value).
+the ``tuned`` GPI preset's coarser grid, ``cec-gpi`` on GPI's own collision cost (100)
+and on none (0), the plain CEC NLP at T = 5 (its own quadratic terminal cost, no value)
+on FATROP and on IPOPT, and ``nlp-fatrop`` at its own horizon (the same solver as
+``cec-gpi`` without the short horizon and the value).
 
 The targets (set on the course problem): ``cec-gpi``'s paired difference in aligned error
 not positive beyond one standard error, and its median step at most 0.5 x the same-run
@@ -67,6 +70,9 @@ ABLATION_ROWS: tuple[Row, ...] = (
     Row("cec-gpi T=3", CEC_GPI, {"horizon": 3}),
     Row("cec-gpi T=8", CEC_GPI, {"horizon": 8}),
     Row("cec-gpi gpi=tuned", CEC_GPI, {"gpi_preset": "tuned"}),
+    # gpi_settings replaces the row's own, so {} is GPI's collision cost of 100
+    Row("cec-gpi collision 100", CEC_GPI, {"gpi_settings": {}}),
+    Row("cec-gpi collision 0", CEC_GPI, {"gpi_settings": {"collision_cost": 0.0}}),
     Row("nlp-fatrop T=5 no V", "nlp-fatrop", {"horizon": 5}),
     Row("nlp-ipopt T=5 no V", BASELINE, {"horizon": 5}),
     Row("nlp-fatrop", "nlp-fatrop"),
@@ -159,7 +165,8 @@ def build_parser() -> StudyArgumentParser:
     parser.add_argument(
         "--ablation",
         action="store_true",
-        help="add cec-gpi at T=3 and T=8, on the tuned GPI grid, and the CEC NLP without V",
+        help="add cec-gpi at T=3 and T=8, on the tuned GPI grid, on collision costs 100 "
+        "and 0, and the CEC NLP without V",
     )
     add_scenario_argument(parser)
     return parser

@@ -9,6 +9,8 @@ same run.
     python -m studies.bench_gpi --presets seed --set algorithm=value_iteration
     python -m studies.bench_gpi --no-baseline            # the fast code only
     python -m studies.bench_gpi --scenario ref-circle    # or a scenario's TOML file
+    python -m studies.bench_gpi --presets tuned --set n_x=51 n_y=51 n_theta=30 \
+        algorithm=value_iteration --repeats 1 --no-baseline --heading-first --episodes 0
 
 ``--scenario`` (a built-in name or a scenario file; default ``course``) sets the problem
 the MDP is built for and the lookahead episodes' plant noise (its scale and, where it sets
@@ -24,7 +26,13 @@ the fast one so that the machine's slow spells hit both alike; the two policies 
 compared action by action. Times are wall-clock (the targets' measure); the process's
 CPU time is printed beside them, since on a shared machine the wall clock also counts
 the time other processes held the cores (BLAS threads make the CPU time the sum over
-threads).
+threads), and so is the machine's load average over the run.
+
+``--heading-first`` adds the heading-first solve (:class:`mpc_zoo.gpi.solver.GPISolveOptions`,
+``--workers`` threads; the preset must use value iteration and the "cost" collision rule),
+run alternately with the reference solve ("fast") as its baseline: the ratio of their
+medians, the largest difference of their values and the share of states where their
+policies agree.
 
 Per step: ``gpi-lookahead`` episodes (seed 10, crn noise, every step after the first),
 alternating with the same controller running the previous per-candidate lookahead
@@ -40,6 +48,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import multiprocessing
+import os
 import resource
 import sys
 import time
@@ -51,12 +60,14 @@ import numpy as np
 from mpc_zoo import gpi
 from mpc_zoo.controllers.gpi import GPIController
 from mpc_zoo.gpi import reference_solver
+from mpc_zoo.gpi.solver import GPISolveOptions
 from mpc_zoo.model import FloatArray, Problem
 from mpc_zoo.scenarios import Scenario, builtin_names, load_scenario
 from studies.bench_common import bench_parser, course_note, print_lines, scenario_or_exit
 from studies.cli import StudyArgumentParser, parse_settings
 
-SOLVERS = ("fast", "previous")
+SOLVERS = ("fast", "previous", "heading-first")
+"""The reference solve (the catalog's), the previous dense solver, the heading-first solve."""
 SEED_GRID = (100, 21, 21, 10, 6, 11)
 """(n_t, n_x, n_y, n_theta, n_v, n_omega) of the seed grid."""
 TARGET_SEED_GRID_S = 2.0
@@ -82,17 +93,21 @@ def run_preset(
     solver: str,
     progress: bool,
     problem: Problem | None = None,
+    workers: int = 2,
 ) -> dict[str, Any]:
-    """Build and solve one preset from scratch with ``solver`` ("fast" or "previous") for
-    ``problem`` (default: the course); meant to run in a fresh process."""
+    """Build and solve one preset from scratch with ``solver`` (one of :data:`SOLVERS`;
+    "heading-first" on ``workers`` threads) for ``problem`` (default: the course); meant
+    to run in a fresh process."""
     problem = problem if problem is not None else Problem()
     settings = gpi.resolve_settings(preset, **overrides)
     rss_before = _peak_rss_bytes()
+    load_before = os.getloadavg()[0]
     trace = gpi.MemoryTrace()  # the fast path measures its phases with one of its own
     start = time.perf_counter()
     cpu_start = time.process_time()
-    if solver == "fast":
-        mdp = gpi.load_or_solve(problem, settings, cache=False, progress=progress)
+    if solver in ("fast", "heading-first"):
+        options = GPISolveOptions("heading-first", workers) if solver == "heading-first" else None
+        mdp = gpi.load_or_solve(problem, settings, cache=False, progress=progress, options=options)
         tables, solution, bound = mdp.tables, mdp.solution, mdp.settings
         build_s, solve_s, traced_peak = mdp.build_time, mdp.solve_time, mdp.peak_memory
     else:
@@ -126,6 +141,10 @@ def run_preset(
         "traced_peak_MiB": traced_peak / 2**20,
         "peak_rss_MiB": _peak_rss_bytes() / 2**20,
         "rss_before_MiB": rss_before / 2**20,
+        "load": 0.5 * (load_before + os.getloadavg()[0]),
+        "value": solution.value,
+        "policy_v": solution.policy_v,
+        "policy_w": solution.policy_w,
     }
 
 
@@ -174,7 +193,26 @@ def _describe(preset: str, solver: str, mine: list[dict[str, Any]]) -> str:
         f"{last['value_sweeps']} value sweeps, {last['iterations']} iterations, "
         f"{last['eval_sweeps']} evaluation sweeps, residual {last['residual']:.1e}; "
         f"tables {last['tables_MiB']:.1f} MiB, traced peak {last['traced_peak_MiB']:.0f} MiB, "
-        f"peak RSS {last['peak_rss_MiB']:.0f} MiB"
+        f"peak RSS {last['peak_rss_MiB']:.0f} MiB; load average {last['load']:.1f}"
+    )
+
+
+def _compare_heading_first(preset: str, rows: list[dict[str, Any]]) -> str | None:
+    """The heading-first solve against the reference one on ``preset``: the ratio of their
+    median totals, the largest value difference, the policies' agreement (last runs)."""
+    mine = [r for r in rows if r["preset"] == preset and r["solver"] == "heading-first"]
+    base = [r for r in rows if r["preset"] == preset and r["solver"] == "fast"]
+    if not mine or not base:
+        return None
+    ratio = np.median([r["total_s"] for r in base]) / np.median([r["total_s"] for r in mine])
+    cpu = np.median([r["cpu_s"] for r in base]) / np.median([r["cpu_s"] for r in mine])
+    a, b = mine[-1], base[-1]
+    gap = float(np.max(np.abs(a["value"] - b["value"])))
+    same = float(np.mean((a["policy_v"] == b["policy_v"]) & (a["policy_w"] == b["policy_w"])))
+    return (
+        f"  {preset:>6}: heading-first against the reference solve: speed-up {ratio:.2f}x "
+        f"({cpu:.2f}x in CPU time); values within {gap:.1e}, policies agree on "
+        f"{100 * same:.2f} % of the states"
     )
 
 
@@ -189,7 +227,21 @@ def report_builds(rows: list[dict[str, Any]], presets: list[str], repeats: int) 
             if mine:
                 medians[solver] = float(np.median([r["total_s"] for r in mine]))
                 print(_describe(preset, solver, mine), flush=True)
-        same = len({r["policy"] for r in rows if r["preset"] == preset}) == 1
+        # The previous solver's policy is the reference one's to the last action; the
+        # heading-first one agrees to the tolerance (compared on its own line).
+        same = (
+            len(
+                {
+                    r["policy"]
+                    for r in rows
+                    if r["preset"] == preset and r["solver"] in ("fast", "previous")
+                }
+            )
+            == 1
+        )
+        comparison = _compare_heading_first(preset, rows)
+        if comparison is not None:
+            print(comparison)
         if "previous" in medians:
             ratio = medians["previous"] / medians["fast"]
             print(
@@ -197,7 +249,7 @@ def report_builds(rows: list[dict[str, Any]], presets: list[str], repeats: int) 
                 f"same policy in every run: {'yes' if same else 'NO'}"
             )
         grid = next(r["grid"] for r in rows if r["preset"] == preset)
-        if grid != SEED_GRID:
+        if grid != SEED_GRID or "fast" not in medians:
             continue
         total = medians["fast"]
         targets.append(
@@ -254,6 +306,14 @@ def build_parser() -> StudyArgumentParser:
     parser.add_argument("--episodes", type=int, default=3, help="lookahead episodes per solver")
     parser.add_argument("--seed", type=int, default=10, help="seed of the lookahead episodes")
     parser.add_argument("--no-baseline", action="store_true", help="skip the previous code")
+    parser.add_argument(
+        "--heading-first",
+        action="store_true",
+        help="also the heading-first solve, against the reference solve",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=2, help="threads of the heading-first solve (default 2)"
+    )
     parser.add_argument("--progress", action="store_true", help="show progress bars")
     parser.add_argument(
         "--scenario",
@@ -272,6 +332,11 @@ def checked_settings(
     every preset; a one-line error and exit 2 for a bad argument, before any build."""
     if args.repeats < 1 or args.episodes < 0:
         parser.error("--repeats must be >= 1 and --episodes >= 0")
+    if args.heading_first:
+        try:
+            GPISolveOptions("heading-first", args.workers)
+        except ValueError as exc:
+            parser.error(f"--workers: {exc}")
     scen = scenario_or_exit(parser, args.scenario)
     if not scen.periodic:
         parser.error(
@@ -281,7 +346,10 @@ def checked_settings(
     try:
         overrides = parse_settings(args.set)
         for preset in args.presets:  # fail early on a bad name, before any long build
-            gpi.bind(scen.problem, gpi.resolve_settings(preset, **overrides))
+            settings = gpi.resolve_settings(preset, **overrides)
+            gpi.bind(scen.problem, settings)
+            if args.heading_first:
+                GPISolveOptions("heading-first").check(settings)
     except (TypeError, ValueError) as exc:
         parser.error(" ".join(str(exc).split()))
     return scen, overrides
@@ -303,7 +371,7 @@ def cold_builds(
         print(f"[{i}/{len(runs)}] {preset}, {solver} solver ...", end=" ", flush=True)
         with ProcessPoolExecutor(1, mp_context=context) as pool:
             row = pool.submit(
-                run_preset, preset, overrides, solver, args.progress, problem
+                run_preset, preset, overrides, solver, args.progress, problem, args.workers
             ).result()
         print(f"{row['total_s']:.2f} s", flush=True)
         rows.append(row)
@@ -324,8 +392,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     scen, overrides = checked_settings(args, parser)
     print(scenario_line(scen), flush=True)
-    solvers = SOLVERS[:1] if args.no_baseline else SOLVERS
-    rows = cold_builds(args, overrides, solvers, scen.problem)
+    solvers = SOLVERS[:1] if args.no_baseline else SOLVERS[:2]
+    build_solvers = solvers + (("heading-first",) if args.heading_first else ())
+    rows = cold_builds(args, overrides, build_solvers, scen.problem)
     targets = report_builds(rows, args.presets, args.repeats)
     if args.episodes:
         targets += report_lookahead(solvers, args.episodes, args.seed, scen)

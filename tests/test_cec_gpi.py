@@ -174,6 +174,16 @@ def test_the_nlp_takes_the_mdp_weights_with_the_stage_discount(
     assert settings.gamma == pytest.approx(gamma)
 
 
+def test_the_row_solves_its_mdp_with_the_lower_collision_cost(
+    controller: controllers.Controller,
+) -> None:
+    # the NLP keeps its own margins; GPI's 100 per unsafe step would count them twice
+    assert isinstance(controller, CECGPIController) and controller.mdp is not None
+    assert CEC_GPI_SPEC.settings["gpi_settings"] == {"collision_cost": 30.0}
+    assert controller.mdp.settings.collision_cost == 30.0
+    assert gpi.resolve_settings("fine").collision_cost == 100.0
+
+
 def test_a_short_closed_loop_stays_finite_and_inside_the_box(
     controller: controllers.Controller, problem: Problem
 ) -> None:

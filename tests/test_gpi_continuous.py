@@ -26,7 +26,16 @@ from mpc_zoo.gpi.continuous import (
     stencil_width,
 )
 from mpc_zoo.gpi.continuous.collision import UnsafeSet
-from mpc_zoo.model import Problem, in_collision, outside_map, wrap_angle
+from mpc_zoo.model import (
+    Problem,
+    error_state,
+    error_step,
+    in_collision,
+    outside_map,
+    reference,
+    step,
+    wrap_angle,
+)
 from mpc_zoo.simulate import simulate
 
 GPI_CONTINUOUS = GPI_CONTINUOUS_SPEC.name
@@ -215,7 +224,10 @@ def test_local_solve_never_worse_and_inside_box(tiny_solution: tuple) -> None:
         e = np.array([rng.normal(0, 0.3), rng.normal(0, 0.3), rng.uniform(-math.pi, math.pi)])
         result = policy.solve(t, e)
         start = grid_only.solve(t, e)
-        assert result.value <= start.value + 1e-12
+        # Never worse by the rule: no more violation, and no higher value at as little.
+        assert result.violation <= start.violation + 1e-12
+        if result.violation >= start.violation - 1e-9:
+            assert result.value <= start.value + 1e-12
         assert result.grid_value == pytest.approx(start.value, abs=1e-12)
         assert np.all(result.control >= lo) and np.all(result.control <= hi)
         affine = policy.affine_means(t, e)
@@ -252,11 +264,73 @@ def test_collision_probability_is_the_rule_at_its_points() -> None:
     assert got[-4] == 0.0 and got[-2] == pytest.approx(1.0) and got[-1] == pytest.approx(1.0)
 
 
+def test_violation_is_the_depth_in_the_unsafe_set() -> None:
+    problem = Problem()
+    unsafe = UnsafeSet(problem, 0.1, [gauss_hermite(5), gauss_hermite(5)])
+    # C2 at (1, 2), radius 0.5: inflated 0.6. Outside, on the inflated edge, in the
+    # margin, in the obstacle, at its centre; beyond the map's edge (3) by 0.25.
+    x = np.array([1.0, 1.6, 1.55, 1.2, 1.0, 3.25, 0.0])
+    y = np.array([3.0, 2.0, 2.0, 2.0, 2.0, 0.0, 0.0])
+    want = np.array([0.0, 0.0, 0.05, 0.4, 0.6, 0.25, 0.0])
+    np.testing.assert_allclose(unsafe.violation(x, y), want, atol=1e-12)
+
+
+def test_backups_shut_only_the_speeds_of_more_violation(tiny_solution: tuple) -> None:
+    cost_problem, bound, solution, backup = tiny_solution
+    table = backup.collision  # (n_t, n_theta, n_v, n_y n_x)
+    shut = np.isinf(table)
+    assert shut.any() and not np.all(shut, axis=2).any()  # some speed always admissible
+    grids = solution.grids
+    unsafe = UnsafeSet(cost_problem, bound.collision_margin, [gauss_hermite(3)] * 2)
+    t, ith = 40, 2
+    # The table's states in its (y, x) order, x varying fastest.
+    e = np.stack(np.meshgrid(grids.x, grids.y, indexing="xy"), axis=-1).reshape(-1, 2)
+    states = np.column_stack([e, np.full(len(e), grids.theta[ith])])
+    ref = reference(cost_problem, t + 1)
+    depths = np.empty((len(grids.v), len(e)))
+    for iv, v in enumerate(grids.v):
+        means = error_step(cost_problem, t, states, np.array([v, 0.0]))
+        depths[iv] = unsafe.violation(means[:, 0] + ref[0], means[:, 1] + ref[1])
+    least = depths.min(axis=0)
+    np.testing.assert_array_equal(shut[t, ith], depths > least + 1e-9)
+
+
+def test_lookahead_never_drives_into_an_obstacle_it_can_stay_out_of(
+    tiny_solution: tuple,
+) -> None:
+    cost_problem, bound, solution, _ = tiny_solution
+    policy = ContinuousLookahead(cost_problem, bound, solution, (6, 11), rounds=2)
+    speeds = np.linspace(0.0, 1.0, 401)
+    rng = np.random.default_rng(8)
+    checked = 0
+    for _ in range(200):
+        # States around C2 (1, 2) within the inflated obstacle's band and near it,
+        # headings at random: many face the obstacle.
+        t = int(rng.integers(0, 100))
+        angle, radius = rng.uniform(0, 2 * math.pi), rng.uniform(0.52, 0.9)
+        heading = rng.uniform(-math.pi, math.pi)
+        x = np.array([1.0 + radius * math.cos(angle), 2.0 + radius * math.sin(angle), heading])
+        e = error_state(cost_problem, t, x)
+        result = policy.solve(t, e)
+        affine = policy.affine_means(t, e)
+        depth = policy.violations(affine, speeds)
+        # The chosen control's mean is as far out of the unsafe set as any speed's
+        # (the lattice resolves the speed finely, so within a small fraction of it).
+        assert result.violation <= depth.min() + 0.01
+        mean = step(cost_problem, x, result.control, np.zeros(3))
+        got = float(policy.unsafe.violation(mean[0], mean[1]))
+        assert got == pytest.approx(result.violation, abs=1e-9)
+        checked += int(depth.max() > 0.0)
+    assert checked > 20  # the states did put unsafe speeds on the table
+
+
 def test_state_rule_solves_too() -> None:
     settings = resolve_continuous("tiny", collision_rule="state")
     cost_problem, bound = bind_continuous(Problem(), settings)
     solution, backup = solve_continuous(cost_problem, bound)
-    assert solution.converged and backup.collision is None
+    assert solution.converged and backup.collision is not None
+    # No collision charge under "state": the table only shuts the inadmissible speeds.
+    assert set(np.unique(backup.collision)) <= {0.0, np.inf}
     assert bellman_residual_continuous(backup, solution.value) < 10.0 * bound.tol
 
 

@@ -13,6 +13,10 @@ Two ways to turn the grid solution into a control for a continuous error state:
   are built for the distinct speeds and turn rates (11 and 21) rather than for every
   candidate (231), and the expectation is two small products.
 
+How the MDP is solved is ``solve_method`` and ``solve_workers``
+(:class:`mpc_zoo.gpi.solver.GPISolveOptions`, held as ``controller.solve_options``):
+the reference solve by default, or the heading-first value iteration on several threads.
+
 The controller's presets are :data:`mpc_zoo.gpi.PRESETS` (``preset_names``), "tuned" by
 default like every family's (:mod:`mpc_zoo.presets`).
 """
@@ -36,6 +40,7 @@ from mpc_zoo.gpi import (
     nearest_index,
     resolve_settings,
 )
+from mpc_zoo.gpi.solver import GPISolveOptions
 from mpc_zoo.model import FloatArray, Problem, control_cost, error_state, error_step
 from mpc_zoo.presets import DEFAULT_PRESET
 
@@ -89,6 +94,8 @@ class GPIController(Controller):
         lookahead_controls: tuple[int, int] = (11, 21),
         cache: bool = True,
         progress: bool | None = None,
+        solve_method: str = "reference",
+        solve_workers: int = 1,
         **settings: Any,
     ) -> None:
         super().__init__(problem)
@@ -99,6 +106,10 @@ class GPIController(Controller):
             cache=cache,
             progress=progress,
         )
+        # Names its field in a ValueError, and refuses settings the method cannot solve
+        # before the tables are built.
+        self.solve_options = GPISolveOptions(method=solve_method, workers=solve_workers)
+        self.solve_options.check(self.settings)
         self._setup()
 
     # -- set-up --------------------------------------------------------------------------
@@ -111,7 +122,11 @@ class GPIController(Controller):
             )
         options = self.options
         self.mdp: SolvedMDP = load_or_solve(
-            self.problem, self.settings, cache=options.cache, progress=options.progress
+            self.problem,
+            self.settings,
+            cache=options.cache,
+            progress=options.progress,
+            options=self.solve_options,
         )
         mdp = self.mdp
         lo, hi = self.problem.u_lower, self.problem.u_upper

@@ -3,7 +3,10 @@
 Set-up solves (or loads from the cache) the interpolated, time-periodic value; each
 step minimises the one-step lookahead ``u' R u + gamma E[V_{t+1}(e')]`` over the
 continuous control box, from the best of a grid of candidates by a local lattice search
-(:class:`mpc_zoo.gpi.continuous.ContinuousLookahead`). Its presets are
+(:class:`mpc_zoo.gpi.continuous.ContinuousLookahead`), over the admissible controls only:
+those whose mean next position stays out of the inflated obstacles and inside the map,
+or where none does, those whose mean lies least far inside
+(:mod:`mpc_zoo.gpi.continuous.admissible`). Its presets are
 :data:`mpc_zoo.gpi.continuous.CONTINUOUS_PRESETS`, "tuned" by default.
 
 Its row, ``gpi-continuous``, is a provisional one (:mod:`mpc_zoo.controllers.provisional`):
@@ -157,5 +160,9 @@ class GPIContinuousController(Controller):
             solve_time=time.perf_counter() - start,
             iterations=self.options.search_rounds,
             solver_status="lookahead",
-            info={"value": result.value, "grid_value": result.grid_value},
+            info={
+                "value": result.value,
+                "grid_value": result.grid_value,
+                "violation": result.violation,
+            },
         )

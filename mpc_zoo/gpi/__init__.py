@@ -40,7 +40,9 @@ The modules
 :mod:`~mpc_zoo.gpi.bellman`
     the batched Bellman operator (:class:`~mpc_zoo.gpi.bellman.QOperator`).
 :mod:`~mpc_zoo.gpi.solver`
-    policy and value iteration (:func:`solve`).
+    policy and value iteration (:func:`solve`), how to solve (``GPISolveOptions``).
+:mod:`~mpc_zoo.gpi.blas`
+    numpy's BLAS threads for the span of a solve.
 :mod:`~mpc_zoo.gpi.cache`
     the on-disk build cache and :func:`load_or_solve`.
 :mod:`~mpc_zoo.gpi.memory`

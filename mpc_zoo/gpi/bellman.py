@@ -17,6 +17,7 @@ the batched products need no large transposes; the public layout of
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterator
 from typing import Any
 
@@ -213,3 +214,159 @@ class QOperator:
         after_x = np.matmul(safe, self.x_kernel.at(t))  # (th, v, y', x)
         mass = np.matmul(self.y_kernel.at(t), after_x)  # (th, v, y, x)
         return mass.reshape(nth, nv, 1, ny * nx)
+
+
+class HeadingFirstOperator:
+    """The minimum over the controls of every Q-value at one time step, the heading
+    stencil summed first ("cost" collision rule).
+
+    ``Q[th, v, w] = K_y[th, v] (sum_k gamma T[th, w, k] V_{t+1}[h_k]) K_x[th, v]^T + l_u(v, w)``
+    over ``(y, x)``: the heading sum comes first, one ``(y, x)`` array per turn rate, and
+    is shared by every speed. The two position products then run on ``n_omega`` arrays
+    per heading and speed rather than on the ``K`` headings the heading stencil reaches
+    with any turn rate (13 on a 30-heading grid against 11 turn rates), and the third
+    product of :class:`QOperator` is gone. Each position product is also split into
+    :data:`POSITION_BLOCKS` blocks of output rows, each over only the nodes its rows'
+    stencils reach (for every speed): the kernels are banded, so the blocks skip about
+    half the zeros of the dense product. The sums run in another order than
+    :class:`QOperator`'s, so the Q-values agree with its to rounding, not bit for bit.
+
+    :meth:`backup` takes a range of headings and its own :class:`Workspace`, so threads
+    can share the headings of one time step: every array it writes is the caller's
+    (``best``, ``policy``) or the workspace's, and the products release the GIL.
+    """
+
+    def __init__(self, tables: MDPTables) -> None:
+        if tables.forbid:
+            raise ValueError(
+                "collision_rule must be 'cost' for the heading-first operator, got 'forbid'"
+            )
+        n_t, nx, ny, nth = tables.shape
+        nv, nw = tables.control_cost.shape
+        self.n_t, self.n_theta, self.n_y, self.n_x = n_t, nth, ny, nx
+        self.n_v, self.n_omega, self.n_controls = nv, nw, nv * nw
+        self.control_cost = tables.control_cost.astype(float)[:, :, None, None]  # (v, w, 1, 1)
+        # Per heading, a dense (v, x', x) block of the x kernel (the right factor) and a
+        # (v, y, y') block of the y kernel (the left one), filled by the thread that uses it.
+        self.x_flat, self.x_weight = _heading_blocks(tables.x_index, tables.x_weight, True)
+        self.y_flat, self.y_weight = _heading_blocks(tables.y_index, tables.y_weight, False)
+        self.x_spans = _block_spans(tables.x_index)
+        self.y_spans = _block_spans(tables.y_index)
+        theta = dense_rows(tables.theta_index, tables.theta_weight, nth)  # (t, th, w, th')
+        start, width = cyclic_windows(np.asarray((theta > 0.0).any(axis=2)))
+        self.width = width
+        self.headings = (start[..., None] + np.arange(width)) % nth  # (t, th, K)
+        reached = np.take_along_axis(theta, self.headings[:, :, None, :], axis=-1)
+        self.theta_op = tables.gamma * reached  # (t, th, w, K)
+        state = tables.state_cost.astype(float).transpose(2, 1, 0)  # (th, y, x)
+        unsafe = tables.unsafe.transpose(0, 2, 1)  # (t, y, x)
+        self.state_cost = state[None] + tables.collision_cost * unsafe[:, None]
+
+    @property
+    def state_shape(self) -> tuple[int, int, int, int]:
+        return (self.n_t, self.n_theta, self.n_y, self.n_x)
+
+    def workspace(self) -> Workspace:
+        """Buffers for one thread's :meth:`backup` calls."""
+        return Workspace(self)
+
+    def backup(
+        self,
+        t: int,
+        v_next: FloatArray,
+        headings: range,
+        work: Workspace,
+        best: FloatArray,
+        policy: NDArray[np.uint16] | None = None,
+    ) -> None:
+        """``best[th] = min_u Q[th, u]`` (``(n_theta, n_y * n_x)``, state cost not added)
+        for the ``headings`` at time ``t`` from ``v_next`` (``(n_theta, n_y, n_x)``), and
+        when ``policy`` is given the first minimising control ``v * n_omega + w`` there."""
+        nv, nw, ny, nx, width = self.n_v, self.n_omega, self.n_y, self.n_x, self.width
+        x_flat, y_flat = self.x_flat[t], self.y_flat[t]
+        x_weight, y_weight = self.x_weight[t], self.y_weight[t]
+        by_rate = work.by_rate.reshape(nw * ny, nx)
+        after_x, q = work.after_x, work.q
+        by_row = after_x.reshape(nv, nw, ny, nx)
+        for th in headings:
+            # The blocks of this heading (the zeros of the last heading's cleared first).
+            work.x_flat[work.x_nonzero] = 0.0
+            work.y_flat[work.y_nonzero] = 0.0
+            work.x_nonzero, work.y_nonzero = x_flat[th], y_flat[th]
+            work.x_flat[work.x_nonzero] = x_weight[th]
+            work.y_flat[work.y_nonzero] = y_weight[th]
+            np.take(v_next, self.headings[t, th], axis=0, out=work.reached)
+            np.matmul(self.theta_op[t, th], work.reached.reshape(width, -1), out=work.by_rate)
+            for (first, end), (low, high) in self.x_spans[t][th]:
+                kernel = work.x_kernel[:, low:high, first:end]
+                np.matmul(by_rate[:, low:high], kernel, out=after_x[:, :, first:end])
+            for (first, end), (low, high) in self.y_spans[t][th]:
+                kernel = work.y_kernel[:, None, first:end, low:high]
+                np.matmul(kernel, by_row[:, :, low:high], out=q[:, :, first:end])
+            q += self.control_cost
+            flat = q.reshape(self.n_controls, ny * nx)
+            flat.min(axis=0, out=best[th])
+            if policy is not None:
+                policy[th] = flat.argmin(axis=0)  # the first minimum, as QOperator's sweeps
+
+
+class Workspace:
+    """One thread's buffers for :meth:`HeadingFirstOperator.backup`."""
+
+    def __init__(self, op: HeadingFirstOperator) -> None:
+        nv, nw, ny, nx = op.n_v, op.n_omega, op.n_y, op.n_x
+        self.x_kernel = np.zeros((nv, nx, nx))
+        self.y_kernel = np.zeros((nv, ny, ny))
+        self.x_flat = self.x_kernel.reshape(-1)
+        self.y_flat = self.y_kernel.reshape(-1)
+        self.x_nonzero: NDArray[np.int32] = np.zeros(0, dtype=np.int32)
+        self.y_nonzero: NDArray[np.int32] = np.zeros(0, dtype=np.int32)
+        self.reached = np.empty((op.width, ny, nx))
+        self.by_rate = np.empty((nw, ny * nx))
+        self.after_x = np.empty((nv, nw * ny, nx))
+        self.q = np.empty((nv, nw, ny, nx))
+
+
+POSITION_BLOCKS = 3
+"""Blocks of output rows per position product of :class:`HeadingFirstOperator` (three
+halve the products' arithmetic on the 51-point grids; more make them too small for BLAS)."""
+
+Span = tuple[tuple[int, int], tuple[int, int]]
+"""A block's output rows ``(first, end)`` and the nodes they reach ``(low, high)``."""
+
+
+def _block_spans(index: IndexArray) -> list[list[list[Span]]]:
+    """Per time and heading, each block of output rows of a position kernel (stencil
+    ``(n_t, n, n_theta, n_v, k)``) with the nodes its stencils reach for any speed, as
+    Python integers (the products slice with them thousands of times per sweep)."""
+    n = index.shape[1]
+    edges = np.linspace(0, n, POSITION_BLOCKS + 1).astype(int)
+    low = index.min(axis=-1).astype(np.intp)  # (t, n, th, v)
+    high = index.max(axis=-1).astype(np.intp) + 1
+    blocks = [(int(a), int(c)) for a, c in itertools.pairwise(edges) if c > a]
+    reach = np.stack(
+        [
+            np.stack([low[:, a:c].min(axis=(1, 3)), high[:, a:c].max(axis=(1, 3))], axis=-1)
+            for a, c in blocks
+        ],
+        axis=2,
+    )  # (t, th, block, 2)
+    return [
+        [[(block, (lo, hi)) for block, (lo, hi) in zip(blocks, row, strict=True)] for row in step]
+        for step in reach.tolist()
+    ]
+
+
+def _heading_blocks(
+    index: IndexArray, weight: WeightArray, right: bool
+) -> tuple[NDArray[np.int32], WeightArray]:
+    """A position kernel's stencil (``(n_t, n, n_theta, n_v, k)``) as the flat positions
+    and weights, per time and heading, of its dense ``(n_v, n, n)`` block: ``(v, node,
+    row)`` for the right factor (x), ``(v, row, node)`` for the left one (y)."""
+    n_t, n, nth, nv, _ = index.shape
+    node = index.astype(np.int32).transpose(0, 2, 3, 1, 4)  # (t, th, v, row, k)
+    v = np.arange(nv, dtype=np.int32)[:, None, None] * (n * n)
+    row = np.arange(n, dtype=np.int32)[None, :, None]
+    flat = v + (node * n + row if right else row * n + node)
+    ordered = weight.transpose(0, 2, 3, 1, 4)
+    return flat.reshape(n_t, nth, -1), np.ascontiguousarray(ordered).reshape(n_t, nth, -1)

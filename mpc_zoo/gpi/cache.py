@@ -24,7 +24,7 @@ from mpc_zoo.fileio import replaced_atomically
 from mpc_zoo.gpi.grid import Grids
 from mpc_zoo.gpi.memory import MemoryTrace
 from mpc_zoo.gpi.settings import GPISettings, bind, collision_margin
-from mpc_zoo.gpi.solver import Solution, solve
+from mpc_zoo.gpi.solver import GPISolveOptions, Solution, options_key, solve
 from mpc_zoo.gpi.tables import MDPTables, build_tables
 from mpc_zoo.model import Problem
 
@@ -234,13 +234,15 @@ def load_or_solve(
     settings: GPISettings,
     cache: bool = True,
     progress: bool | None = None,
+    options: GPISolveOptions | None = None,
 ) -> SolvedMDP:
-    """The solved MDP, from the cache when both keys match, else built and stored."""
+    """The solved MDP, from the cache when both keys match, else built and stored;
+    ``options`` choose how it is solved (:func:`~mpc_zoo.gpi.solver.solve`)."""
     if not cache:
-        return _load_or_solve(problem, settings, cache, progress)
+        return _load_or_solve(problem, settings, cache, progress, options)
     solution_key = cache_key(problem, bind(problem, settings)[1], "solution")
-    with exclusive(cache_dir() / f"gpi-{solution_key}.lock"):
-        return _load_or_solve(problem, settings, cache, progress)
+    with exclusive(cache_dir() / f"gpi-{options_key(solution_key, options)}.lock"):
+        return _load_or_solve(problem, settings, cache, progress, options)
 
 
 def _load_or_solve(
@@ -248,11 +250,12 @@ def _load_or_solve(
     settings: GPISettings,
     cache: bool,
     progress: bool | None,
+    options: GPISolveOptions | None = None,
 ) -> SolvedMDP:
     cost_problem, bound = bind(problem, settings)
     directory = cache_dir()
     tables_key = cache_key(problem, bound, "tables")
-    solution_key = cache_key(problem, bound, "solution")
+    solution_key = options_key(cache_key(problem, bound, "solution"), options)
     tables_path = directory / f"gpi-tables-{tables_key}.npz"
     solution_path = directory / f"gpi-solution-{solution_key}.npz"
     trace = MemoryTrace()
@@ -276,7 +279,7 @@ def _load_or_solve(
             if cache:
                 _save(tables_path, _tables_to_arrays(tables, tables_key))
         if solution is None:
-            solution = solve(tables, bound, progress)
+            solution = solve(tables, bound, progress, options)
             solution.solve_peak_memory = trace.phase_peak()
             peak = max(peak, solution.solve_peak_memory)
             solve_time = solution.solve_time

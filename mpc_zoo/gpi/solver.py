@@ -12,21 +12,101 @@ Every backup is the batched operator of :mod:`mpc_zoo.gpi.bellman`. On the seed 
 this reaches the policy of the dense reference solver
 (:mod:`mpc_zoo.gpi.reference_solver`) to the last action, five to seven times faster
 (``studies.bench_gpi``).
+
+:class:`GPISolveOptions` chooses how the solution is computed, not what it solves:
+``"reference"`` (default) is the above, bit for bit the solution every catalog row is
+recorded with; ``"heading-first"`` is value iteration on
+:class:`~mpc_zoo.gpi.bellman.HeadingFirstOperator` (fewer products per backup), the
+greedy policy taken in the last sweep rather than in a backup of its own, the headings of
+each time step shared among ``workers`` threads with numpy's BLAS held at one thread
+(:mod:`mpc_zoo.gpi.blas`). It agrees with the reference value iteration to the
+tolerance, not bit for bit, so its cache entries are keyed apart (:func:`options_key`).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
-from mpc_zoo.gpi.bellman import QOperator, to_public_layout, to_solver_layout
+from mpc_zoo.gpi.bellman import (
+    HeadingFirstOperator,
+    QOperator,
+    Workspace,
+    to_public_layout,
+    to_solver_layout,
+)
+from mpc_zoo.gpi.blas import blas_threads
 from mpc_zoo.gpi.progress import progress_bar
 from mpc_zoo.gpi.settings import GPISettings
 from mpc_zoo.gpi.tables import MDPTables
 from mpc_zoo.model import FloatArray
+from mpc_zoo.validation import describe, integer
+
+SOLVE_METHODS = ("reference", "heading-first")
+MAX_SOLVE_WORKERS = 64
+"""Most threads of a heading-first solve (each works on its share of the headings)."""
+
+
+@dataclass(frozen=True)
+class GPISolveOptions:
+    """How :func:`solve` computes the solution (what it solves is the
+    :class:`~mpc_zoo.gpi.GPISettings`'), checked on construction."""
+
+    method: str = "reference"
+    """``"reference"``: the settings' algorithm on :class:`~mpc_zoo.gpi.bellman.QOperator`,
+    the solution of every catalog row; ``"heading-first"``: value iteration on
+    :class:`~mpc_zoo.gpi.bellman.HeadingFirstOperator`, the greedy policy taken in the last
+    sweep (it needs ``algorithm="value_iteration"`` and ``collision_rule="cost"``)."""
+    workers: int = 1
+    """Threads that share each time step's headings ("heading-first" only; numpy's BLAS
+    is then held at one thread, :mod:`mpc_zoo.gpi.blas`). The solution is the same for
+    every count."""
+
+    def __post_init__(self) -> None:
+        if self.method not in SOLVE_METHODS:
+            raise ValueError(f"method must be one of {SOLVE_METHODS}, got {self.method!r}")
+        if isinstance(self.workers, bool | np.bool_) or not isinstance(
+            self.workers, int | np.integer
+        ):
+            raise ValueError(f"workers must be an integer, got {describe(self.workers)}")
+        workers = integer(self.workers, "workers", 1, MAX_SOLVE_WORKERS)
+        if workers > 1 and self.method != "heading-first":
+            raise ValueError(
+                f"workers must be 1 for method {self.method!r} (it runs in the calling "
+                f"thread), got {workers}"
+            )
+        object.__setattr__(self, "workers", workers)
+
+    def check(self, settings: GPISettings) -> None:
+        """A ValueError naming the setting when ``settings`` need another method."""
+        if self.method != "heading-first":
+            return
+        if settings.algorithm != "value_iteration":
+            raise ValueError(
+                "algorithm must be 'value_iteration' for the heading-first solve, got "
+                f"{settings.algorithm!r}"
+            )
+        if settings.collision_rule != "cost":
+            raise ValueError(
+                "collision_rule must be 'cost' for the heading-first solve, got "
+                f"{settings.collision_rule!r}"
+            )
+
+
+def options_key(key: str, options: GPISolveOptions | None) -> str:
+    """A solution's cache key ``key`` for ``options``: unchanged for the reference method
+    (so its entries are those it always had), else a hash of both. The worker count is
+    left out: it does not change the solution."""
+    if options is None or options.method == "reference":
+        return key
+    blob = json.dumps({"key": key, "method": options.method}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
 @dataclass
@@ -113,9 +193,18 @@ def _evaluate(
     return value, sweeps
 
 
-def solve(tables: MDPTables, settings: GPISettings, progress: bool | None = None) -> Solution:
+def solve(
+    tables: MDPTables,
+    settings: GPISettings,
+    progress: bool | None = None,
+    options: GPISolveOptions | None = None,
+) -> Solution:
     """Policy iteration (default) or value iteration (module docstring), the residual
-    recorded per sweep and per improvement step."""
+    recorded per sweep and per improvement step; ``options`` choose the method (default
+    the reference one)."""
+    if options is not None and options.method == "heading-first":
+        options.check(settings)
+        return _solve_heading_first(tables, settings, options, progress)
     start = time.perf_counter()
     op = QOperator(tables)
     value = np.zeros(op.state_shape)
@@ -160,6 +249,89 @@ def solve(tables: MDPTables, settings: GPISettings, progress: bool | None = None
         iterations=improvements if settings.algorithm == "policy_iteration" else value_sweeps,
         eval_sweeps=eval_sweeps,
         value_sweeps=value_sweeps,
+        converged=converged,
+        solve_time=time.perf_counter() - start,
+    )
+
+
+def _heading_first_sweep(
+    op: HeadingFirstOperator,
+    value: FloatArray,
+    pool: ThreadPoolExecutor | None,
+    works: list[Workspace],
+    policy: NDArray[np.uint16] | None,
+) -> float:
+    """One backward (Gauss-Seidel in time) value-iteration sweep, in place, its residual;
+    the greedy control index into ``policy`` (``(n_t, n_theta, n_y * n_x)``) when given."""
+    residual = 0.0
+    best = np.empty((op.n_theta, op.n_y * op.n_x))
+    n = len(works)
+    shares = [range(i * op.n_theta // n, (i + 1) * op.n_theta // n) for i in range(n)]
+    for t in range(op.n_t - 1, -1, -1):
+        v_next = value[(t + 1) % op.n_t]
+        chosen = None if policy is None else policy[t]
+        # The calling thread takes the first share itself: one thread fewer to wake per
+        # time step, which on a busy machine is most of what the hand-over costs.
+        jobs = [
+            pool.submit(op.backup, t, v_next, share, work, best, chosen)
+            for share, work in zip(shares[1:], works[1:], strict=True)
+            if pool is not None
+        ]
+        op.backup(t, v_next, shares[0], works[0], best, chosen)
+        for job in jobs:
+            job.result()  # a worker's error is raised here
+        updated = best.reshape(value.shape[1:]) + op.state_cost[t]
+        residual = max(residual, float(np.max(np.abs(updated - value[t]))))
+        value[t] = updated
+    return residual
+
+
+def _solve_heading_first(
+    tables: MDPTables, settings: GPISettings, options: GPISolveOptions, progress: bool | None
+) -> Solution:
+    """Value iteration on the heading-first operator; the greedy policy is computed in the
+    sweep predicted to be the last (its residual below ``tol`` at the rate of the last
+    two), and in one more sweep when a sweep ends below ``tol`` without it."""
+    start = time.perf_counter()
+    op = HeadingFirstOperator(tables)
+    value = np.zeros(op.state_shape)
+    policy = np.zeros((op.n_t, op.n_theta, op.n_y * op.n_x), dtype=np.uint16)
+    residuals: list[float] = []
+    bar = progress_bar(progress, desc="GPI heading-first value_iteration", unit="sweep")
+    works = [op.workspace() for _ in range(options.workers)]
+    pool = ThreadPoolExecutor(options.workers - 1) if options.workers > 1 else None
+    converged = has_policy = False
+    try:
+        with blas_threads(1):
+            for sweep in range(1, settings.max_iterations + 2):
+                last_allowed = sweep >= settings.max_iterations
+                predicted_last = (
+                    len(residuals) >= 2
+                    and residuals[-1] > 0.0
+                    and (residuals[-1] ** 2 / residuals[-2] < settings.tol)
+                )
+                wanted = converged or last_allowed or predicted_last
+                residual = _heading_first_sweep(op, value, pool, works, policy if wanted else None)
+                residuals.append(residual)
+                has_policy = wanted
+                bar.update()
+                bar.set_postfix(residual=f"{residual:.2e}")
+                converged = converged or residual < settings.tol
+                if has_policy and (converged or last_allowed):
+                    break
+    finally:
+        if pool is not None:
+            pool.shutdown()
+        bar.close()
+    public = to_public_layout(policy.reshape(op.state_shape))
+    policy_v, policy_w = np.divmod(public, op.n_omega)
+    return Solution(
+        policy_v=policy_v.astype(np.uint16),
+        policy_w=policy_w.astype(np.uint16),
+        value=to_public_layout(value),
+        residuals=residuals,
+        iterations=len(residuals),
+        value_sweeps=len(residuals),
         converged=converged,
         solve_time=time.perf_counter() - start,
     )

@@ -25,6 +25,23 @@ weight is 0: the value replaces it. Every weight comes from the MDP's settings (
 cannot disagree; the CEC preset contributes everything else (margins, hard obstacles,
 slack penalty).
 
+The value's collision cost
+--------------------------
+The MDP has no constraints: it charges ``collision_cost`` for every step in an unsafe
+state (an obstacle inflated by GPI's ``collision_margin``), averaged over the noise. The
+NLP keeps its own margins as constraints on ``x_1 .. x_T``, so with GPI's cost of 100
+the value charges the noise's spill into the obstacles a second time: near an obstacle
+it differs from the cost-to-go of the NLP's own long-horizon plan by tens (against a
+tracking cost below one), and pushes ``x_T`` away from the obstacle the plan would hug.
+Away from the obstacles the two agree to a few hundredths (the weights, the discount,
+the time index ``t + T`` and the heading wrap are the NLP's). Without a collision cost
+the value ignores that the reference runs through an obstacle and the plan turns too
+late. The ``cec-gpi`` row therefore solves its MDP with ``collision_cost`` 30
+(``gpi_settings``; chosen on seeds 100-119, ``studies.bench_cec_gpi --ablation`` shows
+GPI's 100 and no cost beside it). A finer grid (41 x 41 x 31) buys nothing there, a
+smaller position range (1.5 m) loses; a longer horizon is what closes the rest of the
+gap to ``nlp-ipopt`` (``--ablation``'s T = 8 row).
+
 The value is a smooth interpolant of the MDP's table that the NLP differentiates
 (:mod:`~mpc_zoo.controllers.nlp.terminal_value`); its time index ``(t + T) mod n_t`` is
 a parameter of the NLP, written each step. The MDP is time-periodic, so the reference
@@ -77,7 +94,8 @@ class CECGPIOptions:
     too coarse to close a short horizon (``studies.bench_cec_gpi --ablation``)."""
     gpi_settings: dict[str, Any] = field(default_factory=dict, hash=False)
     """:class:`~mpc_zoo.gpi.GPISettings` fields overriding the preset's (its weights
-    ``Q``, ``R``, ``q`` and ``gamma`` are the NLP's too)."""
+    ``Q``, ``R``, ``q`` and ``gamma`` are the NLP's too); the ``cec-gpi`` row sets
+    ``collision_cost`` 30 here (module docstring, "The value's collision cost")."""
     cache: bool = True
     """Load the solved MDP from GPI's on-disk cache when it is there, and store it."""
     progress: bool | None = None

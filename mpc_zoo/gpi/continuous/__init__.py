@@ -12,11 +12,15 @@ tolerance (:mod:`~mpc_zoo.gpi.continuous.solver`, which also caches the value on
 A collision costs ``collision_cost``: by default times the probability, by the same rule
 at the continuous next position, that a step ends in an inflated obstacle or outside the
 map (:mod:`~mpc_zoo.gpi.continuous.collision`); or, as under the grid MDP's "cost" rule,
-at the grid states there.
+at the grid states there. Under either rule a backup minimises over the admissible
+controls only: those whose mean next position lies outside the inflated obstacles and
+inside the map, or where none does, those whose mean lies least far inside
+(:mod:`~mpc_zoo.gpi.continuous.admissible`), so that no value beyond an obstacle makes
+driving into it pay.
 
-At run time the policy minimises the same lookahead over the continuous control box: the
-best of a grid of candidates, refined by a local lattice search
-(:mod:`~mpc_zoo.gpi.continuous.policy`).
+At run time the policy minimises the same lookahead over the same admissible controls of
+the continuous control box: the best of a grid of candidates, refined by a local lattice
+search (:mod:`~mpc_zoo.gpi.continuous.policy`).
 
 The controller is :class:`mpc_zoo.controllers.gpi_continuous.GPIContinuousController`.
 """

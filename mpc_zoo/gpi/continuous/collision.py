@@ -10,6 +10,12 @@ carries the cost of the steps after. The position mean depends on ``(t, e_x, e_y
 e_theta, v)`` and not on the turn rate, so the backups' table is ``(n_t, n_theta, n_v,
 n_y n_x)``. Only means whose rule points can reach an unsafe set are evaluated; the
 probability of the others is exactly zero under the rule.
+
+The probability saturates: once the mean lies in the inflated obstacle, every control
+whose mean does too is charged nearly ``collision_cost``, whether its mean grazes the
+margin or lies deep inside the obstacle itself. :meth:`UnsafeSet.violation` measures how
+far a mean lies inside the unsafe set (zero outside it), which the admissible controls
+of :mod:`mpc_zoo.gpi.continuous.admissible` are ranked by.
 """
 
 from __future__ import annotations
@@ -53,6 +59,27 @@ class UnsafeSet:
         for (cx, cy), r in zip(self.centres, self.radii, strict=True):
             near = near | (np.hypot(x - cx, y - cy) < r + reach)
         return np.asarray(near)
+
+    def violation(self, x: FloatArray, y: FloatArray) -> FloatArray:
+        """How far (m) world positions ``(x, y)`` (one broadcast shape) lie inside the
+        unsafe set: the depth in the deepest inflated obstacle or the distance beyond the
+        map's edge, whichever is larger; zero outside the unsafe set."""
+        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+        # Each coordinate on its own shape first (the table's x varies along one axis,
+        # its y along another): the full broadcast shape is paid once per term.
+        beyond_x = np.maximum(self.low[0] - x, x - self.high[0])
+        beyond_y = np.maximum(self.low[1] - y, y - self.high[1])
+        # (An array even for one position: the obstacles' terms are assigned into it.)
+        depth = np.array(np.maximum(np.maximum(beyond_x, beyond_y), 0.0), dtype=float, copy=None)
+        for (cx, cy), r in zip(self.centres, self.radii, strict=True):
+            # The distance only where the position is in the disc (widened a little, so
+            # that rounding at its edge loses no point whose depth is positive).
+            near = (x - cx) ** 2 + (y - cy) ** 2 < (r + 1e-6) ** 2
+            if np.any(near):
+                dx = np.broadcast_to(x, near.shape)[near] - cx
+                dy = np.broadcast_to(y, near.shape)[near] - cy
+                depth[near] = np.maximum(depth[near], r - np.hypot(dx, dy))
+        return np.asarray(depth, dtype=float)
 
     def probability(self, x: FloatArray, y: FloatArray) -> FloatArray:
         """``P(unsafe)`` of world positions ``(x, y) + noise`` (one broadcast shape).

@@ -11,12 +11,19 @@ over a product of ``a`` speeds and ``b`` turn rates builds ``a`` position stenci
 (:meth:`ContinuousLookahead.q_values`); under the collision rule "next" the step's
 expected collision cost is added as the backups add it.
 
+The minimum is over the admissible controls only, as in the backups
+(:mod:`mpc_zoo.gpi.continuous.admissible`): those whose mean next position lies outside
+the unsafe set, or where none does, those whose mean lies least far inside it.
+
 :meth:`ContinuousLookahead.solve` first takes the best of a grid of candidate controls,
 then refines it by a local lattice search: an ``m x m`` lattice (``m`` odd) spanning one
 step either side of the incumbent (the first step the candidates' spacing), clipped to U,
 each round's step the previous round's lattice spacing, so each round resolves the
 control ``(m - 1) / 2`` times finer. The incumbent is in every lattice, so the result is
-never worse than the best candidate, and it stays in U. The mean next state is affine in
+never worse than the best candidate, and it stays in U. Every round keeps the rule: the
+admissible controls are those of least violation among the incumbent and the lattice, so
+a lattice point of less violation displaces the incumbent whatever its value, and
+otherwise only an admissible point of lower value does. The mean next state is affine in
 the control (``error_step`` is), so each step evaluates ``error_step`` once and every
 lattice reads the means off that.
 """
@@ -27,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mpc_zoo.gpi.continuous.admissible import TOLERANCE
 from mpc_zoo.gpi.continuous.collision import UnsafeSet
 from mpc_zoo.gpi.continuous.quadrature import axis_stencil
 from mpc_zoo.gpi.continuous.settings import ContinuousGPISettings
@@ -44,6 +52,9 @@ class LookaheadResult:
     """``u' R u + gamma E[V_{t+1}]`` at :attr:`control`."""
     grid_value: float
     """The same at the best candidate of the grid, where the local search started."""
+    violation: float = 0.0
+    """How far (m) the mean next position at :attr:`control` lies inside the unsafe set
+    (:meth:`~mpc_zoo.gpi.continuous.collision.UnsafeSet.violation`); 0 outside it."""
 
 
 @dataclass(frozen=True)
@@ -57,8 +68,8 @@ class StepMeans:
     per_w: FloatArray
     """Change per unit turn rate (heading only)."""
     ref_next: FloatArray | None
-    """The next reference position where the collision term can be nonzero this step,
-    None where it cannot (or the rule is "state")."""
+    """The next reference position where the collision term or the violation can be
+    nonzero this step, None where neither can."""
 
 
 class ContinuousLookahead:
@@ -94,11 +105,8 @@ class ContinuousLookahead:
         self.w = np.linspace(self.lower[1], self.upper[1], candidates[1])
         self.R = problem.R_matrix
         self.rounds = rounds
-        self.unsafe = (
-            UnsafeSet(problem, settings.collision_margin, self.rules)
-            if settings.collision_rule == "next"
-            else None
-        )
+        self.unsafe = UnsafeSet(problem, settings.collision_margin, self.rules)
+        self.charged = settings.collision_rule == "next"
         self.collision_scale = problem.gamma * settings.collision_cost
         # The first search step: the candidate grid's spacing.
         self.step0 = np.array(
@@ -123,15 +131,15 @@ class ContinuousLookahead:
         per_v[2] = 0.0
         per_w[:2] = 0.0
         ref_next = None
-        if self.unsafe is not None:
-            # The next mean positions lie on a segment over the speeds: the collision
-            # term is zero this step unless the rule can reach an unsafe set from it.
-            ref = reference(self.problem, t + 1)
-            top = self.upper[0] * per_v[:2]
-            mid = base[:2] + ref[:2] + 0.5 * (self.lower[0] * per_v[:2] + top)
-            half = 0.5 * float(np.hypot(*(top - self.lower[0] * per_v[:2])))
-            if bool(self.unsafe.may_reach(mid[0], mid[1], half)):
-                ref_next = ref[:2]
+        # The next mean positions lie on a segment over the speeds: the collision term
+        # and the violation are zero this step unless the rule can reach an unsafe set
+        # from it (the rule's reach is >= 0, so a mean it cannot reach from is outside).
+        ref = reference(self.problem, t + 1)
+        top = self.upper[0] * per_v[:2]
+        mid = base[:2] + ref[:2] + 0.5 * (self.lower[0] * per_v[:2] + top)
+        half = 0.5 * float(np.hypot(*(top - self.lower[0] * per_v[:2])))
+        if bool(self.unsafe.may_reach(mid[0], mid[1], half)):
+            ref_next = ref[:2]
         return StepMeans(base, per_v, per_w, ref_next)
 
     def expected(self, t: int, affine: StepMeans, v: FloatArray, w: FloatArray) -> FloatArray:
@@ -172,27 +180,54 @@ class ContinuousLookahead:
             + R[1, 1] * w[None, :] ** 2
         )
         q = effort + self.gamma * self.expected(t, affine, v, w)
-        if self.unsafe is not None and affine.ref_next is not None:
+        if self.charged and affine.ref_next is not None:
             x = affine.base[0] + affine.per_v[0] * v + affine.ref_next[0]
             y = affine.base[1] + affine.per_v[1] * v + affine.ref_next[1]
             q += self.collision_scale * self.unsafe.probability(x, y)[:, None]
         return q
 
+    def violations(self, affine: StepMeans, v: FloatArray) -> FloatArray:
+        """How far the mean next position lies inside the unsafe set for each speed
+        ``v[i]`` (the turn rate does not move it), shape (len(v),)."""
+        if affine.ref_next is None:
+            return np.zeros(len(v))
+        x = affine.base[0] + affine.per_v[0] * v + affine.ref_next[0]
+        y = affine.base[1] + affine.per_v[1] * v + affine.ref_next[1]
+        return self.unsafe.violation(x, y)
+
     def solve(self, t: int, e: FloatArray) -> LookaheadResult:
-        """The best candidate, refined by the lattice search (module docstring)."""
+        """The best admissible candidate, refined by the lattice search (module
+        docstring)."""
         affine = self.affine_means(t, e)
         q = self.q_values(t, affine, self.v, self.w)
-        i, j = np.unravel_index(int(np.argmin(q)), q.shape)
+        violation = self.violations(affine, self.v)
+        least = float(violation.min())
+        i, j = _best_admissible(q, violation, least)
         u = np.array([self.v[i], self.w[j]])
         grid_value = best = float(q[i, j])
+        held = float(violation[i])  # the incumbent's violation
         step = self.step0.copy()
         for _ in range(self.rounds):
             v = np.unique(np.clip(u[0] + self.offsets * step[0], self.lower[0], self.upper[0]))
             w = np.unique(np.clip(u[1] + self.offsets * step[1], self.lower[1], self.upper[1]))
             q = self.q_values(t, affine, v, w)
-            i, j = np.unravel_index(int(np.argmin(q)), q.shape)
-            if q[i, j] < best:
+            violation = self.violations(affine, v)
+            least = min(least, float(violation.min()))
+            i, j = _best_admissible(q, violation, least)
+            # A point of less violation than the incumbent's displaces it whatever its
+            # value; otherwise only a lower value does.
+            if held > least + TOLERANCE or q[i, j] < best:
                 best = float(q[i, j])
                 u = np.array([v[i], w[j]])
+                held = float(violation[i])
             step /= self.shrink
-        return LookaheadResult(control=u, value=best, grid_value=grid_value)
+        return LookaheadResult(control=u, value=best, grid_value=grid_value, violation=held)
+
+
+def _best_admissible(q: FloatArray, violation: FloatArray, least: float) -> tuple[int, int]:
+    """The index ``(i, j)`` of the least ``q[i, j]`` over the speeds ``i`` whose
+    violation is within :data:`TOLERANCE` of ``least`` (one of them always is)."""
+    allowed = violation <= least + TOLERANCE
+    masked = np.where(allowed[:, None], q, np.inf)
+    i, j = np.unravel_index(int(np.argmin(masked)), q.shape)
+    return int(i), int(j)

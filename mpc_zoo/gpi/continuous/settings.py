@@ -66,7 +66,8 @@ class ContinuousGPISettings:
     n_omega: int = 21
     """Turn-rate controls of the backups, uniform over [u_min[1], u_max[1]]."""
     collision_margin: float = 0.1
-    """Obstacles are inflated by this much (m) for the unsafe-state test."""
+    """Obstacles are inflated by this much (m) for the unsafe-state test and for the
+    admissible controls (:mod:`mpc_zoo.gpi.continuous.admissible`)."""
     collision_rule: str = "next"
     """``"next"``: a step costs ``collision_cost`` times the probability, by the position
     rule at the continuous mean, that the next world position lies in an inflated

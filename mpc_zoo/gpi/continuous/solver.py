@@ -7,7 +7,9 @@ quadrature tables (:mod:`mpc_zoo.gpi.continuous.tables`), so each sweep contract
 error by ``gamma ** n_t``; it stops when the error left after a sweep, bounded by the
 sweep's largest change times ``gamma ** n_t / (1 - gamma ** n_t)``, is below ``tol``. The
 operator fills its dense kernel blocks one time step at a time and reduces its Q-values
-a few headings at a time, so memory stays at the size of the value and the tables.
+a few headings at a time, so memory stays at the size of the value and the tables. Each
+backup minimises over the admissible controls only
+(:mod:`~mpc_zoo.gpi.continuous.admissible`).
 
 :func:`load_or_solve_continuous` keys the solved value by the bound settings and
 ``problem.key()`` in the cache directory (``MPC_ZOO_CACHE``), as :mod:`mpc_zoo.gpi.cache`
@@ -36,7 +38,7 @@ from mpc_zoo.gpi.memory import MemoryTrace
 from mpc_zoo.gpi.tables import MDPTables
 from mpc_zoo.model import FloatArray, Problem
 
-CONTINUOUS_CACHE_VERSION = "gpi-continuous-6"
+CONTINUOUS_CACHE_VERSION = "gpi-continuous-7"
 """Bumped whenever the cached value's format or meaning changes."""
 
 
@@ -66,14 +68,16 @@ class ContinuousSolution:
 
 class ContinuousBackup:
     """The Bellman backup of one time step: the grid MDP's batched operator on the
-    quadrature tables, plus the expected collision cost of the step under the rule
-    "next" (:func:`~mpc_zoo.gpi.continuous.tables.collision_table`), which depends on the
-    speed and not on the turn rate."""
+    quadrature tables, over the admissible controls only, plus the expected collision
+    cost of the step under the rule "next"
+    (:func:`~mpc_zoo.gpi.continuous.tables.collision_table`); both depend on the speed
+    and not on the turn rate."""
 
     def __init__(self, tables: MDPTables, collision: NDArray[np.float32] | None) -> None:
         self.op = QOperator(tables)
         self.collision = collision
-        """(n_t, n_theta, n_v, n_y n_x) or None."""
+        """(n_t, n_theta, n_v, n_y n_x): ``inf`` on the controls that are not admissible
+        plus the collision charge; None: every control admissible, nothing added."""
 
     def best(self, t: int, v_next: FloatArray) -> FloatArray:
         """``min_u Q(t, ., u)`` at every grid state, solver layout ``(n_theta, n_y, n_x)``."""
@@ -120,9 +124,7 @@ def solve_continuous(
     try:
         build_start = time.perf_counter()
         tables = build_continuous_tables(problem, settings)
-        collision = None
-        if settings.collision_rule == "next":
-            collision = collision_table(problem, settings, tables.grids)
+        collision = collision_table(problem, settings, tables.grids)
         tables.build_time = time.perf_counter() - build_start
         start = time.perf_counter()
         backup = ContinuousBackup(tables, collision)

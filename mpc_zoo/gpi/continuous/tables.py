@@ -20,6 +20,7 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
+from mpc_zoo.gpi.continuous.admissible import admissible
 from mpc_zoo.gpi.continuous.collision import UnsafeSet
 from mpc_zoo.gpi.continuous.quadrature import axis_stencil, gauss_hermite, stencil_width
 from mpc_zoo.gpi.continuous.settings import ContinuousGPISettings
@@ -162,9 +163,11 @@ def _stack(*parts: object) -> FloatArray:
 def collision_table(
     problem: Problem, settings: ContinuousGPISettings, grids: Grids
 ) -> NDArray[np.float32]:
-    """``gamma * collision_cost * P(next position unsafe)`` per ``(t, theta, v, y x)``
-    under the rule "next" (:mod:`mpc_zoo.gpi.continuous.collision`), float32; ``problem``
-    is the cost problem and ``settings`` bound."""
+    """What a step adds to the backups' Q-values per ``(t, theta, v, y x)``, float32:
+    ``inf`` where the speed is not admissible (:mod:`mpc_zoo.gpi.continuous.admissible`)
+    and, under the rule "next", ``gamma * collision_cost * P(next position unsafe)``
+    (:mod:`mpc_zoo.gpi.continuous.collision`); ``problem`` is the cost problem and
+    ``settings`` bound."""
     if settings.n_t is None:
         raise ValueError("n_t must be set; call bind_continuous first")
     rules = quadrature_rules(settings)
@@ -172,6 +175,7 @@ def collision_table(
     n_t, nth, nv, ny, nx = settings.n_t, len(g.theta), len(g.v), len(g.y), len(g.x)
     table = np.zeros((n_t, nth, nv, ny * nx), dtype=np.float32)
     scale = problem.gamma * settings.collision_cost
+    charged = settings.collision_rule == "next"
     e_x = _stack(g.x[:, None, None], 0.0, g.theta[None, :, None])  # (n_x, n_th, 1, 3)
     e_y = _stack(0.0, g.y[:, None, None], g.theta[None, :, None])
     u_v = _stack(g.v[None, None, :], 0.0)
@@ -183,5 +187,7 @@ def collision_table(
         # (th, v, y, x) in world coordinates: the y mean varies along y, the x along x.
         world_x = mx.transpose(1, 2, 0)[:, :, None, :] + ref[t, 0]
         world_y = my.transpose(1, 2, 0)[:, :, :, None] + ref[t, 1]
-        table[t] = (scale * unsafe.probability(world_x, world_y)).reshape(nth, nv, ny * nx)
+        cost = scale * unsafe.probability(world_x, world_y) if charged else 0.0
+        allowed = admissible(unsafe.violation(world_x, world_y), axis=1)
+        table[t] = np.where(allowed, cost, np.inf).reshape(nth, nv, ny * nx)
     return table
