@@ -19,11 +19,11 @@ import pytest
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo import cec
-from studies.publish import by_name, stale_folders
+from studies.publish import REFERENCE_STUDIES, by_name, stale_folders
 from studies.publish.currency import folder_problems, unpublished
 from studies.publish.digests import entry_digest
 from studies.publish.manifest import CONTROLLERS_KEY, PROFILE_KEY, controller_records, table_rows
-from studies.publish.reference import Made, ReferenceStudy
+from studies.publish.reference import Made, ReferenceStudy, qualified
 from studies.report.provenance import checkout_root
 from studies.runner.folder import MANIFEST_FILE
 
@@ -45,7 +45,11 @@ def test_a_missing_reference_folder_is_stale_only_where_every_study_is_required(
     tmp_path: Path,
 ) -> None:
     assert stale_folders(tmp_path, require_all=False) == []
-    assert len(stale_folders(tmp_path)) == len(unpublished(tmp_path)) == 5
+    assert len(stale_folders(tmp_path)) == len(unpublished(tmp_path)) == len(REFERENCE_STUDIES)
+    # a study whose folder is there is checked whether or not the others are published
+    publish_fake(tmp_path, by_name("scaling-course"), profile="quick")
+    [line] = stale_folders(tmp_path, require_all=False)
+    assert "scaling-course: made with the 'quick' profile" in line
 
 
 def table_path(folder: Path, study: ReferenceStudy) -> Path:
@@ -60,9 +64,15 @@ def publish_fake(results: Path, study: ReferenceStudy, profile: str = "full") ->
     table = study.tables[0]
     path = table_path(folder, study)
     path.parent.mkdir(parents=True)
-    rows = [{table.label: e.label, "settings_digest": entry_digest(e)} for e in study.entries()]
+    rows = []
+    for entry in study.entries():
+        # a qualified label is the label column's value, then COLUMN=VALUE per qualifier
+        first, *cells = entry.label.split(" ") if table.qualifiers else [entry.label]
+        values = dict(cell.split("=", 1) for cell in cells)
+        rows.append({table.label: first, **values, "settings_digest": entry_digest(entry)})
     frame = pd.DataFrame(rows)
-    frame[[table.label, *([table.digest] if table.digest else [])]].to_csv(path, index=False)
+    columns = [table.label, *table.qualifiers, *([table.digest] if table.digest else [])]
+    frame[columns].to_csv(path, index=False)
     records = controller_records(
         study.entries(), table_rows(folder, study.tables), Made("fake"), check_runs=True
     )
@@ -71,7 +81,10 @@ def publish_fake(results: Path, study: ReferenceStudy, profile: str = "full") ->
     return folder
 
 
-@pytest.mark.parametrize("name", ["safety-headline", "peers-versus", "benchmarks"])
+@pytest.mark.parametrize(
+    "name",
+    ["safety-headline", "peers-versus", "benchmarks", "scaling-course", "gpi-refinement-course"],
+)
 def test_a_fresh_publication_is_current(tmp_path: Path, name: str) -> None:
     study = by_name(name)
     folder = publish_fake(tmp_path, study)
@@ -178,3 +191,29 @@ def test_failed_runs_record_no_digest_and_old_tables_are_stale(tmp_path: Path) -
     table.drop(columns="settings_digest").to_csv(runs, index=False)
     [line] = stale_folders(tmp_path, [study])
     assert "runs recorded other settings digests for nlp-ipopt (none recorded)" in line
+
+
+def test_each_cell_of_a_qualified_table_is_its_own_row(tmp_path: Path) -> None:
+    study = by_name("scaling-course")
+    folder = publish_fake(tmp_path, study)
+    labels = {e.label for e in study.entries()}
+    assert {qualified("rti-osqp", {"horizon": t}) for t in (5, 15, 60)} <= labels
+    runs = table_path(folder, study)
+    table = pd.read_csv(runs, dtype=str)
+    # the T = 60 runs of rti-osqp recorded the settings of T = 5
+    at_60 = (table["controller"] == "rti-osqp") & (table["horizon"] == "60")
+    at_5 = (table["controller"] == "rti-osqp") & (table["horizon"] == "5")
+    table.loc[at_60, "settings_digest"] = table.loc[at_5, "settings_digest"].iloc[0]
+    table.to_csv(runs, index=False)
+    [line] = stale_folders(tmp_path, [study])
+    assert "runs recorded other settings digests for rti-osqp horizon=60 (" in line
+    assert "horizon=5 (" not in line and "horizon=15 (" not in line
+
+
+def test_the_refinement_rows_are_its_methods_on_its_grids() -> None:
+    study = by_name("gpi-refinement-course")
+    labels = [e.label for e in study.entries()]
+    assert "gpi-continuous grid=51x51x30" in labels and labels[-1] == "nlp-ipopt grid=-"
+    [tiny] = [e for e in study.profile_entries(quick=True) if e.label == "gpi grid=7x7x6"]
+    assert tiny.settings == {"preset": "tiny", "n_x": 7, "n_y": 7, "n_theta": 6}
+    assert study.profile_entries(quick=False) == study.entries()

@@ -3,6 +3,7 @@ deleted; the tree check, the manifest's seeds as ranges and the settings resolut
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -13,7 +14,7 @@ import pytest
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.peers.common import PEER_DEFAULT_PRESET
 from studies import publish
-from studies.publish import Context, Entry, ReferenceStudy, cli, stale_folders
+from studies.publish import Context, Entry, ReferenceStudy, cli, folder_problems, stale_folders
 from studies.publish.digests import digest
 from studies.publish.runs import cli_study
 from studies.report.provenance import GENERATED_PATHS, uncommitted_changes
@@ -230,3 +231,31 @@ def test_a_digest_the_runs_did_not_record_fails_the_publication(tmp_path: Path) 
     entries = [Entry("baseline-p", "baseline-p"), Entry("rti-osqp", "rti-osqp", {"horizon": 9})]
     [failure] = cli.publish([_tiny_study(entries)], _context(tmp_path))
     assert "rti-osqp: its runs recorded settings digest(s)" in failure
+
+
+CELL_STUDIES = ("scaling-course", "gpi-refinement-course")
+"""The reference studies whose cells give a controller several settings."""
+
+
+def test_the_quick_profile_publishes_the_cell_studies_and_their_page(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # the studies' own smoke profiles (tens of seconds together): a real publication, so
+    # that every run's recorded digest is checked against what the entries resolve
+    argv = ["--quick", "--only", *CELL_STUDIES, "--out", str(tmp_path), "--allow-dirty"]
+    assert publish.main([*argv, "--executor", "serial", "--jobs", "1"]) == 0
+    assert "2 of 2 studies published" in capsys.readouterr().out
+    for name in CELL_STUDIES:
+        study = publish.by_name(name)
+        folder = tmp_path / name
+        manifest = json.loads((folder / "manifest.json").read_text())
+        assert manifest["profile"] == "quick"
+        records = manifest["controllers"]
+        assert sorted(records) == sorted(e.label for e in study.profile_entries(quick=True))
+        assert all(r["rows"] > 0 for r in records.values())
+        quick = dataclasses.replace(study, entries=lambda s=study: s.profile_entries(True))
+        assert folder_problems(folder, quick) == ["made with the 'quick' profile, a smoke run"]
+    page = (tmp_path / "results.md").read_text(encoding="utf-8")
+    assert "| `rti-osqp` | sqp |" in page  # the scaling exponents
+    assert "| `continuous` | 9x9x8 |" in page  # the refinement table
+    assert "The lowest shared cost of a GPI row is" in page

@@ -71,11 +71,14 @@ def test_the_page_says_what_is_not_yet_published(tmp_path: Path) -> None:
     _plant_shootout(results)
     text = page.render_results_page(results)
     assert text.startswith("# Results\n")
-    for source in (page.PEERS, page.SUITE, page.SAFETY, page.BENCHMARKS):
+    for source in (page.PEERS, page.SUITE, page.SAFETY, page.BENCHMARKS, page.SCALING):
         assert f"Not yet published: run `python -m studies.publish --only {source.name}`." in text
     # the page lives in docs/: its links go up to results/
     assert "(../results/shootout-course/summary.csv)" in text
     assert page.render_headline(results, tmp_path / "docs") in text
+    assert "Not yet published: run `python -m studies.publish --only gpi-refinement-course`." in (
+        text
+    )
 
 
 def test_the_other_tables_render_from_their_files(tmp_path: Path) -> None:
@@ -182,3 +185,81 @@ def test_write_results_page_links_from_where_the_page_lies(tmp_path: Path) -> No
     target = tmp_path / "site" / "pages" / "results.md"
     page.write_results_page(results, target)
     assert "(../../results/shootout-course/summary.csv)" in target.read_text(encoding="utf-8")
+
+
+def _plant_scaling(results: Path) -> None:
+    folder = results / page.SCALING.name
+    folder.mkdir(parents=True)
+    pd.DataFrame(
+        {
+            "controller": ["rti-osqp", "rti-osqp", "nlp-ipopt"],
+            "family": ["sqp", "sqp", "cec-nlp"],
+            "axis": ["horizon", "obstacles", "horizon"],
+            "points": [21, 12, 21],
+            "b": [1.0412, 0.318, 1.87],
+            "b_se": [0.05, float("nan"), 0.11],
+        }
+    ).to_csv(page.SCALING.path(results), index=False)
+    (folder / "report.md").write_text("# Scaling\n", encoding="utf-8")
+
+
+def _plant_refinement(results: Path, report: str) -> None:
+    folder = results / page.REFINEMENT.name
+    folder.mkdir(parents=True)
+    pd.DataFrame(
+        {
+            "method": ["continuous", "cec"],
+            "grid": ["41x41x24", "-"],
+            "controller": ["gpi-continuous", "nlp-ipopt"],
+            "n_states": [4034400, 0],
+            "runs": [20, 20],
+            "failed_runs": [1, 0],
+            "step_median_ms": [0.61, 18.7],
+            "aligned_error_trans_mean": [23.81, 22.4],
+            "aligned_error_trans_se": [0.21, 0.18],
+            "error_ratio_to_cec": [1.063, 1.0],
+            "shared_discounted_cost_mean": [8.9, 8.2],
+            "shared_discounted_cost_se": [0.1, 0.12],
+            "shared_discounted_cost_vs_cec": [0.7, 0.0],
+            "shared_discounted_cost_vs_cec_se": [0.05, 0.0],
+            "build_s": [12.5, float("nan")],
+            "solve_s": [30.25, float("nan")],
+            "peak_memory_gib": [1.25, float("nan")],
+        }
+    ).to_csv(page.REFINEMENT.path(results), index=False)
+    (folder / "report.md").write_text(report, encoding="utf-8")
+
+
+def test_the_scaling_and_refinement_sections_render_from_their_folders(tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    _plant_scaling(results)
+    finding = "The lowest shared cost of a GPI row is `continuous` on 41x41x24 (8.900)."
+    _plant_refinement(
+        results,
+        "# GPI refinement\n\n## Results\n\n" + finding + "\n\n| method |\n| --- |\n",
+    )
+    text = page.render_results_page(results)
+    # one row per controller, an exponent per axis (no standard error where the fit has none)
+    assert "| `rti-osqp` | sqp | 1.04 ± 0.05 | 0.32 | 21 | 12 |" in text
+    assert f"| `nlp-ipopt` | cec-nlp | 1.87 ± 0.11 | {page.NOT_MEASURED} | 21 | " in text
+    assert "(../results/scaling-course/report.md)" in text
+    assert (
+        "| `continuous` | 41x41x24 | 4,034,400 | 23.81 ± 0.21 | 1.063 | 8.90 ± 0.10 "
+        "| +0.70 ± 0.05 | 42.8 | 1.25 | 0.61 | 20 (1 failed) |" in text
+    )
+    dash = page.NOT_MEASURED
+    assert f"| `cec` | - | {dash} | 22.40 ± 0.18 | 1.000 | 8.20 ± 0.12 | {dash} | {dash} |" in text
+    # the study report's own finding, quoted above the table
+    assert finding in text
+    assert "(../results/gpi-refinement-course/report.md)" in text
+
+
+def test_a_report_without_its_finding_still_gives_the_table(tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    _plant_refinement(results, "# GPI refinement\n\nno results heading\n")
+    text = page.render_results_page(results)
+    assert "| `continuous` | 41x41x24 |" in text and "no results heading" not in text
+    (results / page.REFINEMENT.name / "report.md").unlink()
+    text = page.render_results_page(results)
+    assert "| `continuous` | 41x41x24 |" in text
+    assert "gpi-refinement-course/report.md" not in text

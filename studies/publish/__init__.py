@@ -8,11 +8,12 @@ python -m studies.publish --quick --out /tmp/pub   # smoke profile (a few minute
 python -m studies.publish --check                  # which folders are stale (runs nothing)
 ```
 
-The reference set is five folders, each made by the study's own entry point
+The reference set is seven folders, each made by the study's own entry point
 (:mod:`studies.publish.catalog`): ``shootout-course`` (``studies.solver_shootout``),
 ``suite-standard`` (``studies.suite``), ``safety-headline`` (``studies.safety``),
-``peers-versus`` (``studies.peers.versus``) and ``benchmarks`` (the ``studies.bench_*``
-scripts). Each folder's ``manifest.json`` records how it was made
+``peers-versus`` (``studies.peers.versus``), ``benchmarks`` (the ``studies.bench_*``
+scripts), ``scaling-course`` (``studies.scaling``) and ``gpi-refinement-course``
+(``studies.gpi_refinement``). Each folder's ``manifest.json`` records how it was made
 and, per controller, the digest of its resolved settings (:mod:`studies.publish.manifest`);
 :func:`stale_folders` compares those with what today's code resolves
 (:mod:`studies.publish.currency`), which is what the currency test runs in CI. After the

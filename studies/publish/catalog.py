@@ -1,15 +1,21 @@
-"""The five folders of the reference set, in the order they are made."""
+"""The folders of the reference set, in the order they are made."""
 
 from __future__ import annotations
 
 from studies.publish import benchmarks, peers, runs
 from studies.publish.reference import (
+    REFINEMENT_TABLES,
     SAFETY_CONTROLLERS,
     SAFETY_EPISODES,
+    SCALING_TABLES,
     ReferenceStudy,
     RowTable,
     benchmark_entries,
+    quick_refinement_entries,
+    quick_scaling_entries,
+    refinement_entries,
     safety_entries,
+    scaling_entries,
     shootout_entries,
     suite_entries,
     versus_entries,
@@ -48,6 +54,24 @@ REFERENCE_STUDIES: tuple[ReferenceStudy, ...] = (
         benchmark_entries,
         benchmarks.make,
         tables=(RowTable(benchmarks.CSV_FILE),),
+    ),
+    ReferenceStudy(
+        "scaling-course",
+        "the scaling study: step time against the horizon T (5-60) and the obstacles "
+        "(0-12) with fitted exponents, its CEC solvers, seeds 0-2",
+        scaling_entries,
+        runs.SCALING,
+        tables=SCALING_TABLES,
+        quick_entries=quick_scaling_entries,
+    ),
+    ReferenceStudy(
+        "gpi-refinement-course",
+        "the GPI refinement study: three GPI methods on five grids beside nlp-ipopt, "
+        "seeds 0-19: error, cost, build and memory against the grid",
+        refinement_entries,
+        runs.REFINEMENT,
+        tables=REFINEMENT_TABLES,
+        quick_entries=quick_refinement_entries,
     ),
 )
 NAMES: tuple[str, ...] = tuple(s.name for s in REFERENCE_STUDIES)

@@ -45,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--quick",
         action="store_true",
         help="smoke profile (a few minutes): few seeds, steps and episodes, a subset of the "
-        f"suite, benchmarks with few repeats; written to {QUICK_OUT}/ unless --out",
+        "suite, benchmarks with few repeats, the scaling and refinement studies' --quick; "
+        f"written to {QUICK_OUT}/ unless --out",
     )
     parser.add_argument(
         "--out",
@@ -190,8 +191,9 @@ def publish(studies: Sequence[ReferenceStudy], ctx: Context) -> list[str]:
 
 def list_studies() -> int:
     """``--list``: each reference study with what it holds."""
+    width = max(len(s.name) for s in REFERENCE_STUDIES)
     for study in REFERENCE_STUDIES:
-        print(f"{study.name:<16} {study.summary}")
+        print(f"{study.name:<{width}}  {study.summary}")
     return 0
 
 

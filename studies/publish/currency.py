@@ -6,7 +6,9 @@ could not run), and each controller's recorded settings digest, in the manifest 
 every run of its run tables, is the digest of the settings today's code resolves for it
 (:mod:`studies.publish.digests`: a changed default horizon, preset or registry entry
 changes it). A folder under ``results/`` that is not one of the reference studies is
-stale too: the curated set holds those five folders only.
+stale too: the curated set holds the reference studies' folders only. A reference study
+with no folder yet is listed by ``--check`` (``require_all``); the currency test passes
+over it, since the results page says "not yet published" for it.
 """
 
 from __future__ import annotations

@@ -9,6 +9,8 @@ NLP compiles C code, GPI solves an MDP, a peer needs its toolkit):
 * a CEC controller (a :class:`~mpc_zoo.controllers.planning.PlanningController`, the
   peers included) resolves ``cec.resolve_settings(preset, **cec_overrides)``;
 * a GPI controller resolves ``gpi.resolve_settings(preset, **settings)``;
+* the continuous-value GPI controller resolves ``resolve_continuous(preset, **settings)``
+  (:mod:`mpc_zoo.gpi.continuous`; its own options are not its settings);
 
 ``preset`` being the one given, else the factory's default, and the overrides every
 setting the factory does not take by name. A controller of another kind is built (the
@@ -29,7 +31,9 @@ from typing import Any
 import mpc_zoo.controllers as controllers
 from mpc_zoo import cec, gpi
 from mpc_zoo.controllers.gpi import GPIController
+from mpc_zoo.controllers.gpi_continuous import GPIContinuousController
 from mpc_zoo.controllers.planning import PlanningController
+from mpc_zoo.gpi.continuous import resolve_continuous
 from studies.runner.tasks import settings_digest
 
 GATED_FACTORIES: dict[str, str] = {
@@ -80,6 +84,8 @@ def resolved_settings(name: str, settings: Mapping[str, Any] | None = None) -> d
         resolver = cec.resolve_settings
     elif isinstance(factory, type) and issubclass(factory, GPIController):
         resolver = gpi.resolve_settings
+    elif isinstance(factory, type) and issubclass(factory, GPIContinuousController):
+        resolver = resolve_continuous
     if resolver is None:
         value = getattr(controllers.make(name, **merged), "settings", None)
         is_record = dataclasses.is_dataclass(value) and not isinstance(value, type)

@@ -8,9 +8,11 @@ it executed. Publishing adds:
 * ``provenance``: the commit and whether the tree was dirty, the publish command line
   and the study's own, the numerics platform, Python's, mpc_zoo's and every solver
   library's version (:func:`studies.report.provenance.manifest_record`);
-* ``controllers``: per row label, the registered controller, the settings the study
-  gives it, the digest of its resolved settings, how many rows the folder's tables hold,
-  and ``unavailable`` (why) for a row that could not run on the publishing machine.
+* ``controllers``: per row label of the profile
+  (:meth:`~studies.publish.reference.ReferenceStudy.profile_entries`), the registered
+  controller, the settings the study gives it, the digest of its resolved settings, how
+  many rows the folder's tables hold, and ``unavailable`` (why) for a row that could not
+  run on the publishing machine.
 """
 
 from __future__ import annotations
@@ -51,16 +53,26 @@ def table_rows(folder: Path, tables: Sequence[RowTable]) -> dict[str, Rows]:
     rows: dict[str, Rows] = {}
     for table in tables:
         for path in sorted(folder.glob(table.pattern)):
-            columns = [table.label] + ([table.digest] if table.digest else [])
+            columns = [table.label, *table.qualifiers] + ([table.digest] if table.digest else [])
             frame = pd.read_csv(path, usecols=lambda c, wanted=columns: c in wanted, dtype=str)
             if table.label not in frame:
                 continue
-            for label, group in frame.groupby(table.label, sort=False):
+            for label, group in frame.groupby(_labels(frame, table), sort=False):
                 held = rows.setdefault(str(label), Rows())
                 held.count += len(group)
                 if table.digest:
                     held.digests |= _digests(group, table.digest)
     return rows
+
+
+def _labels(frame: pd.DataFrame, table: RowTable) -> pd.Series:
+    """Each row's label: its label column, with the table's qualifiers
+    (:func:`~studies.publish.reference.qualified`; a missing one reads as empty)."""
+    labels = frame[table.label].fillna("")
+    for column in table.qualifiers:
+        values = frame[column].fillna("") if column in frame else ""
+        labels = labels + f" {column}=" + values
+    return labels
 
 
 def _digests(group: pd.DataFrame, column: str) -> set[str]:
@@ -140,7 +152,9 @@ def publication_record(study: ReferenceStudy, ctx: Context, made: Made, folder: 
     return {
         PROFILE_KEY: ctx.profile,
         PROVENANCE_KEY: provenance,
-        CONTROLLERS_KEY: controller_records(study.entries(), rows, made, check_runs),
+        CONTROLLERS_KEY: controller_records(
+            study.profile_entries(ctx.quick), rows, made, check_runs
+        ),
     }
 
 

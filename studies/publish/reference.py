@@ -4,12 +4,15 @@ the tables its rows are in.
 A :class:`ReferenceStudy` names its folder under ``results/`` (also the name
 ``--only`` takes), the controller rows today's code says it must hold
 (:attr:`ReferenceStudy.entries`, the currency check's expectation), the tables those
-rows are in, and the function that makes the folder.
+rows are in, and the function that makes the folder. A study whose cells give one
+controller several settings (the scaling study's horizons, the refinement study's grids)
+labels each cell's rows apart (:attr:`RowTable.qualifiers`, :func:`qualified`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import importlib
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,6 +66,15 @@ class RowTable:
     pattern: str
     label: str = "controller"
     digest: str | None = None
+    qualifiers: tuple[str, ...] = ()
+    """Columns whose values complete a row's label, ``LABEL COLUMN=VALUE ...``
+    (:func:`qualified`): one controller's rows at each setting of a cell are one entry."""
+
+
+def qualified(label: str, values: Mapping[str, object]) -> str:
+    """A row label with the cell's values: ``qualified("rti-osqp", {"horizon": 15})`` is
+    ``"rti-osqp horizon=15"``."""
+    return " ".join([label, *(f"{k}={v}" for k, v in values.items())])
 
 
 RUN_TABLES = (
@@ -90,6 +102,13 @@ class ReferenceStudy:
     entries: Callable[[], list[Entry]]
     make: Callable[[ReferenceStudy, Context], Made]
     tables: tuple[RowTable, ...] = RUN_TABLES
+    quick_entries: Callable[[], list[Entry]] | None = None
+    """The rows of the smoke profile, where they are not a part of :attr:`entries` (a
+    smoke run's manifest then describes, and checks, the rows it holds)."""
+
+    def profile_entries(self, quick: bool) -> list[Entry]:
+        """The rows a publication of this profile holds."""
+        return (self.quick_entries if quick and self.quick_entries else self.entries)()
 
     @property
     def command(self) -> str:
@@ -163,3 +182,58 @@ def benchmark_entries() -> list[Entry]:
     entries = [Entry(n, n) for n in dict.fromkeys(names)]
     entries += [Entry(gpi_label(p), "gpi", {"preset": p}) for p in GPI_BENCH_PRESETS]
     return entries
+
+
+# -- studies whose cells give a controller several settings ---------------------------------
+SCALING_TABLES = (RowTable("runs.csv", digest="settings_digest", qualifiers=("horizon",)),)
+"""The scaling study's runs: a row per controller and horizon (both axes' cells)."""
+REFINEMENT_TABLES = (RowTable("runs.csv", digest="settings_digest", qualifiers=("grid",)),)
+"""The GPI refinement study's runs: a row per controller and grid (``-`` for the CEC
+reference, which has none)."""
+
+
+def scaling_entries(quick: bool = False) -> list[Entry]:
+    """Every default controller of ``studies.scaling`` (its provisional rows included,
+    whose plugin it loads) at every horizon of its profile, the obstacle axis's among
+    them; a controller not installed here is recorded as unavailable."""
+    from studies.scaling import plan
+
+    importlib.import_module(plan.PROVISIONAL_PLUGIN)  # registers the rows named below
+    profile = plan.QUICK if quick else plan.FULL
+    names = plan.QUICK_CONTROLLERS if quick else plan.DEFAULT_CONTROLLERS
+    horizons = dict.fromkeys([*profile.horizons, plan.DEFAULT_OBSTACLE_HORIZON])
+    return [
+        Entry(qualified(name, {"horizon": t}), name, {"horizon": t})
+        for name in names
+        for t in horizons
+    ]
+
+
+def refinement_entries(quick: bool = False) -> list[Entry]:
+    """Every method of ``studies.gpi_refinement`` (by its controller) on every grid of its
+    profile, with the profile's settings, and the CEC reference."""
+    from studies.gpi_refinement import plan
+
+    importlib.import_module(plan.PROVISIONAL_PLUGIN)  # registers gpi-continuous
+    sizes = plan.parse_sizes([",".join(plan.QUICK_SIZES if quick else plan.DEFAULT_SIZES)])
+    entries = []
+    for method in plan.METHODS:
+        base = plan.QUICK_SETTINGS.get(method.controller, {}) if quick else {}
+        entries += [
+            Entry(
+                qualified(method.controller, {"grid": size.label}),
+                method.controller,
+                {**base, **size.settings()},
+            )
+            for size in sizes
+        ]
+    entries.append(Entry(qualified(plan.REFERENCE, {"grid": plan.NO_GRID}), plan.REFERENCE))
+    return entries
+
+
+def quick_scaling_entries() -> list[Entry]:
+    return scaling_entries(quick=True)
+
+
+def quick_refinement_entries() -> list[Entry]:
+    return refinement_entries(quick=True)

@@ -1,6 +1,7 @@
 """The reference studies made by the study runner's own command lines (the shootout,
-the suite and the safety study), called in this process as a user would type them, so
-that each folder, report and command line is exactly the study's."""
+the suite, the safety, the scaling and the GPI refinement study), called in this process
+as a user would type them, so that each folder, report and command line is exactly the
+study's."""
 
 from __future__ import annotations
 
@@ -80,6 +81,13 @@ SAFETY = cli_study(
     full=[*_SAFETY_ARGS, "--episodes", str(SAFETY_EPISODES)],
     quick=[*_SAFETY_ARGS, "--episodes", str(QUICK_SAFETY_EPISODES)],
 )
+
+SCALING = cli_study("studies.scaling", full=[], quick=["--quick"])
+"""The scaling study's defaults: its CEC solvers (the provisional rows included), T
+5-60 and 0-12 obstacles, seeds 0-2, 60 steps; ``--quick`` its smoke profile."""
+REFINEMENT = cli_study("studies.gpi_refinement", full=[], quick=["--quick"])
+"""The refinement study's defaults: its three GPI methods on five grids beside
+``nlp-ipopt``, seeds 0-19; ``--quick`` the tiny MDPs on two small grids."""
 
 
 @contextlib.contextmanager

@@ -322,3 +322,122 @@ def headline_table(frame: pd.DataFrame) -> str:
     if "controller" in frame.columns:
         frame = frame[[not _is_peer(r) for r in frame.to_dict("records")]]
     return render_table(frame, HEADLINE_COLUMNS)
+
+
+def _estimate(row: Row, value: str, error: str) -> str:
+    """``1.28 ± 0.32``: a fitted exponent and its standard error (the error left out where
+    the fit has none)."""
+    b, se = _float(_value(row, value)), _float(_value(row, error))
+    if b is None:
+        return NOT_MEASURED
+    return f"{b:.2f}" if se is None else f"{b:.2f} ± {se:.2f}"
+
+
+SCALING_AXES: tuple[tuple[str, str], ...] = (("horizon", "T"), ("obstacles", "1 + n"))
+"""The scaling study's axes (its ``axis`` column) and the variable each is fitted in."""
+
+
+def _exponent_column(axis: str, variable: str) -> Column:
+    return Column(
+        f"b in {variable}",
+        (f"b_{axis}",),
+        lambda r: _estimate(r, f"b_{axis}", f"b_se_{axis}"),
+    )
+
+
+def _points_column(axis: str, variable: str) -> Column:
+    return Column(
+        f"runs fitted in {variable}",
+        (f"points_{axis}",),
+        lambda r: format_count(_value(r, f"points_{axis}")),
+    )
+
+
+SCALING_COLUMNS: tuple[Column, ...] = (
+    Column("controller", ("controller",), lambda r: _code(r, "controller")),
+    Column("family", ("family",), lambda r: _text(r, "family")),
+    *(_exponent_column(axis, variable) for axis, variable in SCALING_AXES),
+    *(_points_column(axis, variable) for axis, variable in SCALING_AXES),
+)
+"""The scaling study's exponents, one row per controller (:func:`scaling_table`)."""
+
+
+def scaling_table(frame: pd.DataFrame) -> str:
+    """The scaling study's exponents (``exponents.csv``, a row per controller and axis)
+    as one row per controller, an exponent per axis."""
+    if not {"controller", "axis"} <= set(frame.columns):
+        return render_table(frame, SCALING_COLUMNS)
+    rows: dict[str, dict[str, Any]] = {}
+    for record in frame.to_dict("records"):
+        row = rows.setdefault(str(record["controller"]), {"controller": record["controller"]})
+        if "family" in record:
+            row["family"] = record["family"]
+        for key in ("b", "b_se", "points"):
+            if key in record:
+                row[f"{key}_{record['axis']}"] = record[key]
+    return render_table(pd.DataFrame(list(rows.values())), SCALING_COLUMNS)
+
+
+REFINEMENT_REFERENCE = "cec"
+"""The ``method`` of the refinement study's reference row, which is not paired with itself."""
+
+
+def _signed(row: Row, mean: str, se: str) -> str:
+    """``+2.02 ± 0.62``: a paired difference and its standard error (a dash for the
+    reference row)."""
+    value = _float(_value(row, mean))
+    if value is None or _value(row, "method") == REFINEMENT_REFERENCE:
+        return NOT_MEASURED
+    error = _float(_value(row, se))
+    return f"{value:+.2f}" if error is None else f"{value:+.2f} ± {error:.2f}"
+
+
+def _sum(row: Row, *keys: str) -> str:
+    values = [_float(_value(row, k)) for k in keys]
+    numbers = [v for v in values if v is not None]
+    return NOT_MEASURED if len(numbers) != len(values) else format_number(sum(numbers), 1)
+
+
+def _states(row: Row) -> str:
+    """The grid's states (the reference row, which has no grid, records 0: a dash)."""
+    count = _float(_value(row, "n_states"))
+    return NOT_MEASURED if not count else f"{int(count):,}"
+
+
+def _runs(row: Row) -> str:
+    runs, failed = _float(_value(row, "runs")), _float(_value(row, "failed_runs"))
+    if runs is None:
+        return NOT_MEASURED
+    return f"{int(runs)}" + (f" ({int(failed)} failed)" if failed else "")
+
+
+REFINEMENT_COLUMNS: tuple[Column, ...] = (
+    Column("method", ("method",), lambda r: _code(r, "method")),
+    Column("grid", ("grid",), lambda r: _text(r, "grid")),
+    Column("states", ("n_states",), _states),
+    Column(
+        "aligned error ± se",
+        ("aligned_error_trans_mean",),
+        lambda r: _spread(r, "aligned_error_trans_mean", "aligned_error_trans_se"),
+    ),
+    Column("/ cec", ("error_ratio_to_cec",), _fixed("error_ratio_to_cec", 3)),
+    Column(
+        "shared cost ± se",
+        ("shared_discounted_cost_mean",),
+        lambda r: _spread(r, "shared_discounted_cost_mean", "shared_discounted_cost_se"),
+    ),
+    Column(
+        "vs cec (paired)",
+        ("shared_discounted_cost_vs_cec",),
+        lambda r: _signed(r, "shared_discounted_cost_vs_cec", "shared_discounted_cost_vs_cec_se"),
+    ),
+    Column("build + solve [s]", ("build_s", "solve_s"), lambda r: _sum(r, "build_s", "solve_s")),
+    Column("peak [GiB]", ("peak_memory_gib",), _number("peak_memory_gib", 2)),
+    Column(
+        "step median [ms]", ("step_median_ms",), lambda r: _significant(_value(r, "step_median_ms"))
+    ),
+    Column("runs", ("runs",), _runs),
+)
+"""The refinement study's table (``refinement.csv``): a row per method and grid, the
+aligned error and shared cost as mean ± standard error, the shared cost paired with
+the CEC reference on the same seeds."""
