@@ -8,8 +8,8 @@ import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.provisional import register_provisional
 from mpc_zoo.model import Problem
 
-# The provisional rows keep the contract too: registered for every test, left out of the
-# golden records only (tests/golden/open_loop.py:pinned_controllers).
+# The provisional rows keep the contract too: registered for every test, and pinned by
+# their single-kind golden records (tests/golden/closed_loop.py).
 register_provisional()
 ALL_CONTROLLERS = controllers.available(include_benchmark=True)
 

@@ -18,7 +18,11 @@
   For the controllers whose loops are bit-stable (GPI, the baseline, FATROP, the
   interior-point QPs) this stays at the floor; for ``ltv-osqp`` it is 10 % of an
   episode (its measured spread is 3.3 %, 0.1 % on the mean), which is why the open-loop
-  record is the tight one.
+  record is the tight one. A row recorded on this one machine kind (a provisional row)
+  takes, in place of the spread between kinds, the spread among its replays with the
+  plant state moved by a few last bits every step, times ``PROXY_FACTOR``: on the catalog
+  rows that estimate covers the spread measured between the kinds (the validation test
+  below, on ``tests/golden/closed_loop-perturbation-validation.csv``).
 """
 
 from __future__ import annotations
@@ -31,18 +35,31 @@ import pytest
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.base import StepResult
+from mpc_zoo.controllers.provisional import PROVISIONAL
 from mpc_zoo.model import Obstacle, Problem
 from tests.golden.closed_loop import (
     COUNT_COLUMNS,
     FLOAT_COLUMNS,
     KEY,
+    PENDING_RECORD,
+    PROXY_EXCEPTIONS,
+    PROXY_FACTOR,
     RECORDS,
     REFERENCE_RECORD,
+    SPREAD_FACTOR,
+    VALIDATION_RECORD,
+    cases_of,
     closed_loop_differences,
     golden_cases,
     load_records,
+    load_replays,
     machine_spread,
+    perturbation_spreads,
+    proxy_validation,
+    reference_record,
+    replay_tables,
     run_cases,
+    tolerances,
 )
 from tests.golden.open_loop import (
     OPEN_LOOP_FILE,
@@ -59,19 +76,88 @@ def records() -> dict[str, pd.DataFrame]:
     return load_records()
 
 
+SINGLE_KIND = load_replays()
+SINGLE_KIND_ROWS = sorted(set(SINGLE_KIND.index.get_level_values("controller")))
+
+
 @pytest.fixture(scope="module")
 def open_loop_record() -> pd.DataFrame:
     return pd.read_csv(OPEN_LOOP_FILE)
 
 
+def _cross_kind_rows(records: dict[str, pd.DataFrame]) -> set[str]:
+    """The controllers every machine kind's record holds."""
+    return set.intersection(
+        *(set(r.index.get_level_values("controller")) for r in records.values())
+    )
+
+
 # -- the closed-loop records -------------------------------------------------------------
-@pytest.mark.parametrize("label", list(RECORDS))
-def test_every_machine_record_covers_every_controller(
-    records: dict[str, pd.DataFrame], label: str
+def test_every_pinned_controller_has_a_closed_loop_record(
+    records: dict[str, pd.DataFrame],
 ) -> None:
-    recorded = set(records[label].index.get_level_values("controller"))
+    recorded = _cross_kind_rows(records) | set(SINGLE_KIND_ROWS)
     missing = set(pinned_controllers()) - recorded
-    assert not missing, f"controllers without a closed-loop record in {label}: {sorted(missing)}"
+    assert not missing, (
+        f"controllers without a closed-loop record on every machine kind or in the "
+        f"single-kind record: {sorted(missing)}; record a provisional row with "
+        f"`python -m tests.golden.closed_loop --single-kind NAME`"
+    )
+
+
+def test_a_row_is_recorded_across_kinds_or_on_one_kind_not_both(
+    records: dict[str, pd.DataFrame],
+) -> None:
+    assert not _cross_kind_rows(records) & set(SINGLE_KIND_ROWS)
+    # a row in some machine kinds' records but not all has neither rule
+    anywhere = set.union(*(set(r.index.get_level_values("controller")) for r in records.values()))
+    assert anywhere == _cross_kind_rows(records)
+    assert set(SINGLE_KIND_ROWS) <= set(PROVISIONAL)
+
+
+def test_the_rows_pending_their_record_are_provisional_rows() -> None:
+    assert set(PENDING_RECORD) <= set(PROVISIONAL)
+    pinned = set(pinned_controllers())
+    assert not pinned & set(PENDING_RECORD)
+    assert not {case[0] for case in golden_cases()} & set(PENDING_RECORD)
+
+
+def test_single_kind_rows_hold_every_golden_episode_in_every_replay() -> None:
+    for name, tables in replay_tables(SINGLE_KIND).items():
+        assert len(tables) >= 3, f"{name}: too few replays for a spread"
+        episodes = {(mode, seed) for _, mode, seed in cases_of(name)}
+        for table in tables:
+            assert set(table.index) == episodes, name
+    assert SINGLE_KIND["machine"].nunique() <= 1
+
+
+def test_the_perturbation_proxy_covers_the_machine_spread_of_every_catalog_row(
+    records: dict[str, pd.DataFrame],
+) -> None:
+    validation = proxy_validation(records, load_replays(VALIDATION_RECORD))
+    catalog = {n for n in records[REFERENCE_RECORD].index.get_level_values("controller")}
+    assert set(validation.index) == catalog
+    # every row but the documented exceptions, whose reasons the validation shows
+    uncovered = validation[~validation["covered"]]
+    assert set(uncovered.index) == set(PROXY_EXCEPTIONS), f"not covered:\n{uncovered}"
+    assert validation.loc["rti-osqp", "covered_same_episodes"]
+
+
+def test_a_single_kind_row_takes_its_tolerance_from_its_perturbed_replays(
+    records: dict[str, pd.DataFrame],
+) -> None:
+    found = tolerances(records, SINGLE_KIND)
+    assert {n: found[n] for n in machine_spread(records)} == machine_spread(records)
+    spreads = perturbation_spreads(SINGLE_KIND)
+    for name in SINGLE_KIND_ROWS:
+        expected = max(1e-6, SPREAD_FACTOR * PROXY_FACTOR * spreads[name].episode)
+        assert found[name].episode_count["collision_steps"] == 0
+        assert found[name].episode_rtol == pytest.approx(expected, rel=1e-12)
+        # every recorded replay is within the tolerance it gives
+        reference = reference_record(records, SINGLE_KIND)
+        for table in replay_tables(SINGLE_KIND)[name]:
+            replay = pd.concat({name: table}, names=["controller"]).drop(columns="machine")
+            assert closed_loop_differences(reference, replay, found) == []
 
 
 @pytest.mark.parametrize("label", list(RECORDS))
@@ -116,9 +202,24 @@ def test_a_closed_loop_value_moved_beyond_its_tolerance_is_named(
 def test_closed_loop_replay_is_within_the_spread_of_the_machine_kinds(
     records: dict[str, pd.DataFrame],
 ) -> None:
-    replayed = run_cases(golden_cases()).set_index(list(KEY)).sort_index()
-    assert len(replayed) == len(golden_cases()) > 0
+    cases = [case for case in golden_cases() if case[0] in _cross_kind_rows(records)]
+    replayed = run_cases(cases).set_index(list(KEY)).sort_index()
+    assert len(replayed) == len(cases) > 0
     lines = closed_loop_differences(records[REFERENCE_RECORD], replayed, machine_spread(records))
+    assert not lines, "\n".join([f"{len(lines)} closed-loop values moved:", *lines[:30]])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [n for n in SINGLE_KIND_ROWS if n not in PENDING_RECORD])
+def test_single_kind_replay_is_within_the_estimated_spread(
+    records: dict[str, pd.DataFrame], name: str
+) -> None:
+    if name not in controllers.available(include_benchmark=True):
+        spec = controllers.spec(name)
+        pytest.skip(f"{name} is not available here: requires {spec.requires}; {spec.install_hint}")
+    replayed = run_cases(cases_of(name)).set_index(list(KEY)).sort_index()
+    reference = reference_record(records, SINGLE_KIND)
+    lines = closed_loop_differences(reference, replayed, tolerances(records, SINGLE_KIND))
     assert not lines, "\n".join([f"{len(lines)} closed-loop values moved:", *lines[:30]])
 
 

@@ -1,5 +1,6 @@
 """The provisional rows: complete specs, registered on request only, kept out of the
-golden records and the catalog until they are recorded on every machine kind."""
+catalog until they are recorded on every machine kind (pinned meanwhile by their
+single-kind golden records)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import pytest
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers import catalog
 from mpc_zoo.controllers.provisional import PROVISIONAL, register_provisional
+from tests.golden.closed_loop import PENDING_RECORD
 from tests.golden.open_loop import pinned_controllers
 
 
@@ -24,10 +26,13 @@ def test_each_provisional_spec_is_complete_and_not_in_the_catalog(name: str) -> 
     # does not hold it: a fresh interpreter registers it only with the plugin (below)
 
 
-def test_registered_for_the_tests_but_never_pinned_by_the_golden_records() -> None:
+def test_registered_for_the_tests_and_pinned_by_the_golden_records_unless_pending() -> None:
     registered = controllers.registered(include_benchmark=True)
     assert set(PROVISIONAL) <= set(registered)
-    assert not set(PROVISIONAL) & set(pinned_controllers())
+    pinned = set(pinned_controllers())
+    installed = set(PROVISIONAL) & set(controllers.available(include_benchmark=True))
+    assert installed - set(PENDING_RECORD) <= pinned
+    assert not set(PENDING_RECORD) & pinned
     assert not set(PROVISIONAL) & set(controllers.available())  # benchmark only
 
 

@@ -18,13 +18,18 @@ hair of the state, a tie of grid controls): it is recorded with ``degenerate=Tru
 the probes' envelope, and a replay must fall inside that envelope (widened by the
 floor), not within a tolerance wide enough to hide any change.
 
-Regenerate (only when a change of behaviour is intended, and say so in the commit)::
+The record is machine-independent, so a provisional row (recorded on one machine kind,
+``tests/golden/closed_loop.py``) joins it as any other row does. Regenerate every row
+(only when a change of behaviour is intended, and say so in the commit), or record the
+rows of some controllers only, every other line left as it is::
 
     python -m tests.golden.open_loop
+    python -m tests.golden.open_loop --rows NAME [NAME ...]
 """
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 from collections.abc import Callable
@@ -34,6 +39,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from tests.golden.closed_loop import PENDING_RECORD, ensure_registered, replace_rows
 
 OPEN_LOOP_FILE = Path(__file__).with_name("open_loop.csv")
 PEER_FAMILY = "peer"
@@ -85,15 +92,14 @@ Mutation = Callable[[str], object]
 
 
 def pinned_controllers() -> list[str]:
+    """Every registered, installed row but the peers' and those pending their record
+    (``closed_loop.PENDING_RECORD``); a provisional row counts where it is registered."""
     import mpc_zoo.controllers as controllers
-    from mpc_zoo.controllers.provisional import PROVISIONAL
 
-    # A provisional row has no record on the other machine kinds yet: that is what
-    # keeps it out of the catalog (mpc_zoo.controllers.provisional).
     return [
         n
         for n in controllers.available(include_benchmark=True)
-        if controllers.spec(n).family != PEER_FAMILY and n not in PROVISIONAL
+        if controllers.spec(n).family != PEER_FAMILY and n not in PENDING_RECORD
     ]
 
 
@@ -123,6 +129,8 @@ def solve_cases(
     pass one that builds a changed controller."""
     import mpc_zoo.controllers as controllers
 
+    if make is None:
+        ensure_registered(name)
     build = make or controllers.make
 
     def first_step(t: int, x: np.ndarray) -> object:
@@ -211,16 +219,42 @@ def differences(record: pd.DataFrame, replayed: pd.DataFrame) -> list[str]:
     return lines
 
 
-def main() -> int:
-    table = run_all()
-    table.to_csv(OPEN_LOOP_FILE, index=False, float_format="%.17g")
+def _print_degenerate(table: pd.DataFrame) -> None:
     degenerate = table[table["degenerate"]]
-    print(f"wrote {len(table)} rows to {OPEN_LOOP_FILE}; {len(degenerate)} degenerate cases")
+    print(f"{len(degenerate)} degenerate cases")
     for _, row in degenerate.iterrows():
         spread = row["probe_spread"]
         print(f"  degenerate: {row['controller']} {row['case']} (probe spread {spread:.3g})")
+
+
+def record_rows(names: list[str]) -> None:
+    """Record the cases of ``names`` (with their probes) in place of their rows of the
+    record, every other line of the file left byte for byte."""
+    table = run_all(names)
+    replace_rows(OPEN_LOOP_FILE, table)
+    print(f"wrote {len(table)} open-loop rows of {', '.join(names)} to {OPEN_LOOP_FILE}")
+    _print_degenerate(table)
+
+
+def main(argv: list[str]) -> int:
+    from mpc_zoo.controllers.provisional import PROVISIONAL, register_provisional
+
+    parser = argparse.ArgumentParser(prog="python -m tests.golden.open_loop")
+    parser.add_argument(
+        "--rows", nargs="+", metavar="NAME", help="record these controllers' rows only"
+    )
+    args = parser.parse_args(argv)
+    # The record holds the provisional rows too; a plain process registers none.
+    register_provisional([n for n in PROVISIONAL if n not in PENDING_RECORD])
+    if args.rows:
+        record_rows(args.rows)
+        return 0
+    table = run_all()
+    table.to_csv(OPEN_LOOP_FILE, index=False, float_format="%.17g")
+    print(f"wrote {len(table)} rows to {OPEN_LOOP_FILE}")
+    _print_degenerate(table)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(sys.argv[1:]))
