@@ -13,6 +13,17 @@ Two ways to turn the grid solution into a control for a continuous error state:
   are built for the distinct speeds and turn rates (11 and 21) rather than for every
   candidate (231), and the expectation is two small products.
 
+With ``lookahead_admissible=True`` (:class:`GPILookaheadRule`, held as
+``controller.lookahead_rule``) the lookahead minimises over the admissible controls only,
+the rule of :mod:`mpc_zoo.gpi.continuous.admissible`: those whose mean next world
+position (the mean next error plus the reference at ``t + 1``) lies outside the MDP's
+unsafe set (the obstacles inflated by its collision margin, the outside of the map) or,
+where no control's does, those whose mean lies least far inside it. The MDP's collision
+charge is the unsafe mass of the next state's stencil, which saturates: once the robot is
+in the margin band facing an obstacle every speed's stencil is unsafe alike, and where
+the value beyond the obstacle is lower, driving through it looks cheapest. The rule
+keeps the mean out of the unsafe set while possible and otherwise takes the shallowest.
+
 How the MDP is solved is ``solve_method`` and ``solve_workers``
 (:class:`mpc_zoo.gpi.solver.GPISolveOptions`, held as ``controller.solve_options``):
 the reference solve by default, or the heading-first value iteration on several threads.
@@ -40,8 +51,18 @@ from mpc_zoo.gpi import (
     nearest_index,
     resolve_settings,
 )
+from mpc_zoo.gpi.continuous.admissible import admissible
+from mpc_zoo.gpi.continuous.collision import UnsafeSet
+from mpc_zoo.gpi.settings import collision_margin
 from mpc_zoo.gpi.solver import GPISolveOptions
-from mpc_zoo.model import FloatArray, Problem, control_cost, error_state, error_step
+from mpc_zoo.model import (
+    FloatArray,
+    Problem,
+    control_cost,
+    error_state,
+    error_step,
+    reference,
+)
 from mpc_zoo.presets import DEFAULT_PRESET
 
 
@@ -78,6 +99,27 @@ class GPIControllerOptions:
         object.__setattr__(self, "cache", bool(self.cache))
 
 
+@dataclass(frozen=True)
+class GPILookaheadRule:
+    """Which controls :class:`GPIController`'s lookahead minimises over, checked and held
+    as ``controller.lookahead_rule`` (kept apart from :class:`GPIControllerOptions`, whose
+    fields the recorded rows name)."""
+
+    admissible: bool = False
+    """True: only the admissible controls (the module's docstring), which needs
+    ``lookahead=True``; False: every candidate."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.admissible, bool | np.bool_):
+            raise ValueError(f"lookahead_admissible must be a bool, got {self.admissible!r}")
+        object.__setattr__(self, "admissible", bool(self.admissible))
+
+
+# The unsafe set's position rule: one point at the mean. The admissible rule reads only
+# UnsafeSet.violation, which the rule does not enter.
+_MEAN_ONLY = (np.zeros(1), np.ones(1))
+
+
 class GPIController(Controller):
     """Control from the solved time-periodic error-state MDP."""
 
@@ -96,6 +138,7 @@ class GPIController(Controller):
         progress: bool | None = None,
         solve_method: str = "reference",
         solve_workers: int = 1,
+        lookahead_admissible: bool = False,
         **settings: Any,
     ) -> None:
         super().__init__(problem)
@@ -106,6 +149,12 @@ class GPIController(Controller):
             cache=cache,
             progress=progress,
         )
+        self.lookahead_rule = GPILookaheadRule(admissible=lookahead_admissible)
+        if self.lookahead_rule.admissible and not self.options.lookahead:
+            raise ValueError(
+                "lookahead_admissible=True restricts the lookahead's controls: it needs "
+                "lookahead=True"
+            )
         # Names its field in a ValueError, and refuses settings the method cannot solve
         # before the tables are built.
         self.solve_options = GPISolveOptions(method=solve_method, workers=solve_workers)
@@ -138,6 +187,10 @@ class GPIController(Controller):
         vv, ww = np.meshgrid(v, w, indexing="ij")
         self._candidates = np.stack([vv.ravel(), ww.ravel()], axis=-1)
         self._candidate_cost = control_cost(mdp.problem, self._candidates)
+        # The MDP's own unsafe set (its margin rule), for the admissible rule.
+        self._unsafe = UnsafeSet(
+            self.problem, collision_margin(self.problem, mdp.settings), [_MEAN_ONLY] * 2
+        )
         # One control per distinct speed (turn rate 0), then one per distinct turn rate
         # (speed 0): the position means depend on the speed only, the heading mean on
         # the turn rate only (mpc_zoo.model.error_step).
@@ -242,5 +295,23 @@ class GPIController(Controller):
         by_heading = np.einsum("vij,vijh->vh", position, values)
         expected = np.einsum("wk,vwk->vw", wth, by_heading[:, ith])  # (v, omega)
         q = self._candidate_cost + tables.gamma * expected.reshape(-1)
+        if self.lookahead_rule.admissible:
+            q = self._admissible_only(t, means[:n_v], q)
         best = int(np.argmin(q))
         return self._candidates[best].copy(), float(q[best])
+
+    def speed_violations(self, t: int, position_means: FloatArray) -> FloatArray:
+        """How far (m) the mean next world position of each distinct speed lies inside the
+        unsafe set, from its mean next error ``position_means`` (rows x, y, ...): the
+        error is the position minus the reference, unrotated (``error_step``)."""
+        ref_next = reference(self.problem, t + 1)
+        x = position_means[:, 0] + ref_next[0]
+        y = position_means[:, 1] + ref_next[1]
+        return self._unsafe.violation(x, y)
+
+    def _admissible_only(self, t: int, position_means: FloatArray, q: FloatArray) -> FloatArray:
+        """``q`` over the candidates (speed-major) with the inadmissible speeds' set to
+        ``inf``: the mean position depends on the speed alone, so admissibility does."""
+        allowed = admissible(self.speed_violations(t, position_means), axis=0)
+        by_speed = q.reshape(self._n_speeds, -1)
+        return np.where(allowed[:, None], by_speed, np.inf).reshape(-1)

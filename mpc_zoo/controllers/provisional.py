@@ -134,7 +134,8 @@ GPI_LOOKAHEAD_51_SPEC = ControllerSpec(
     factory="mpc_zoo.controllers.gpi:GPIController",
     description="value iteration on the 100x51x51x30 grid (6x11 controls), tuned weights, "
     "solved heading stencil first on two threads; one-step lookahead on the interpolated "
-    "value over 11x21 controls",
+    "value over 11x21 controls, those whose mean next position is unsafe admitted only "
+    "where every one's is (then the least deep)",
     family=Family.GPI,
     look=Look("#b8104f", "4", filled=False),
     requires=("scipy", "tqdm"),
@@ -142,6 +143,7 @@ GPI_LOOKAHEAD_51_SPEC = ControllerSpec(
     settings={
         "preset": "tuned",
         "lookahead": True,
+        "lookahead_admissible": True,
         "n_x": 51,
         "n_y": 51,
         "n_theta": 30,
