@@ -67,7 +67,7 @@ SINGLE_KIND_RECORD = GOLDEN_DIR / "closed_loop-single-kind.csv"
 (``replay`` 0, the reference) and the perturbed ones (``replay`` 1 ..), with the kind."""
 VALIDATION_RECORD = GOLDEN_DIR / "closed_loop-perturbation-validation.csv"
 """The catalog rows' perturbed replays on :data:`VALIDATION_SEEDS`, same columns."""
-PENDING_RECORD: tuple[str, ...] = ("gpi-lookahead-51",)
+PENDING_RECORD: tuple[str, ...] = ()
 """Registered rows whose behaviour is still changing: left out of the golden records
 until recorded (``--single-kind NAME``). Every other registered row must have a record."""
 NOISE_MODES = ("crn", "course")
