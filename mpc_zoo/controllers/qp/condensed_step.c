@@ -48,7 +48,7 @@ typedef struct {
     const double *ref_heading, *position_linear;   /* this step's reference terms (T), (T, 2) */
     double *nominal;           /* the fill's nominal controls (T, 2) */
     /* work arrays */
-    double *R, *H, *f, *L, *Linv, *PMX, *AMX, *Hd, *fd, *Ad, *bu, *bl, *x, *lam;
+    double *R, *H, *f, *L, *Linv, *Lt, *PMX, *AMX, *Hd, *fd, *Ad, *bu, *bl, *x, *lam;
     int *sense, *active;
     void *work;                /* DAQPWorkspace, allocated by the setup */
     DAQPProblem *qp;
@@ -210,27 +210,33 @@ static int factorise(Step *st)
 }
 
 /* DAQP's data in the variables (s, v): f, and the general rows [0 | L^{-T}] and
-   [G_s | G_u L^{-T}] (row-major, nu + ng rows of ns + nu) */
+   [G_s | G_u L^{-T}] (row-major, nu + ng rows of ns + nu), as sums of rows of L^{-T}
+   (Lt, upper triangular) */
 static void ldp(Step *st)
 {
     const int nu = st->nu, ns = st->ns, ng = st->ng, n = ns + nu, w = nu + 1;
     const double *Li = st->Linv, *Gs = st->buffer + st->o_Gs, *q = st->buffer + st->o_q;
+    double *Lt = st->Lt;
+    for (int j = 0; j < nu; ++j)
+        for (int k = j; k < nu; ++k) Lt[(size_t)j * nu + k] = Li[(size_t)k * nu + j];
     for (int i = 0; i < ns; ++i) st->fd[i] = q[st->nx + nu + i];
-    for (int k = 0; k < nu; ++k) st->fd[ns + k] = dot(Li + (size_t)k * nu, st->f, k + 1);
+    double *fv = st->fd + ns;
+    memset(fv, 0, (size_t)nu * sizeof(double));
+    for (int j = 0; j < nu; ++j) axpy(st->f[j], Lt + (size_t)j * nu + j, fv + j, nu - j);
     for (int i = 0; i < nu; ++i) {
-        double *row = st->Ad + (size_t)i * n;
-        for (int k = 0; k < nu; ++k) row[ns + k] = Li[(size_t)k * nu + i];
+        double *row = st->Ad + (size_t)i * n + ns;
+        memset(row, 0, (size_t)i * sizeof(double));
+        memcpy(row + i, Lt + (size_t)i * nu + i, (size_t)(nu - i) * sizeof(double));
     }
     for (int g = 0; g < ng; ++g) {
         double *row = st->Ad + (size_t)(nu + g) * n;
         for (int k = st->s_ptr[g]; k < st->s_ptr[g + 1]; ++k)
             row[st->s_col[k]] = Gs[(size_t)g * ns + st->s_col[k]];
         const double *gu = st->AMX + (size_t)g * w;
-        const int extent = st->g_extent[g];
-        for (int k = 0; k < nu; ++k) {
-            const int upto = k + 1 < extent ? k + 1 : extent;
-            row[ns + k] = dot(gu, Li + (size_t)k * nu, upto);
-        }
+        double *out = row + ns;
+        memset(out, 0, (size_t)nu * sizeof(double));
+        for (int j = 0; j < st->g_extent[g]; ++j)
+            axpy(gu[j], Lt + (size_t)j * nu + j, out + j, nu - j);
     }
 }
 
@@ -329,11 +335,16 @@ int mpc_zoo_condensed_step(Step *st, int shift)
     const double solving = now();
     st->build_time = solving - start;
     int flag = daqp_run(st, &res);
+    st->warm_used = use_warm && flag > 0;
+    if (flag == EXIT_OVERDETERMINED_INITIAL && use_warm) {
+        /* the shifted working set is dependent: the last one as it was, then cold */
+        for (int i = 0; i < m; ++i) st->sense[i] = st->active[i];
+        flag = daqp_run(st, &res);
+        st->warm_used = flag > 0;
+    }
     if (flag <= 0 && use_warm) {
         for (int i = 0; i < m; ++i) st->sense[i] = 0;
         flag = daqp_run(st, &res);
-    } else {
-        st->warm_used = use_warm;
     }
     const double solved = now();
     st->solve_time = solved - solving;
@@ -347,10 +358,9 @@ int mpc_zoo_condensed_step(Step *st, int shift)
     const double *v = st->x + ns;
     int finite = 1;
     for (int j = 0; j < nu; ++j) {
-        double acc = 0.0;
-        for (int k = j; k < nu; ++k) acc += st->Linv[(size_t)k * nu + j] * v[k];
-        st->u[j] = acc;
-        finite &= isfinite(acc);
+        const double value = dot(st->Lt + (size_t)j * nu + j, v + j, nu - j);
+        st->u[j] = value;
+        finite &= isfinite(value);
     }
     const int n_obs = T > 0 ? ns / T : 0;
     st->max_slack = st->first_slack = 0.0;

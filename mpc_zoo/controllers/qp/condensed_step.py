@@ -66,7 +66,7 @@ _D = ctypes.POINTER(ctypes.c_double)
 _I = ctypes.POINTER(ctypes.c_int)
 _OFFSETS = ("E", "Eu", "b", "Agx", "Gs", "coef", "upper", "lower", "Pxx", "Puu", "q")
 _PATTERNS = ("e", "b", "a", "s", "p")
-_WORK = ("R", "H", "f", "L", "Linv", "PMX", "AMX", "Hd", "fd", "Ad", "bu", "bl", "x", "lam")
+_WORK = ("R", "H", "f", "L", "Linv", "Lt", "PMX", "AMX", "Hd", "fd", "Ad", "bu", "bl", "x", "lam")
 
 
 class _Scatter(ctypes.Structure):
@@ -278,6 +278,7 @@ class CondensedStep:
             "f": nu,
             "L": nu * nu,
             "Linv": nu * nu,
+            "Lt": nu * nu,
             "PMX": nx * (nu + 1),
             "AMX": ng * (nu + 1),
             "Hd": n * n,
