@@ -203,3 +203,31 @@ def test_bad_input_is_one_line_and_exit_2_with_nothing_run(
     [line] = capsys.readouterr().err.strip().splitlines()
     assert message in line
     assert not out.exists()
+
+
+def test_the_report_says_why_a_step_grows_otherwise_than_its_structure_predicts() -> None:
+    from studies.scaling.report import expectation_sentences
+
+    def fits(name: str, b: float, solve_b: float) -> pd.DataFrame:
+        return pd.DataFrame(
+            [
+                {
+                    "controller": name,
+                    "axis": "horizon",
+                    "b": b,
+                    "b_se": 0.01,
+                    "solve_b": solve_b,
+                    "solve_b_se": 0.01,
+                }
+            ]
+        )
+
+    [riccati] = expectation_sentences(fits("rti-hpipm", 0.74, 1.03))
+    assert "should grow about linearly in T" in riccati
+    assert "the solver grows as expected, and the step more slowly" in riccati
+    [fatrop] = expectation_sentences(fits("nlp-fatrop", 0.9, 0.95))
+    assert fatrop.endswith(": as expected.")
+    [condensed] = expectation_sentences(fits("rti-condensed-daqp", 1.0, 1.0))
+    assert "should grow faster than linearly" in condensed
+    assert "not as expected, in the step nor in the solver call" in condensed
+    assert expectation_sentences(fits("rti-osqp", 1.0, 1.0)) == []

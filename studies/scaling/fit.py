@@ -146,6 +146,15 @@ def fit_table(runs: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=list(FIT_COLUMNS))
 
 
+def growth_class(b: float) -> str:
+    """ "faster", "slower" or "linear": where ``b`` lies against :data:`LINEAR_BAND`
+    ("" for an exponent that was not fitted)."""
+    if not math.isfinite(b):
+        return ""
+    low, high = LINEAR_BAND
+    return "faster" if b > high else "slower" if b < low else "linear"
+
+
 def growth_words(b: float, b_se: float, variable: str) -> str:
     """How a fitted exponent reads: "grows about linearly in T (b = 1.02 ± 0.05)",
     "faster than linearly", "slower than linearly" (:data:`LINEAR_BAND`), or that it

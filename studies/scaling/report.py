@@ -32,6 +32,7 @@ from studies.scaling.fit import (
     axis_x,
     cell_table,
     fit_table,
+    growth_class,
     growth_words,
 )
 from studies.scaling.plan import (
@@ -56,6 +57,27 @@ AXIS_LABELS: dict[str, str] = {
 }
 VARIABLES: dict[str, str] = {HORIZON_AXIS: "T", OBSTACLE_AXIS: "1 + n"}
 """How each axis's variable is named in the report's sentences."""
+EXPECTED_IN_T: dict[str, tuple[str, str]] = {
+    "rti-hpipm": ("linear", "a Riccati recursion over the stages"),
+    "sqp-hpipm": ("linear", "a Riccati recursion over the stages"),
+    "nlp-fatrop": ("linear", "a Riccati recursion over the stages"),
+    "nlp-fatrop-c": ("linear", "a Riccati recursion over the stages"),
+    "rti-condensed-daqp": (
+        "faster",
+        "condensing (T^2 blocks) and a dense factor of the condensed Hessian (T^3)",
+    ),
+    "rti-condensed-daqp-c": (
+        "faster",
+        "condensing (T^2 blocks) and a dense factor of the condensed Hessian (T^3)",
+    ),
+}
+"""The growth in T that a method's structure predicts (a growth class of
+:func:`~studies.scaling.fit.growth_class`, and why), for the methods built on it."""
+_CLASS_WORDS = {
+    "linear": "about linearly",
+    "faster": "faster than linearly",
+    "slower": "slower than linearly",
+}
 
 
 def plot_axis(runs: pd.DataFrame, fits: pd.DataFrame, axis: str, out_dir: Path) -> Path | None:
@@ -177,6 +199,46 @@ def family_sentences(fits: pd.DataFrame, axis: str) -> list[str]:
     return lines
 
 
+def expectation_sentences(fits: pd.DataFrame) -> list[str]:
+    """For each fitted method of :data:`EXPECTED_IN_T`: the growth in T its structure
+    predicts against the fitted one of its step and of its solver call, and, where the
+    step's differs, why the numbers say it does."""
+    lines = []
+    horizon = fits[fits["axis"] == HORIZON_AXIS]
+    for row in horizon.itertuples():
+        if row.controller not in EXPECTED_IN_T:
+            continue
+        expected, why = EXPECTED_IN_T[str(row.controller)]
+        step, solve = growth_class(row.b), growth_class(row.solve_b)
+        text = (
+            f"- `{row.controller}`: {why}, so it should grow {_CLASS_WORDS[expected]} in T; "
+            f"its step {growth_words(row.b, row.b_se, 'T')}, its solver call "
+            f"{growth_words(row.solve_b, row.solve_b_se, 'T')}"
+        )
+        if step == expected:
+            text += ": as expected."
+        elif solve == expected:
+            text += (
+                ": the solver grows as expected, and the step "
+                + ("more slowly" if row.b < row.solve_b else "faster")
+                + ", because the rest of the step (building the solver's data and the "
+                "Python around it) does not grow like the solve"
+                + (
+                    ", a cost per step that weighs most at short horizons."
+                    if row.b < row.solve_b
+                    else "."
+                )
+            )
+        else:
+            text += (
+                ": not as expected, in the step nor in the solver call; at these horizons "
+                "(up to the largest measured) the terms the structure predicts do not yet "
+                "dominate the cost of the call."
+            )
+        lines.append(text)
+    return lines
+
+
 def _settings_lines(plan: ScalingPlan, runs: pd.DataFrame) -> list[str]:
     config = plan.config
     scen = scenario(config.scenario)
@@ -242,6 +304,10 @@ def write_outputs(
         sentences = family_sentences(fits, axis)
         if sentences:
             lines += [f"### {title}", "", *sentences, ""]
+        expectations = expectation_sentences(fits) if axis == HORIZON_AXIS else []
+        if expectations:
+            lines += ["Against what each structure-exploiting method's structure predicts:", ""]
+            lines += [*expectations, ""]
         if axis in figures:
             lines += [f"![step time against {axis}]({figures[axis].name})", ""]
     failed = runs[runs["status"] != RUN_OK]
