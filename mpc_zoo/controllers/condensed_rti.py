@@ -27,6 +27,17 @@ from mpc_zoo.model import FloatArray, Problem
 BACKEND = "condensed-daqp"
 
 
+def _status(flag: int) -> str:
+    """The step's solver status: the backend and what DAQP's (or the step's) flag says."""
+    text = EXIT_FLAGS.get(flag) or SETUP_FLAGS.get(flag, f"exit flag {flag}")
+    _STATUS[flag] = status = f"{BACKEND}: {text}"
+    return status
+
+
+_STATUS: dict[int, str] = {}
+""":func:`_status` of each flag met, kept."""
+
+
 class CondensedRTIController(SQPController):
     """RTI on the condensed QP (DAQP), each step one compiled call."""
 
@@ -85,15 +96,14 @@ class CondensedRTIController(SQPController):
             if controls is None:
                 controls = self.cec.feasible_guess(t, x).controls
             flag = step.step(t, x, -1, controls)
-        times = StepTimes(build=step.build_time, solve=step.solve_time)
-        status = f"{BACKEND}: {EXIT_FLAGS.get(flag) or SETUP_FLAGS.get(flag, f'exit flag {flag}')}"
+        status = _STATUS.get(flag) or _status(flag)
         if flag <= 0:
             self._stepped = None
             return self.fall_back(
                 t,
                 x,
                 "QP failed",
-                times,
+                StepTimes(build=step.build_time, solve=step.solve_time),
                 iterations=step.iterations,
                 solver_status=status,
                 info={"sqp_iterations": 1.0, "accepted_steps": 0.0},
@@ -101,19 +111,21 @@ class CondensedRTIController(SQPController):
         states, controls = step.plan_states.copy(), step.plan_controls.copy()
         self.keep_plan(t, states, controls)
         self._stepped = t
-        return times.apply(
-            StepResult(
-                control=controls[0].copy(),
-                status=Status.OK,
-                iterations=step.iterations,
-                plan_states=states,
-                plan_controls=controls,
-                solver_status=status,
-                info={
-                    "sqp_iterations": 1.0,
-                    "accepted_steps": 1.0,
-                    "max_slack": step.max_slack,
-                    "first_stage_slack": step.first_stage_slack,
-                },
-            )
+        # the spans as StepTimes.apply sets them, without the object: the Python left in
+        # this step is most of what the compiled call does not do
+        return StepResult(
+            control=controls[0].copy(),
+            status=Status.OK,
+            iterations=step.iterations,
+            plan_states=states,
+            plan_controls=controls,
+            solver_status=status,
+            build_time=step.build_time,
+            solve_time=step.solve_time,
+            info={
+                "sqp_iterations": 1.0,
+                "accepted_steps": 1.0,
+                "max_slack": step.max_slack,
+                "first_stage_slack": step.first_stage_slack,
+            },
         )
