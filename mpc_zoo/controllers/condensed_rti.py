@@ -14,6 +14,7 @@ controller does (:meth:`~mpc_zoo.controllers.planning.PlanningController.fall_ba
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 from mpc_zoo.cec import DEFAULT_PRESET, CECSettings
@@ -27,15 +28,12 @@ from mpc_zoo.model import FloatArray, Problem
 BACKEND = "condensed-daqp"
 
 
+@functools.cache
 def _status(flag: int) -> str:
-    """The step's solver status: the backend and what DAQP's (or the step's) flag says."""
+    """The step's solver status: the backend and what DAQP's (or the step's) flag says
+    (kept per flag: the step's Python is most of what the compiled call leaves)."""
     text = EXIT_FLAGS.get(flag) or SETUP_FLAGS.get(flag, f"exit flag {flag}")
-    _STATUS[flag] = status = f"{BACKEND}: {text}"
-    return status
-
-
-_STATUS: dict[int, str] = {}
-""":func:`_status` of each flag met, kept."""
+    return f"{BACKEND}: {text}"
 
 
 class CondensedRTIController(SQPController):
@@ -96,7 +94,7 @@ class CondensedRTIController(SQPController):
             if controls is None:
                 controls = self.cec.feasible_guess(t, x).controls
             flag = step.step(t, x, -1, controls)
-        status = _STATUS.get(flag) or _status(flag)
+        status = _status(flag)
         if flag <= 0:
             self._stepped = None
             return self.fall_back(

@@ -146,6 +146,14 @@ def fit_table(runs: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=list(FIT_COLUMNS))
 
 
+GROWTH_WORDS: dict[str, str] = {
+    "linear": "about linearly",
+    "faster": "faster than linearly",
+    "slower": "slower than linearly",
+}
+"""How each class of :func:`growth_class` reads in a sentence."""
+
+
 def growth_class(b: float) -> str:
     """ "faster", "slower" or "linear": where ``b`` lies against :data:`LINEAR_BAND`
     ("" for an exponent that was not fitted)."""
@@ -161,12 +169,6 @@ def growth_words(b: float, b_se: float, variable: str) -> str:
     was not fitted."""
     if not math.isfinite(b):
         return f"has too few measured cells to fit its growth in {variable}"
-    low, high = LINEAR_BAND
-    if b > high:
-        how = "faster than linearly"
-    elif b < low:
-        how = "slower than linearly"
-    else:
-        how = "about linearly"
+    how = GROWTH_WORDS[growth_class(b)]
     spread = f" ± {b_se:.2f}" if math.isfinite(b_se) else ""
     return f"grows {how} in {variable} (b = {b:.2f}{spread})"

@@ -28,6 +28,7 @@ from studies.runner import RUN_OK, scenario
 from studies.scaling.fit import (
     FIT_COLUMNS,
     FITTED_AGAINST,
+    GROWTH_WORDS,
     LINEAR_BAND,
     axis_x,
     cell_table,
@@ -57,27 +58,17 @@ AXIS_LABELS: dict[str, str] = {
 }
 VARIABLES: dict[str, str] = {HORIZON_AXIS: "T", OBSTACLE_AXIS: "1 + n"}
 """How each axis's variable is named in the report's sentences."""
+_RICCATI = ("linear", "a Riccati recursion over the stages")
+_CONDENSING = (
+    "faster",
+    "condensing (T^2 blocks) and a dense factor of the condensed Hessian (T^3)",
+)
 EXPECTED_IN_T: dict[str, tuple[str, str]] = {
-    "rti-hpipm": ("linear", "a Riccati recursion over the stages"),
-    "sqp-hpipm": ("linear", "a Riccati recursion over the stages"),
-    "nlp-fatrop": ("linear", "a Riccati recursion over the stages"),
-    "nlp-fatrop-c": ("linear", "a Riccati recursion over the stages"),
-    "rti-condensed-daqp": (
-        "faster",
-        "condensing (T^2 blocks) and a dense factor of the condensed Hessian (T^3)",
-    ),
-    "rti-condensed-daqp-c": (
-        "faster",
-        "condensing (T^2 blocks) and a dense factor of the condensed Hessian (T^3)",
-    ),
+    **dict.fromkeys(("rti-hpipm", "sqp-hpipm", "nlp-fatrop", "nlp-fatrop-c"), _RICCATI),
+    **dict.fromkeys(("rti-condensed-daqp", "rti-condensed-daqp-c"), _CONDENSING),
 }
 """The growth in T that a method's structure predicts (a growth class of
 :func:`~studies.scaling.fit.growth_class`, and why), for the methods built on it."""
-_CLASS_WORDS = {
-    "linear": "about linearly",
-    "faster": "faster than linearly",
-    "slower": "slower than linearly",
-}
 
 
 def plot_axis(runs: pd.DataFrame, fits: pd.DataFrame, axis: str, out_dir: Path) -> Path | None:
@@ -211,7 +202,7 @@ def expectation_sentences(fits: pd.DataFrame) -> list[str]:
         expected, why = EXPECTED_IN_T[str(row.controller)]
         step, solve = growth_class(row.b), growth_class(row.solve_b)
         text = (
-            f"- `{row.controller}`: {why}, so it should grow {_CLASS_WORDS[expected]} in T; "
+            f"- `{row.controller}`: {why}, so it should grow {GROWTH_WORDS[expected]} in T; "
             f"its step {growth_words(row.b, row.b_se, 'T')}, its solver call "
             f"{growth_words(row.solve_b, row.solve_b_se, 'T')}"
         )

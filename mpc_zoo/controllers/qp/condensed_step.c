@@ -56,7 +56,7 @@ typedef struct {
     double *u, *s;             /* the QP's controls (nu) and slacks (ns) */
     double *plan_controls;     /* (T, 2), clipped into the box */
     double *plan_states;       /* (T + 1, 3), the rollout of plan_controls */
-    int exitflag, iterations, warm_used, have_active;
+    int iterations, warm_used, have_active;
     double build_time, solve_time, max_slack, first_slack;
 } Step;
 
@@ -324,7 +324,7 @@ int mpc_zoo_condensed_step(Step *st, int shift)
     if (!factorise(st)) {
         st->have_active = 0;
         st->build_time = now() - start;
-        return st->exitflag = -105;
+        return -105;
     }
     ldp(st);
     const int use_warm = st->have_active;
@@ -348,7 +348,6 @@ int mpc_zoo_condensed_step(Step *st, int shift)
     }
     const double solved = now();
     st->solve_time = solved - solving;
-    st->exitflag = flag;
     if (flag <= 0) {
         st->have_active = 0;
         st->build_time += now() - solved;
@@ -374,7 +373,7 @@ int mpc_zoo_condensed_step(Step *st, int shift)
     if (!finite) {
         st->have_active = 0;
         st->build_time += now() - solved;
-        return st->exitflag = -107;
+        return -107;
     }
     for (int i = 0; i < m; ++i) {
         const double l = st->lam[i];

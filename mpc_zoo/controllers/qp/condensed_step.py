@@ -101,7 +101,7 @@ class _Step(ctypes.Structure):
         ("work", ctypes.c_void_p),
         ("qp", ctypes.c_void_p),
         *((name, _D) for name in ("u", "s", "plan_controls", "plan_states")),
-        *((name, ctypes.c_int) for name in ("exitflag", "iterations", "warm_used", "have_active")),
+        *((name, ctypes.c_int) for name in ("iterations", "warm_used", "have_active")),
         *((name, ctypes.c_double) for name in ("build_time", "solve_time")),
         *((name, ctypes.c_double) for name in ("max_slack", "first_slack")),
     ]
