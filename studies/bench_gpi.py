@@ -332,11 +332,11 @@ def checked_settings(
     every preset; a one-line error and exit 2 for a bad argument, before any build."""
     if args.repeats < 1 or args.episodes < 0:
         parser.error("--repeats must be >= 1 and --episodes >= 0")
-    if args.heading_first:
-        try:
-            GPISolveOptions("heading-first", args.workers)
-        except ValueError as exc:
-            parser.error(f"--workers: {exc}")
+    # checked whether or not the heading-first solve runs: a bad value is never ignored
+    try:
+        GPISolveOptions("heading-first", args.workers)
+    except ValueError as exc:
+        parser.error(f"--workers: {exc}")
     scen = scenario_or_exit(parser, args.scenario)
     if not scen.periodic:
         parser.error(

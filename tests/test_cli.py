@@ -313,6 +313,7 @@ def test_ctrl_c_is_one_line_exit_130_and_resume_finishes(executor: str, tmp_path
         ("bench_nlp", ["--controllers", "nosuch"], "unknown controller(s): nosuch"),
         ("bench_gpi", ["--set", "nosuch=1"], "unknown GPI setting(s) ['nosuch']"),
         ("bench_gpi", ["--presets", "nosuch"], "unknown preset 'nosuch'"),
+        ("bench_gpi", ["--workers", "0"], "--workers:"),
     ],
 )
 def test_benchmarks_speak_in_one_line_errors_too(

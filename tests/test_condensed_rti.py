@@ -76,7 +76,8 @@ def test_it_solves_the_qp_the_numpy_path_solves(compiled: Any, case: str) -> Non
     # the plan: the controls clipped into the box, rolled out from the state
     plan = np.clip(step.u.reshape(-1, 2), compiled.problem.u_lower, compiled.problem.u_upper)
     np.testing.assert_array_equal(step.plan_controls, plan)
-    np.testing.assert_array_equal(step.plan_states, compiled.cec.rollout(x, plan))
+    # the C library's cos/sin against numpy's: the same to rounding, not to the last bit
+    np.testing.assert_allclose(step.plan_states, compiled.cec.rollout(x, plan), rtol=0, atol=1e-12)
     compiled.reset()
 
 
