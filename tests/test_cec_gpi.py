@@ -212,6 +212,25 @@ def test_each_step_writes_the_value_time_index(
     assert built.call.p[-1] == (t + 5) % n_t
 
 
+def test_a_second_controller_reuses_the_nlp_and_steps_as_the_first(
+    controller: controllers.Controller, problem: Problem
+) -> None:
+    twin = controllers.make(CEC_GPI, problem=problem, **FAST)
+    other = controllers.make(CEC_GPI, problem=problem, **{**FAST, "horizon": 4})
+    assert isinstance(twin, CECGPIController) and isinstance(controller, CECGPIController)
+    assert isinstance(other, CECGPIController)
+    assert controller._built is not None and twin._built is not None and other._built is not None
+    assert twin._built.call.function is controller._built.call.function
+    assert other._built.call.function is not controller._built.call.function
+    # each has its own buffer: the same state gives the same plan, one after the other
+    x = problem.x0_array
+    controller.reset()
+    twin.reset()
+    first = controller.step(0, x).control
+    second = twin.step(0, x).control
+    np.testing.assert_array_equal(first, second)
+
+
 def test_a_reference_that_never_repeats_is_refused() -> None:
     aperiodic = Problem(dt=0.3)
     assert aperiodic.reference_period is None

@@ -128,13 +128,13 @@ def test_the_quick_profile_writes_its_tables_figures_and_report_and_resumes(
     store = RunStore(folder, tags=TAG_SCHEMA, write_steps=False)
     runs = store.load_runs()
     check_schema(runs, run_schema(TAG_SCHEMA))
-    assert len(runs) == len(quick_names) * (3 + 2)  # horizons 5, 15, 30; obstacles 0, 6
+    assert len(runs) == len(quick_names) * (3 + 2)  # horizons 5, 10, 15; obstacles 0, 2
     assert (runs["status"] == "ok").all() and (runs["n_steps"] == 20).all()
     horizon_axis = runs[runs["axis"] == "horizon"]
-    assert sorted(set(horizon_axis["horizon"])) == [5, 15, 30]
+    assert sorted(set(horizon_axis["horizon"])) == [5, 10, 15]
     assert set(horizon_axis["n_obstacles"]) == {2}  # the course's own
     obstacle_axis = runs[runs["axis"] == "obstacles"]
-    assert sorted(set(obstacle_axis["n_obstacles"])) == [0, 6]
+    assert sorted(set(obstacle_axis["n_obstacles"])) == [0, 2]
     assert set(obstacle_axis["horizon"]) == {15}
     cells = pd.read_csv(folder / "scaling.csv")
     assert len(cells) == len(runs)  # one seed: a run a cell

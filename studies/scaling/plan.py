@@ -58,8 +58,9 @@ DEFAULT_STEPS = 60
 
 QUICK_CONTROLLERS: tuple[str, ...] = ("rti-osqp", "nlp-fatrop", "ltv-osqp")
 """One method of each built-in CEC family: the quick profile's."""
-QUICK_HORIZONS: tuple[int, ...] = (5, 15, 30)
-QUICK_OBSTACLES: tuple[int, ...] = (0, 6)
+# Small shapes: a quick run's time is mostly the NLP's C compiles, one per shape.
+QUICK_HORIZONS: tuple[int, ...] = (5, 10, 15)
+QUICK_OBSTACLES: tuple[int, ...] = (0, 2)
 QUICK_SEEDS = "0"
 QUICK_STEPS = 20
 

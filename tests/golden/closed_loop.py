@@ -177,7 +177,7 @@ def run_case(case: tuple[str, str, int]) -> dict[str, object]:
 
 def run_cases(cases: list[tuple[str, str, int]], jobs: int = 2) -> pd.DataFrame:
     with ProcessPoolExecutor(max_workers=jobs) as pool:
-        rows = list(pool.map(run_case, cases, chunksize=4))
+        rows = list(pool.map(run_case, cases))  # one case a task: a row has as few as four
     return pd.DataFrame(rows, columns=[*KEY, *FLOAT_COLUMNS, *COUNT_COLUMNS])
 
 

@@ -53,8 +53,11 @@ registered by its benchmark, the tests and studies that ask for it, not by the c
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
+
+import numpy as np
 
 from mpc_zoo import cec, gpi
 from mpc_zoo.controllers.base import ControllerError
@@ -224,6 +227,28 @@ class CECGPIController(NLPController):
             self._value = TerminalValue.from_mdp(self.mdp, options.interpolant, options.horizon)
             self._value_problem = self.problem
         return self._value
+
+    def nlp_reuse_key(self, plugin_options: dict[str, Any]) -> str | None:
+        """The hash of the NLP's problem, settings, solver and value table: its ``nlpsol``
+        (about 15 s: CasADi derives the value spline's Hessian) is built once per process
+        for each, so the episodes of a study share it."""
+        assert self.mdp is not None
+        options = self.value_options
+        digest = hashlib.sha256()
+        grids = self.mdp.tables.grids
+        for array in (self.mdp.solution.value, grids.x, grids.y, grids.theta):
+            digest.update(np.ascontiguousarray(array, dtype=float).tobytes())
+        parts = (
+            self.problem.key(),
+            repr(self.cec.settings),
+            self.options.solver,
+            repr(sorted(plugin_options.items())),
+            repr(self._compiler),
+            options.interpolant,
+            options.horizon,
+            digest.hexdigest(),
+        )
+        return hashlib.sha256(repr(parts).encode()).hexdigest()
 
     def rebind(self, problem: Problem) -> None:
         """A new problem: its weights (its discount may differ), its MDP, its NLP."""

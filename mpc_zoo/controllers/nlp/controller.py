@@ -107,13 +107,20 @@ class NLPController(PlanningController):
         :meth:`_fill_inputs`."""
         return None
 
+    def nlp_reuse_key(self, plugin_options: dict[str, Any]) -> str | None:
+        """A hash of everything this controller's NLP is built from, under which
+        :func:`~mpc_zoo.controllers.nlp.solver.build_nlp` reuses an ``nlpsol`` built
+        earlier in the process; None (here) builds afresh: these NLPs build in a second."""
+        return None
+
     def _build(self) -> None:
         solver, jit = self.options.solver, self.options.jit
         options = self._plugin_options(warm=not self.options.rebuild_each_step)
         extra = self.extra_terminal_term()
+        reuse = self.nlp_reuse_key(options)
         try:
             try:
-                built = build_nlp(self.cec, solver, options, self._compiler, extra)
+                built = build_nlp(self.cec, solver, options, self._compiler, extra, reuse)
             except nlp_codegen.CompileError as exc:
                 if jit is True:
                     raise ValueError(f"jit=True: compiling the NLP failed: {exc}") from exc

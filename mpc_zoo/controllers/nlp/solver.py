@@ -208,12 +208,38 @@ def _set_fixed_bounds(problem: CECProblem, lay: Layout, call: BufferedSolver) ->
     call.ubg[lay.path_g_index] = np.inf
 
 
+REUSED_LIMIT = 4
+"""How many ``nlpsol`` Functions :func:`build_nlp` keeps for reuse in one process (each
+with the tables its extra term carries, tens of MB for a value spline)."""
+_REUSED: dict[str, Any] = {}
+"""The ``nlpsol`` Functions built in this process under a reuse key, oldest first."""
+
+
+def _reused_nlpsol(
+    nlp: SymbolicNLP, solver: str, opts: dict[str, Any], compiler: str | None, key: str | None
+) -> tuple[Any, float]:
+    """:func:`_nlpsol`, or the Function an earlier build under the same ``key`` made
+    (and no compile time). Each controller evaluates it through its own buffer (its own
+    memory), so sharing the Function shares no state between controllers."""
+    if key is None:
+        return _nlpsol(nlp, solver, opts, compiler)
+    function = _REUSED.get(key)
+    if function is not None:
+        return function, 0.0
+    function, compile_time = _nlpsol(nlp, solver, opts, compiler)
+    _REUSED[key] = function
+    while len(_REUSED) > REUSED_LIMIT:
+        del _REUSED[next(iter(_REUSED))]
+    return function, compile_time
+
+
 def build_nlp(
     problem: CECProblem,
     solver: str,
     plugin_options: dict[str, Any],
     compiler: str | None = None,
     extra: TerminalTerm | None = None,
+    reuse_key: str | None = None,
 ) -> BuiltNLP:
     """Build the parametric CEC NLP and its ``nlpsol`` (the one-off, expensive part).
 
@@ -225,7 +251,7 @@ def build_nlp(
     lay = layout(problem.horizon, problem.n_obstacles, problem.settings.hard_obstacles)
     nlp = symbolic_nlp(problem, lay, extra)
     opts = _solver_options(solver, lay, plugin_options)
-    function, compile_time = _nlpsol(nlp, solver, opts, compiler)
+    function, compile_time = _reused_nlpsol(nlp, solver, opts, compiler, reuse_key)
     call = BufferedSolver(function, lay.n_w, int(nlp.p.shape[0]), lay.n_g)
     _set_fixed_bounds(problem, lay, call)
     return BuiltNLP(
