@@ -1,24 +1,27 @@
 """Time per control step of RTI on HPIPM (Riccati interior point, CasADi's conic plugin).
 
 One full episode (240 steps, seed 10, common random numbers) of ``rti-hpipm`` (the QP in
-its stage form on HPIPM, :mod:`mpc_zoo.controllers.qp.backends.hpipm`), of ``rti-osqp``
-and of ``rti-osqp`` at ``qp_tol=1e-7`` (the accuracy-matched row: OSQP solved as tightly
-as its SQP mode does) as same-run baselines, and of ``peer-acados-rti`` where it is
-available. Per step it reports the median / p95 / max of the whole step as the
-controller interface measured it (``step``), of the build (``build``) and of the solver
-call (``solve``), in milliseconds, the solver's own reported time, the rest of the step
-(Python) and the QP iterations. The tracking error is compared with the accuracy-matched
-row's on seeds 0-19::
+its stage form on HPIPM, :mod:`mpc_zoo.controllers.qp.backends.hpipm`), of
+``rti-hpipm-c`` (the same QPs and settings on HPIPM's own C API, the whole step one
+compiled call, :mod:`mpc_zoo.controllers.qp.hpipm_step`; listed unavailable with the
+reason where it cannot be built), of ``rti-osqp`` and of ``rti-osqp`` at ``qp_tol=1e-7``
+(the accuracy-matched row: OSQP solved as tightly as its SQP mode does) as same-run
+baselines, and of ``peer-acados-rti`` where it is available. Per step it reports the
+median / p95 / max of the whole step as the controller interface measured it (``step``),
+of the build (``build``) and of the solver call (``solve``), in milliseconds, the solver's
+own reported time, the rest of the step (Python) and the QP iterations. The tracking
+error of each HPIPM row is compared with the accuracy-matched row's on seeds 0-19::
 
     python -m studies.bench_hpipm
     python -m studies.bench_hpipm --seed 3 --accuracy-seeds 10
     python -m studies.bench_hpipm --scenario obstacles-none   # or a TOML file
     python -m studies.bench_hpipm --sqp      # full SQP too: sqp-hpipm, sqp-osqp, sqp-clarabel
 
-The targets (set on the course problem): median step at most 0.6 x the same-run
-``rti-osqp qp_tol=1e-7``'s, the mean aligned error over the accuracy seeds no higher than
-the accuracy-matched row's by more than two of its standard errors, and (measured only
-where acados is installed) median step at most 0.3 x the same-run ``peer-acados-rti``'s.
+The targets of each HPIPM row (set on the course problem): median step at most 0.6 x the
+same-run ``rti-osqp qp_tol=1e-7``'s, the mean aligned error over the accuracy seeds no
+higher than the accuracy-matched row's by more than two of its standard errors, and
+(measured only where acados is installed) median step at most 0.3 x the same-run
+``peer-acados-rti``'s.
 
 Timings on a shared 2-core machine are noisy and inflated; compare controllers run in
 the same invocation.
@@ -34,8 +37,9 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
+from mpc_zoo.controllers.provisional import HPIPM_C_SPEC, SQP_HPIPM_SPEC
 from mpc_zoo.controllers.provisional import HPIPM_SPEC as PROVISIONAL_HPIPM
-from mpc_zoo.controllers.provisional import SQP_HPIPM_SPEC
+from mpc_zoo.controllers.qp.hpipm_step import toolchain_problem
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
     bench_parser,
@@ -54,16 +58,21 @@ HPIPM_SPEC = PROVISIONAL_HPIPM
 HPIPM = HPIPM_SPEC.name
 """The HPIPM row, a provisional one (:mod:`mpc_zoo.controllers.provisional`): registered
 by this benchmark and its tests only."""
+HPIPM_C = HPIPM_C_SPEC.name
+"""The same QPs on HPIPM's C API, the whole step one compiled call (provisional too)."""
+HPIPM_ROWS: tuple[str, ...] = (HPIPM, HPIPM_C)
+"""The rows the targets are printed for, each where it was timed."""
 OSQP = "rti-osqp"
 MATCHED_TOL = 1e-7
 """The QP tolerance of the accuracy-matched OSQP row."""
 ACADOS = "peer-acados-rti"
 MATCHED_RATIO_TARGET = 0.6
-"""rti-hpipm's median step at most this times the same-run accuracy-matched row's."""
+"""An HPIPM row's median step at most this times the same-run accuracy-matched row's."""
 ACADOS_RATIO_TARGET = 0.3
-"""rti-hpipm's median step at most this times the same-run peer-acados-rti's."""
+"""An HPIPM row's median step at most this times the same-run peer-acados-rti's."""
 ACCURACY_SE = 2.0
-"""rti-hpipm's mean aligned error at most this many standard errors above the matched row's."""
+"""An HPIPM row's mean aligned error at most this many standard errors above the matched
+row's."""
 Run = tuple[str, float | None]
 """A controller's name and the QP tolerance it is given (None: its own)."""
 MATCHED: Run = (OSQP, MATCHED_TOL)
@@ -81,8 +90,8 @@ def label_of(run: Run) -> str:
 def make(run: Run, scen: Scenario) -> controllers.Controller:
     """The controller of ``run`` on the scenario's problem."""
     name, tol = run
-    controllers.register(HPIPM_SPEC, overwrite=True)
-    controllers.register(SQP_HPIPM_SPEC, overwrite=True)
+    for spec in (HPIPM_SPEC, HPIPM_C_SPEC, SQP_HPIPM_SPEC):
+        controllers.register(spec, overwrite=True)
     settings: dict[str, Any] = {} if tol is None else {"qp_tol": tol}
     return controllers.make(name, problem=scen.problem, **settings)
 
@@ -114,10 +123,17 @@ def _ratio_verdict(ratio: float, limit: float) -> str:
 
 
 def step_target_lines(table: pd.DataFrame, acados: bool) -> list[str]:
-    """rti-hpipm's ratios to the same-run rows and the step-time targets."""
-    if HPIPM not in table.index:
-        return []
-    row = table.loc[HPIPM]
+    """Each timed HPIPM row's ratios to the same-run rows and the step-time targets."""
+    lines: list[str] = []
+    for name in HPIPM_ROWS:
+        if name in table.index:
+            lines += _row_target_lines(table, name, acados)
+    return lines
+
+
+def _row_target_lines(table: pd.DataFrame, name: str, acados: bool) -> list[str]:
+    """One HPIPM row's ratios to the same-run rows and its step-time targets."""
+    row = table.loc[name]
     lines = []
     for base in (OSQP, label_of(MATCHED), ACADOS):
         if base not in table.index:
@@ -126,7 +142,7 @@ def step_target_lines(table: pd.DataFrame, acados: bool) -> list[str]:
             key: float(row[f"step_{key}"]) / float(table.loc[base, f"step_{key}"])
             for key in ("median", "p95")
         }
-        text = f"ratio {HPIPM} / same-run {base}: median {ratios['median']:.2f}, "
+        text = f"ratio {name} / same-run {base}: median {ratios['median']:.2f}, "
         text += f"p95 {ratios['p95']:.2f}"
         if base == label_of(MATCHED):
             text += "; target median ratio " + _ratio_verdict(
@@ -137,7 +153,7 @@ def step_target_lines(table: pd.DataFrame, acados: bool) -> list[str]:
         lines.append(text)
     if not acados:
         lines.append(
-            f"target {HPIPM} median step <= {ACADOS_RATIO_TARGET:g} x same-run {ACADOS}: "
+            f"target {name} median step <= {ACADOS_RATIO_TARGET:g} x same-run {ACADOS}: "
             f"not measured ({ACADOS} needs acados, not installed here)"
         )
     return lines
@@ -161,18 +177,24 @@ def sqp_ratio_lines(table: pd.DataFrame) -> list[str]:
     return lines
 
 
-def accuracy_line(hpipm: np.ndarray, reference: np.ndarray, seeds: range) -> str:
-    """The accuracy target: rti-hpipm's mean at most ``ACCURACY_SE`` standard errors (of
-    the matched row's mean: its sample deviation over sqrt(seeds)) above the matched row's."""
+def accuracy_line(hpipm: np.ndarray, reference: np.ndarray, seeds: range, name: str = HPIPM) -> str:
+    """The accuracy target: the HPIPM row ``name``'s mean at most ``ACCURACY_SE`` standard
+    errors (of the matched row's mean: its sample deviation over sqrt(seeds)) above the
+    matched row's."""
     se = standard_error(reference)
     diff = float(hpipm.mean() - reference.mean())
     met = diff <= ACCURACY_SE * se
     return (
-        f"target {HPIPM} aligned error, seeds {seeds.start}-{seeds.stop - 1}: mean "
+        f"target {name} aligned error, seeds {seeds.start}-{seeds.stop - 1}: mean "
         f"{hpipm.mean():.4f} vs {label_of(MATCHED)} {reference.mean():.4f} (its SE {se:.4f}); "
         f"difference {diff:+.4f} {'<=' if met else '>'} {ACCURACY_SE:g} SE "
         f"{ACCURACY_SE * se:.4f}: " + ("met" if met else "MISSED")
     )
+
+
+def _own(name: str) -> Run:
+    """The run of ``name`` with its own QP tolerance."""
+    return (name, None)
 
 
 def build_parser() -> StudyArgumentParser:
@@ -197,12 +219,19 @@ def build_parser() -> StudyArgumentParser:
 def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[Run]:
     """The timed episodes; a one-line error and exit 2 for a bad argument first."""
     controllers.register(HPIPM_SPEC, overwrite=True)
+    controllers.register(HPIPM_C_SPEC, overwrite=True)
     controllers_or_exit(parser, [HPIPM, OSQP])
     if args.seed < 0:
         parser.error(f"--seed must be >= 0, got {args.seed}")
     if args.accuracy_seeds < 0:
         parser.error(f"--accuracy-seeds must be >= 0, got {args.accuracy_seeds}")
-    runs: list[Run] = [(HPIPM, None), (OSQP, None), MATCHED]
+    runs: list[Run] = [(HPIPM, None)]
+    if HPIPM_C in controllers.available(include_benchmark=True):
+        runs.append((HPIPM_C, None))
+    else:
+        reason = toolchain_problem() or "its module failed to import"
+        print(f"{HPIPM_C}: not available here ({reason}); {HPIPM} is timed without it")
+    runs += [(OSQP, None), MATCHED]
     if ACADOS in controllers.available():
         runs.append((ACADOS, None))
     if args.sqp:
@@ -219,8 +248,10 @@ def print_report(table: pd.DataFrame, scen: Scenario, args: argparse.Namespace) 
     print_lines(sqp_ratio_lines(table))
     if args.accuracy_seeds:
         seeds = range(args.accuracy_seeds)
-        errors = {run: aligned_errors(run, seeds, scen) for run in ((HPIPM, None), MATCHED)}
-        print(accuracy_line(errors[(HPIPM, None)], errors[MATCHED], seeds))
+        timed = [name for name in HPIPM_ROWS if name in table.index]
+        errors = {run: aligned_errors(run, seeds, scen) for run in [*map(_own, timed), MATCHED]}
+        for name in timed:
+            print(accuracy_line(errors[_own(name)], errors[MATCHED], seeds, name))
 
 
 def main(argv: list[str] | None = None) -> int:

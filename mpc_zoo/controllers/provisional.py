@@ -57,6 +57,19 @@ CONDENSED_C_SPEC = ControllerSpec(
     "header and library)",
     benchmark_only=True,
 )
+HPIPM_C_SPEC = ControllerSpec(
+    name="rti-hpipm-c",
+    factory="mpc_zoo.controllers.hpipm_rti_gate:HPIPMRTIController",
+    description="real-time iteration: rti-hpipm's stage-form QP and settings on HPIPM's own "
+    "C API (its objects created once), the whole step (fill, stage data, solve, rollout) one "
+    "compiled call",
+    family=Family.SQP,
+    look=Look("#17e82a", "1", filled=True),
+    requires=("casadi",),
+    install_hint="pip install 'casadi>=3.6', with a C compiler (the casadi wheel ships HPIPM's "
+    "and BLASFEO's headers and libraries)",
+    benchmark_only=True,
+)
 LTV_CVXPYGEN_SPEC = ControllerSpec(
     name="ltv-cvxpygen",
     factory="mpc_zoo.controllers.ltv.cvxpygen_gate:LTVCvxpygenController",
@@ -171,6 +184,7 @@ PROVISIONAL: dict[str, ControllerSpec] = {
         SQP_HPIPM_SPEC,
         CONDENSED_SPEC,
         CONDENSED_C_SPEC,
+        HPIPM_C_SPEC,
         LTV_CVXPYGEN_SPEC,
         CEC_GPI_SPEC,
         GPI_CONTINUOUS_SPEC,
