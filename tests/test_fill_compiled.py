@@ -3,6 +3,8 @@ for bit."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -45,6 +47,20 @@ def test_compiled_and_numpy_fills_give_the_same_closed_loop_bit_for_bit(backend,
         np.testing.assert_array_equal(
             _controls(compiled, seed, n_steps), _controls(plain, seed, n_steps)
         )
+
+
+@needs_compiler
+@pytest.mark.parametrize("backend", NATIVE)
+def test_without_obstacles_the_default_rows_are_compiled_and_give_the_numpy_loop(backend):
+    # no obstacle rows at all: the map bounds, the dynamics and x_1's bound on v_0
+    empty = dataclasses.replace(Problem(), obstacles=())
+    compiled = SQPController(empty, mode="rti", backend=backend, fill="compiled")
+    plain = SQPController(empty, mode="rti", backend=backend, fill="numpy")
+    assert compiled.setup.compiled_fill is True
+    for seed in (0, 7):
+        rollouts = [simulate(c, problem=empty, seed=seed, n_steps=60) for c in (compiled, plain)]
+        controls = [np.array([r.control for r in rollout.results]) for rollout in rollouts]
+        np.testing.assert_array_equal(controls[0], controls[1])
 
 
 @needs_compiler

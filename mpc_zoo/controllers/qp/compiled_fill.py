@@ -330,11 +330,11 @@ def plain_rows(problem: CECProblem) -> bool:
 
 def default_rows(problem: CECProblem) -> bool:
     """Whether the obstacle rows are the default preset's: the heading room linearised
-    (with base-margin rows), x_1's rows on its ray, capped slacks and the bound on v_0."""
+    (with base-margin rows), x_1's rows on its ray, capped slacks and the bound on v_0;
+    or, without obstacles, the rows its settings leave (the bound on v_0)."""
     settings = problem.settings
     return bool(
-        problem.n_obstacles
-        and problem.linearised_heading_room
+        (problem.linearised_heading_room or not problem.n_obstacles)
         and settings.hard_obstacles
         and settings.exact_first_stage
     )
