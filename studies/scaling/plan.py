@@ -38,13 +38,14 @@ AXES: tuple[str, ...] = (HORIZON_AXIS, OBSTACLE_AXIS)
 
 DEFAULT_CONTROLLERS: tuple[str, ...] = (
     *("rti-osqp", "rti-clarabel", "rti-daqp", "sqp-osqp"),
-    *("rti-hpipm", "rti-condensed-daqp"),
+    *("rti-hpipm", "rti-hpipm-c", "rti-condensed-daqp", "rti-condensed-daqp-c"),
     *("nlp-ipopt", "nlp-fatrop", "ltv-osqp", "ltv-clarabel"),
 )
 """The methods compared by default (those installed here): sparse QPs inside real-time
 iteration and full SQP, the Riccati interior point on the stage structure (HPIPM) and
-the condensed dense QP on DAQP (both provisional rows, :mod:`mpc_zoo.controllers.provisional`,
-registered through :data:`PROVISIONAL_PLUGIN`), the multiple-shooting NLP on IPOPT and on
+the condensed dense QP on DAQP, each through Python and as one compiled call (all four
+provisional rows, :mod:`mpc_zoo.controllers.provisional`, registered through
+:data:`PROVISIONAL_PLUGIN`), the multiple-shooting NLP on IPOPT and on
 FATROP, and the cvxpy LTV-MPC QP. ``ltv-cvxpygen`` is left to ``--controllers``: it
 generates and compiles C once per problem shape, about a minute for each of the cells."""
 PROVISIONAL_PLUGIN = "mpc_zoo.controllers.provisional_rows"

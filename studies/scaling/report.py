@@ -64,7 +64,9 @@ _CONDENSING = (
     "condensing (T^2 blocks) and a dense factor of the condensed Hessian (T^3)",
 )
 EXPECTED_IN_T: dict[str, tuple[str, str]] = {
-    **dict.fromkeys(("rti-hpipm", "sqp-hpipm", "nlp-fatrop", "nlp-fatrop-c"), _RICCATI),
+    **dict.fromkeys(
+        ("rti-hpipm", "rti-hpipm-c", "sqp-hpipm", "nlp-fatrop", "nlp-fatrop-c"), _RICCATI
+    ),
     **dict.fromkeys(("rti-condensed-daqp", "rti-condensed-daqp-c"), _CONDENSING),
 }
 """The growth in T that a method's structure predicts (a growth class of
