@@ -21,6 +21,7 @@ from studies.safety import (
     safety_summary,
     variant_of,
 )
+from studies.safety.report import summary_report_table
 
 
 def _runs(controller: str, collision_steps: list[int], errors: list[float]) -> pd.DataFrame:
@@ -60,6 +61,19 @@ def test_summary_counts_bounds_and_cost_against_the_base() -> None:
     assert (v.episodes, v.failed_runs, v.collision_episodes) == (5, 1, 0)
     assert v.episode_upper == pytest.approx(1 - 0.05 ** (1 / 5))
     assert v.aligned_error_vs_base_pct == pytest.approx(2.0)
+    assert np.isnan(b.shared_cost_mean)  # runs without the shared cost: left empty
+
+
+def test_summary_and_report_show_the_shared_cost() -> None:
+    runs = _runs("nlp-fatrop", [0, 0, 0], [22.0, 22.0, 22.0])
+    runs["shared_discounted_cost"] = [10.0, 12.0, 14.0]
+    table = safety_summary(runs, n_steps=240)
+    row = table.set_index("controller").loc["nlp-fatrop"]
+    assert row.shared_cost_mean == pytest.approx(12.0)
+    assert row.shared_cost_std == pytest.approx(2.0)
+    report = summary_report_table(table, 0.95)
+    assert report.header[-1] == "shared cost"
+    assert report.rows[0][-1] == "12.00 ± 2"  # as the aligned error's spread reads
 
 
 def test_variant_names_and_parsing() -> None:

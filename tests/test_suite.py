@@ -16,7 +16,9 @@ from studies import suite
 from studies.runner import RUN_FAILED, RUN_OK
 
 
-def _run(controller, scenario, seed, error, collisions=0, failed=0, status=RUN_OK, step=1e-3):
+def _run(
+    controller, scenario, seed, error, collisions=0, failed=0, status=RUN_OK, step=1e-3, cost=None
+):
     return {
         "controller": controller,
         "scenario": scenario,
@@ -28,6 +30,10 @@ def _run(controller, scenario, seed, error, collisions=0, failed=0, status=RUN_O
         "n_failed": failed,
         "step_time_median": step,
         "step_time_p95": 2 * step,
+        # the shared cost, here twice the error unless given
+        "shared_discounted_cost": (2 * error if cost is None else cost)
+        if status == RUN_OK
+        else math.nan,
     }
 
 
@@ -77,6 +83,28 @@ def test_scoring_ratios_success_failures_and_skips():
     )
     assert agg.loc["c", "scenarios"] == 2 and agg.loc["c", "skipped"] == 1
     assert agg.loc["c", "success_rate"] == pytest.approx(0.5)
+
+
+def test_the_shared_cost_is_scored_beside_the_aligned_error():
+    runs = pd.DataFrame(
+        [
+            _run("a", "s1", 0, 10.0, cost=6.0),
+            _run("a", "s1", 1, 10.0, cost=10.0),
+            _run("b", "s1", 0, 12.0, cost=4.0),
+            _run("b", "s1", 1, 12.0, cost=4.0),
+        ]
+    )
+    table = suite.per_scenario_table(runs).set_index("controller")
+    assert table.loc["a", "shared_cost"] == pytest.approx(8.0)
+    assert table.loc["a", "shared_cost_ratio"] == pytest.approx(2.0)
+    assert table.loc["b", "shared_cost_ratio"] == pytest.approx(1.0)
+    assert table.loc["b", "error_ratio"] == pytest.approx(1.2)  # the two can disagree
+    agg = suite.aggregate_table(table.reset_index()).set_index("controller")
+    assert agg.loc["a", "shared_cost_ratio_sgm"] == pytest.approx(2.0)
+    # runs recorded before the shared cost was: the column is there, empty
+    old = suite.per_scenario_table(runs.drop(columns="shared_discounted_cost"))
+    assert old["shared_cost"].isna().all()
+    assert suite.aggregate_table(old)["shared_cost_ratio_sgm"].isna().all()
 
 
 def test_gpi_is_skipped_on_an_aperiodic_reference_only():

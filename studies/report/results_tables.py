@@ -160,6 +160,12 @@ SUITE_COLUMNS: tuple[Column, ...] = (
     Column("family", ("family",), lambda r: _text(r, "family")),
     Column("success rate", ("success_rate",), _number("success_rate", 3)),
     Column("aligned error / best (SGM)", ("error_ratio_sgm",), _number("error_ratio_sgm", 3)),
+    # shown only for a file made since the shared cost is recorded
+    Column(
+        "shared cost / best (SGM)",
+        ("shared_cost_ratio_sgm",),
+        _number("shared_cost_ratio_sgm", 3),
+    ),
     Column(
         "median step / best (SGM)",
         ("step_median_ratio_sgm",),

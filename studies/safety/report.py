@@ -42,7 +42,7 @@ def percent_text(value: Any, digits: int = 2) -> str:
     return f"{100.0 * value:.{digits}f} %"
 
 
-SUMMARY_ALIGN = "lrrrrrrrrrlr"
+SUMMARY_ALIGN = "lrrrrrrrrrlrl"
 
 
 def summary_report_table(
@@ -63,11 +63,12 @@ def summary_report_table(
         "outside-map steps",
         "aligned error",
         "vs base",
+        "shared cost",
     ]
     rows: list[list[str]] = []
     for row in table.itertuples(index=False):
         if not row.episodes:
-            rows.append([f"`{row.controller}`", "0", *([NOT_MEASURED] * 10)])
+            rows.append([f"`{row.controller}`", "0", *([NOT_MEASURED] * 11)])
             continue
         error = f"{row.aligned_error_mean:.2f} ± {_number(row.aligned_error_std, 2)}"
         versus = (
@@ -90,9 +91,18 @@ def summary_report_table(
                 str(row.outside_map_steps),
                 error,
                 versus,
+                _shared_cost(row),
             ]
         )
     return ReportTable(name, header, rows, align=SUMMARY_ALIGN)
+
+
+def _shared_cost(row: Any) -> str:
+    """The shared cost's mean ± std, or :data:`NOT_MEASURED` for runs without it."""
+    mean = getattr(row, "shared_cost_mean", np.nan)
+    if not np.isfinite(mean):
+        return NOT_MEASURED
+    return f"{mean:.2f} ± {_number(getattr(row, 'shared_cost_std', np.nan), 2)}"
 
 
 def summary_markdown(table: pd.DataFrame, confidence: float) -> list[str]:

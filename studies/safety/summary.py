@@ -29,8 +29,16 @@ SAFETY_COLUMNS: dict[str, str] = {
     "aligned_error_mean": "aligned position error per episode, mean",
     "aligned_error_std": "aligned position error per episode, standard deviation",
     "aligned_error_vs_base_pct": "a variant's mean aligned error against its base's, in %",
+    "shared_cost_mean": "the shared cost per episode (the discounted cost under the weights "
+    "the default controllers minimise, mpc_zoo.metrics), mean; empty for runs recorded "
+    "before it was",
+    "shared_cost_std": "the shared cost per episode, standard deviation",
 }
 """The columns of the safety summary and what each one means (the report's legend)."""
+
+
+SHARED_COST = "shared_discounted_cost"
+"""The runs' column of the shared cost."""
 
 
 def safety_summary(
@@ -69,6 +77,12 @@ def safety_summary(
                 if episodes > 1
                 else np.nan,
             )
+            if SHARED_COST in ok:
+                shared = ok[SHARED_COST].astype(float)
+                row.update(
+                    shared_cost_mean=float(shared.mean()),
+                    shared_cost_std=float(shared.std(ddof=1)) if episodes > 1 else np.nan,
+                )
         rows.append(row)
     table = pd.DataFrame(rows, columns=["controller", *SAFETY_COLUMNS])
     means = dict(zip(table["controller"], table["aligned_error_mean"], strict=True))

@@ -12,6 +12,7 @@ from typing import Any
 import pandas as pd
 
 from mpc_zoo.fileio import replaced_atomically
+from mpc_zoo.metrics import shared_weights_text
 from studies.report.tables import ReportTable, TableExports, table_lines
 from studies.suite.figures import plot_heatmap, plot_thumbnails
 from studies.suite.plan import SuitePlan
@@ -61,6 +62,7 @@ AGGREGATE_COLUMNS = (
     ("family", "family", 0),
     ("success_rate", "success rate", 2),
     ("error_ratio_sgm", f"aligned error / best (SGM, shift {ERROR_SHIFT:g})", 2),
+    ("shared_cost_ratio_sgm", f"shared cost / best (SGM, shift {ERROR_SHIFT:g})", 2),
     ("step_median_ratio_sgm", f"median step time / best (SGM, shift {TIME_SHIFT:g})", 2),
     ("step_p95_ratio_sgm", f"p95 step time / best (SGM, shift {TIME_SHIFT:g})", 2),
     ("scenarios", "scenarios", 0),
@@ -72,6 +74,8 @@ SCENARIO_COLUMNS = (
     ("aligned_error", "aligned error", 1),
     ("aligned_error_std", "± std", 1),
     ("error_ratio", "/ best", 2),
+    ("shared_cost", "shared cost", 2),
+    ("shared_cost_ratio", "/ best", 2),
     ("collision_steps", "collision steps", 0),
     ("failed_steps", "failed steps", 0),
     ("run_failures", "failed runs", 0),
@@ -109,8 +113,11 @@ def write_report(
         "",
         "## Aggregate",
         "",
-        "Success: an episode with no collision, no failed step and no failed run. Ratios are "
-        "to the best controller on each scenario (aligned error; median and p95 step time, "
+        "Success: an episode with no collision, no failed step and no failed run. The shared "
+        "cost is the discounted cost under the weights the default controllers minimise "
+        f"({shared_weights_text()}), from t = 0. Ratios are "
+        "to the best controller on each scenario (aligned error; shared cost; median and p95 "
+        "step time, "
         "each the median over the seeds), combined over scenarios by the shifted geometric "
         "mean `SGM = prod(r + s)^(1/n) - s` with the shift `s` in the header. A scenario on "
         "which every run of a controller failed counts with the worst ratio seen there; "

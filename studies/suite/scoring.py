@@ -1,6 +1,8 @@
 """The suite's scores, in the manner of qpbenchmark: per (controller, scenario) the success
-rate, mean aligned error and step times; per controller the shifted geometric means over
-scenarios of its ratios to the best controller on each scenario."""
+rate, mean aligned error, mean shared cost (the discounted cost under the weights the
+default controllers minimise, :mod:`mpc_zoo.metrics`) and step times; per controller the
+shifted geometric means over scenarios of its ratios to the best controller on each
+scenario."""
 
 from __future__ import annotations
 
@@ -17,7 +19,10 @@ from studies.runner import RUN_OK
 from studies.suite.plan import Skip
 
 ERROR_SHIFT = 1.0
-"""Shift of the shifted geometric mean of aligned-error ratios (ratios are >= 1)."""
+"""Shift of the shifted geometric mean of aligned-error and shared-cost ratios (ratios
+are >= 1)."""
+SHARED_COST = "shared_discounted_cost"
+"""The runs' column of the shared cost (absent from runs recorded before it was)."""
 TIME_SHIFT = 10.0
 """Shift of the shifted geometric mean of step-time ratios (qpbenchmark's value)."""
 
@@ -31,12 +36,13 @@ def shifted_geometric_mean(values: Sequence[float] | np.ndarray, shift: float) -
 
 
 def per_scenario_table(runs: pd.DataFrame, skipped: Sequence[Skip] = ()) -> pd.DataFrame:
-    """One row per (scenario, controller): runs, successes, mean aligned error, safety,
-    median and p95 step time (ms, the median over the seeds), the ratios to the best
-    controller on the scenario, and for skipped pairs the reason."""
+    """One row per (scenario, controller): runs, successes, mean aligned error, mean
+    shared cost, safety, median and p95 step time (ms, the median over the seeds), the
+    ratios to the best controller on the scenario, and for skipped pairs the reason."""
     rows: list[dict[str, Any]] = []
     for (scen, name), group in runs.groupby(["scenario", "controller"], sort=False):
         ok = group[group["status"] == RUN_OK]
+        shared = ok[SHARED_COST].astype(float) if SHARED_COST in ok else pd.Series(dtype=float)
         collisions = ok["collision_steps"].astype(float)
         failed_steps = ok["n_failed"].astype(float)
         success = (collisions == 0) & (failed_steps == 0)
@@ -52,6 +58,8 @@ def per_scenario_table(runs: pd.DataFrame, skipped: Sequence[Skip] = ()) -> pd.D
                 "aligned_error_std": float(ok["aligned_error_trans"].std(ddof=1))
                 if len(ok) > 1
                 else math.nan,
+                "shared_cost": float(shared.mean()) if len(shared) else math.nan,
+                "shared_cost_std": float(shared.std(ddof=1)) if len(shared) > 1 else math.nan,
                 "collision_steps": int(collisions.sum()),
                 "failed_steps": int(failed_steps.sum()),
                 "step_median_ms": 1e3 * float(ok["step_time_median"].median())
@@ -73,6 +81,7 @@ def per_scenario_table(runs: pd.DataFrame, skipped: Sequence[Skip] = ()) -> pd.D
         return table
     for column, ratio in (
         ("aligned_error", "error_ratio"),
+        ("shared_cost", "shared_cost_ratio"),
         ("step_median_ms", "step_median_ratio"),
         ("step_p95_ms", "step_p95_ratio"),
     ):
@@ -81,16 +90,23 @@ def per_scenario_table(runs: pd.DataFrame, skipped: Sequence[Skip] = ()) -> pd.D
     return table
 
 
+RATIO_SHIFTS: dict[str, float] = {
+    "error_ratio": ERROR_SHIFT,
+    "shared_cost_ratio": ERROR_SHIFT,
+    "step_median_ratio": TIME_SHIFT,
+    "step_p95_ratio": TIME_SHIFT,
+}
+"""Each per-scenario ratio the aggregate combines, with its shift."""
+
+
 def aggregate_table(per_scenario: pd.DataFrame, order: Sequence[str] | None = None) -> pd.DataFrame:
     """Per controller: success rate over its episodes and the shifted geometric means of
     its ratios to the best over scenarios (a scenario with no successful run counts with
     the worst ratio seen there; skipped scenarios do not count)."""
     rows = []
     scored = per_scenario[per_scenario["skipped"] == ""]
-    worst = {
-        column: scored.groupby("scenario")[column].max()
-        for column in ("error_ratio", "step_median_ratio", "step_p95_ratio")
-    }
+    ratios = [c for c in RATIO_SHIFTS if c in scored]
+    worst = {column: scored.groupby("scenario")[column].max() for column in ratios}
     names = list(order) if order is not None else list(dict.fromkeys(per_scenario["controller"]))
     for name in names:
         mine = scored[scored["controller"] == name]
@@ -106,11 +122,8 @@ def aggregate_table(per_scenario: pd.DataFrame, order: Sequence[str] | None = No
             "runs": runs,
             "success_rate": float(mine["successes"].sum()) / runs if runs else math.nan,
         }
-        for column, shift in (
-            ("error_ratio", ERROR_SHIFT),
-            ("step_median_ratio", TIME_SHIFT),
-            ("step_p95_ratio", TIME_SHIFT),
-        ):
+        for column in ratios:
+            shift = RATIO_SHIFTS[column]
             values = mine.set_index("scenario")[column]
             filled = values.fillna(worst[column].reindex(values.index))
             row[f"{column}_sgm"] = shifted_geometric_mean(filled.dropna().to_numpy(), shift)
