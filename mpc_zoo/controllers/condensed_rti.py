@@ -17,13 +17,9 @@ from __future__ import annotations
 import functools
 from typing import Any
 
-from mpc_zoo.cec import DEFAULT_PRESET, CECSettings
-from mpc_zoo.controllers.base import ControllerError, Status, StepResult
-from mpc_zoo.controllers.planning import StepTimes
+from mpc_zoo.controllers.compiled_rti import CompiledRTIController, CompiledStep
 from mpc_zoo.controllers.qp.backends.condensed_daqp import EXIT_FLAGS, CondensedDAQPBackend
-from mpc_zoo.controllers.qp.condensed_step import SETUP_FLAGS, CondensedStep, condensed_step
-from mpc_zoo.controllers.sqp import SQPController
-from mpc_zoo.model import FloatArray, Problem
+from mpc_zoo.controllers.qp.condensed_step import SETUP_FLAGS, condensed_step
 
 BACKEND = "condensed-daqp"
 
@@ -36,94 +32,20 @@ def _status(flag: int) -> str:
     return f"{BACKEND}: {text}"
 
 
-class CondensedRTIController(SQPController):
+class CondensedRTIController(CompiledRTIController):
     """RTI on the condensed QP (DAQP), each step one compiled call."""
 
     name = "rti-condensed-c"
+    backend = BACKEND
+    step_title = "the compiled condensed step"
 
-    def __init__(
-        self,
-        problem: Problem | None = None,
-        preset: str | CECSettings = DEFAULT_PRESET,
-        *,
-        qp_tol: float | None = None,
-        qp_max_iter: int | None = None,
-        **cec_overrides: Any,
-    ) -> None:
-        self._step: CondensedStep | None = None
-        self._stepped: int | None = None
-        """The step whose plan the compiled step holds (None: none, or the kept plan is
-        another, a fallback's)."""
-        super().__init__(
-            problem,
-            preset,
-            mode="rti",
-            backend=BACKEND,
-            qp_tol=qp_tol,
-            qp_max_iter=qp_max_iter,
-            fill="compiled",
-            **cec_overrides,
-        )
-
-    def _build(self) -> None:
-        self._stepped = None
-        super()._build()
+    def make_step(self) -> tuple[CompiledStep | None, str | None]:
         backend = self._backend
         assert isinstance(backend, CondensedDAQPBackend)
-        step, reason = condensed_step(self._compiled, backend, self.cec)
-        if step is None:
-            raise ControllerError(f"the compiled condensed step is not available: {reason}")
-        self._step = step
+        return condensed_step(self._compiled, backend, self.cec)
 
-    def on_reset(self) -> None:
-        super().on_reset()
-        self._stepped = None
-        if self._step is not None:
-            self._step.reset()
+    def solved(self, flag: int) -> bool:
+        return flag > 0
 
-    def compute(self, t: int, x: FloatArray) -> StepResult:
-        step = self._step
-        assert step is not None
-        plan = self._plan
-        horizon = self.settings.horizon
-        if plan is not None and plan.t == self._stepped and 0 <= t - plan.t < horizon:
-            # the compiled step still holds that plan: it shifts it itself
-            flag = step.step(t, x, t - plan.t)
-        else:
-            controls = self.planned_controls(t)
-            if controls is None:
-                controls = self.cec.feasible_guess(t, x).controls
-            flag = step.step(t, x, -1, controls)
-        status = _status(flag)
-        if flag <= 0:
-            self._stepped = None
-            return self.fall_back(
-                t,
-                x,
-                "QP failed",
-                StepTimes(build=step.build_time, solve=step.solve_time),
-                iterations=step.iterations,
-                solver_status=status,
-                info={"sqp_iterations": 1.0, "accepted_steps": 0.0},
-            )
-        states, controls = step.plan_states.copy(), step.plan_controls.copy()
-        self.keep_plan(t, states, controls)
-        self._stepped = t
-        # the spans as StepTimes.apply sets them, without the object: the Python left in
-        # this step is most of what the compiled call does not do
-        return StepResult(
-            control=controls[0].copy(),
-            status=Status.OK,
-            iterations=step.iterations,
-            plan_states=states,
-            plan_controls=controls,
-            solver_status=status,
-            build_time=step.build_time,
-            solve_time=step.solve_time,
-            info={
-                "sqp_iterations": 1.0,
-                "accepted_steps": 1.0,
-                "max_slack": step.max_slack,
-                "first_stage_slack": step.first_stage_slack,
-            },
-        )
+    def status_text(self, step: Any, flag: int) -> str:
+        return _status(flag)
