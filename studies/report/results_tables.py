@@ -212,6 +212,12 @@ SAFETY_COLUMNS: tuple[Column, ...] = (
         ("aligned_error_mean",),
         lambda r: _spread(r, "aligned_error_mean", "aligned_error_std"),
     ),
+    # shown only for a file made since the shared cost is recorded
+    Column(
+        "shared disc. cost",
+        ("shared_cost_mean",),
+        lambda r: _spread(r, "shared_cost_mean", "shared_cost_std"),
+    ),
 )
 
 
