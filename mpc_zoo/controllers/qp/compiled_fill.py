@@ -300,6 +300,27 @@ class CompiledFill:
         self._struct = f
         self._ref = ctypes.byref(f)
         self._rollout = CompiledRollout(library, T, self.dt)
+        self._step_terms: dict[int, tuple[Any, ...]] = {}
+        """:meth:`step_inputs`' bound terms by the problem's cached terms."""
+
+    def step_inputs(
+        self, t: int, x: FloatArray, shift: int, controls: FloatArray | None
+    ) -> tuple[Any, Any]:
+        """For a compiled step that runs this fill itself: ``x`` (and, with ``shift < 0``,
+        the ``controls`` to start from) written in, and pointers to step ``t``'s
+        reference headings and position terms. The problem caches its terms per phase,
+        so each phase's are made contiguous and bound once, and kept alive here."""
+        self.x0[:] = x
+        if shift < 0:
+            self.controls[:] = controls
+        terms = self.problem.reference_terms(t)
+        bound = self._step_terms.get(id(terms))
+        if bound is None:
+            heading = np.ascontiguousarray(terms.references[:, 2])
+            linear = np.ascontiguousarray(terms.position_linear)
+            bound = (terms, heading, linear, heading.ctypes.data_as(_D), linear.ctypes.data_as(_D))
+            self._step_terms[id(terms)] = bound
+        return bound[3], bound[4]
 
     def rollout(self, x: FloatArray, controls: FloatArray) -> FloatArray:
         """:meth:`CECProblem.rollout` in C (the same numbers) for ``controls`` (T, 2)."""

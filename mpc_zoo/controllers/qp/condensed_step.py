@@ -271,7 +271,6 @@ class CondensedStep:
         st.u_lower = _pointer(self._u_lower, _D, np.float64)
         st.u_upper = _pointer(self._u_upper, _D, np.float64)
         st.nominal = _pointer(fill.controls, _D, np.float64)
-        self._terms: dict[int, tuple[Any, ...]] = {}
         sizes = {
             "R": nx * (nu + 1),
             "H": nu * nu,
@@ -319,20 +318,8 @@ class CondensedStep:
         steps (``shift >= 0``) or about ``controls`` (``shift < 0``), warm-started from
         the last solve's active set when there is one; DAQP's exit flag (> 0 solved) or
         one of :data:`SETUP_FLAGS`."""
-        fill = self.fill
-        fill.x0[:] = x
-        if shift < 0:
-            fill.controls[:] = controls
-        terms = fill.problem.reference_terms(t)
-        bound = self._terms.get(id(terms))
-        if bound is None:
-            # the problem caches its terms per phase: each is bound once, kept alive here
-            heading = np.ascontiguousarray(terms.references[:, 2])
-            linear = np.ascontiguousarray(terms.position_linear)
-            bound = (terms, heading, linear, heading.ctypes.data_as(_D), linear.ctypes.data_as(_D))
-            self._terms[id(terms)] = bound
         st = self._struct
-        st.ref_heading, st.position_linear = bound[3], bound[4]
+        st.ref_heading, st.position_linear = self.fill.step_inputs(t, x, shift, controls)
         return int(self._lib.mpc_zoo_condensed_step(self._ref, shift))
 
     def reset(self) -> None:

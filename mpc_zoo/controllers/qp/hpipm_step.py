@@ -242,7 +242,6 @@ class HPIPMStep:
         st.plan_controls = _pointer(self.plan_controls, _D, np.float64)
         st.plan_states = _pointer(self.plan_states, _D, np.float64)
         self._keep += [*dims.values(), *maps.values(), *sources.values()]
-        self._terms: dict[int, tuple[Any, ...]] = {}
         self._struct = st
         self._ref = ctypes.byref(st)
         if library.mpc_zoo_hpipm_setup(self._ref) != 0:
@@ -253,20 +252,8 @@ class HPIPMStep:
         steps (``shift >= 0``) or about ``controls`` (``shift < 0``), HPIPM started from
         the last solution shifted by one stage (zero after :meth:`reset`); the status
         (0 solved, else HPIPM's, :data:`~mpc_zoo.controllers.qp.backends.hpipm.STATUSES`)."""
-        fill = self.fill
-        fill.x0[:] = x
-        if shift < 0:
-            fill.controls[:] = controls
-        terms = fill.problem.reference_terms(t)
-        bound = self._terms.get(id(terms))
-        if bound is None:
-            # the problem caches its terms per phase: each is bound once, kept alive here
-            heading = np.ascontiguousarray(terms.references[:, 2])
-            linear = np.ascontiguousarray(terms.position_linear)
-            bound = (terms, heading, linear, heading.ctypes.data_as(_D), linear.ctypes.data_as(_D))
-            self._terms[id(terms)] = bound
         st = self._struct
-        st.ref_heading, st.position_linear = bound[3], bound[4]
+        st.ref_heading, st.position_linear = self.fill.step_inputs(t, x, shift, controls)
         return int(self._lib.mpc_zoo_hpipm_step(self._ref, shift))
 
     def reset(self) -> None:
