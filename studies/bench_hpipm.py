@@ -21,7 +21,9 @@ The targets of each HPIPM row (set on the course problem): median step at most 0
 same-run ``rti-osqp qp_tol=1e-7``'s, the mean aligned error over the accuracy seeds no
 higher than the accuracy-matched row's by more than two of its standard errors, and
 (measured only where acados is installed) median step at most 0.3 x the same-run
-``peer-acados-rti``'s.
+``peer-acados-rti``'s. Beside that target it prints the row's median step against
+acados' own reported time per step (its linearisation, condensing and HPIPM): the rest of
+``peer-acados-rti``'s step is the exchange with the worker process acados runs in.
 
 Timings on a shared 2-core machine are noisy and inflated; compare controllers run in
 the same invocation.
@@ -151,12 +153,30 @@ def _row_target_lines(table: pd.DataFrame, name: str, acados: bool) -> list[str]
         if base == ACADOS:
             text += "; target median ratio " + _ratio_verdict(ratios["median"], ACADOS_RATIO_TARGET)
         lines.append(text)
+        if base == ACADOS:
+            lines += _acados_own_lines(table, name)
     if not acados:
         lines.append(
             f"target {name} median step <= {ACADOS_RATIO_TARGET:g} x same-run {ACADOS}: "
             f"not measured ({ACADOS} needs acados, not installed here)"
         )
     return lines
+
+
+def _acados_own_lines(table: pd.DataFrame, name: str) -> list[str]:
+    """How the HPIPM row's step compares with acados' own reported time per step (its
+    linearisation, condensing and HPIPM, without the exchange with its worker process,
+    which the step target includes); none where acados reported no time."""
+    own = float(table.loc[ACADOS, "solver_own_median"])
+    if not np.isfinite(own) or own <= 0:
+        return []
+    step = float(table.loc[name, "step_median"])
+    rest = float(table.loc[ACADOS, "step_median"]) - own
+    return [
+        f"{name} median step {step:.3f} ms is {step / own:.2f} x {ACADOS}'s own reported "
+        f"time per step ({own:.3f} ms); the other {rest:.3f} ms of its median step is the "
+        "exchange with its worker process and acados' Python interface"
+    ]
 
 
 def sqp_ratio_lines(table: pd.DataFrame) -> list[str]:

@@ -275,6 +275,21 @@ def test_the_benchmark_says_met_or_missed_and_refuses_bad_arguments(
     assert "not measured" in lines[2] and "acados" in lines[2]
     table.loc[NAME, "step_median"] = 0.7
     assert bench.step_target_lines(table, acados=False)[1].endswith("MISSED")
+    # with acados: the step target, then the row's step against acados' own time
+    table = pd.DataFrame(
+        {
+            "step_median": [0.3, 0.9, 1.0, 1.0],
+            "step_p95": [0.8, 2.0, 2.0, 2.0],
+            "solver_own_median": [np.nan, 0.2, 0.9, 0.6],
+        },
+        index=[NAME, "rti-osqp", matched, bench.ACADOS],
+    )
+    lines = bench.step_target_lines(table, acados=True)
+    assert lines[2].endswith("target median ratio 0.300 <= 0.3: met")
+    assert lines[3].startswith(f"{NAME} median step 0.300 ms is 0.50 x {bench.ACADOS}'s own")
+    assert "the other 0.400 ms of its median step is the exchange" in lines[3]
+    table.loc[bench.ACADOS, "solver_own_median"] = np.nan  # no time reported: no line
+    assert len(bench.step_target_lines(table, acados=True)) == 3
     errors = np.array([1.0, 3.0])
     assert bench.accuracy_line(errors + 0.5, errors, range(2)).endswith("met")
     assert bench.accuracy_line(errors - 5.0, errors, range(2)).endswith("met")
