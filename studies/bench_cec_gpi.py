@@ -3,10 +3,12 @@ value) against ``nlp-ipopt``, on common random numbers.
 
 Every row runs the same seeds (0 .. N-1, ``--seeds N``, default 100) in the scenario's
 noise mode with common random numbers, so the differences are paired. Per row it prints
-the mean aligned error with its standard error, the paired difference from
-``nlp-ipopt``'s with the standard error of the differences, the median / p95 / max of the
-step time in milliseconds over every step of every episode, the ratio of the median to
-``nlp-ipopt``'s in the same run, and the collision steps::
+the mean aligned error with its standard error and the paired difference from
+``nlp-ipopt``'s with the standard error of the differences; the same for the realised
+discounted cost under the shared weights (``shared_discounted_cost``, the objective the
+CEC rows and GPI minimise); the median / p95 / max of the step time in milliseconds over
+every step of every episode, the ratio of the median to ``nlp-ipopt``'s in the same run,
+and the collision steps::
 
     python -m studies.bench_cec_gpi
     python -m studies.bench_cec_gpi --seeds 20 --ablation
@@ -84,6 +86,7 @@ class Result:
     """A row's episodes: aligned error and collision steps per seed, every step's time."""
 
     errors: np.ndarray
+    shared_costs: np.ndarray
     collisions: np.ndarray
     step_ms: np.ndarray
     build_s: float
@@ -93,15 +96,17 @@ def run_row(row: Row, seeds: range, scen: Scenario) -> Result:
     """Every seed's episode of ``row`` on the scenario (one controller, reset per episode)."""
     controllers.register(CEC_GPI_SPEC, overwrite=True)
     controller = controllers.make(row.name, problem=scen.problem, **row.settings)
-    errors, collisions, steps = [], [], []
+    errors, costs, collisions, steps = [], [], [], []
     for seed in seeds:
         rollout = scen.episode(controller, seed)
         metrics = rollout.metrics()
         errors.append(float(metrics["aligned_error_trans"]))
+        costs.append(float(metrics["shared_discounted_cost"]))
         collisions.append(float(metrics["collision_steps"]))
         steps.append(rollout.to_frame()["step_time"].to_numpy() * 1e3)
     return Result(
         errors=np.array(errors),
+        shared_costs=np.array(costs),
         collisions=np.array(collisions),
         step_ms=np.concatenate(steps),
         build_s=float(controller.setup.setup_time),
@@ -119,23 +124,32 @@ def row_lines(results: dict[str, Result]) -> list[str]:
     width = max(len(label) for label in results)
     lines = [
         f"{'row':<{width}}  {'aligned error':>16}  {'diff vs ' + BASELINE:>18}  "
+        f"{'shared cost':>16}  {'diff vs ' + BASELINE:>18}  "
         f"{'median':>7} {'p95':>7} {'max':>7}  {'ratio':>5}  {'coll':>4}  {'build s':>7}"
     ]
     for label, result in results.items():
         stats = percentiles(result.step_ms)
         mean, se = float(result.errors.mean()), standard_error(result.errors)
-        if label == BASELINE:
-            diff_text = "-"
-        else:
-            diff = result.errors - base.errors
-            diff_text = f"{diff.mean():+.3f} ± {standard_error(diff):.3f}"
+        cost, cost_se = float(result.shared_costs.mean()), standard_error(result.shared_costs)
+        diff_text = _paired_text(result.errors, base.errors, label)
+        cost_diff_text = _paired_text(result.shared_costs, base.shared_costs, label)
         lines.append(
             f"{label:<{width}}  {mean:8.3f} ± {se:5.3f}  {diff_text:>18}  "
+            f"{cost:8.3f} ± {cost_se:5.3f}  {cost_diff_text:>18}  "
             f"{stats['median']:7.3f} {stats['p95']:7.3f} {stats['max']:7.3f}  "
             f"{stats['median'] / base_median:5.2f}  {int(result.collisions.sum()):4d}  "
             f"{result.build_s:7.1f}"
         )
     return lines
+
+
+def _paired_text(values: np.ndarray, base: np.ndarray, label: str) -> str:
+    """The paired difference from the baseline's with its standard error ("-" for the
+    baseline's own row)."""
+    if label == BASELINE:
+        return "-"
+    diff = values - base
+    return f"{diff.mean():+.3f} ± {standard_error(diff):.3f}"
 
 
 def target_lines(results: dict[str, Result]) -> list[str]:
@@ -152,6 +166,9 @@ def target_lines(results: dict[str, Result]) -> list[str]:
         f"target {CEC_GPI} median step <= {RATIO_TARGET:g} x same-run {BASELINE}: ratio "
         f"{ratio:.3f} {'<=' if ratio <= RATIO_TARGET else '>'} {RATIO_TARGET:g}: "
         + _verdict(ratio <= RATIO_TARGET),
+        f"the objective both minimise ({CEC_GPI}, no target): shared discounted cost, "
+        f"paired difference vs {BASELINE} "
+        + _paired_text(ours.shared_costs, base.shared_costs, CEC_GPI),
         f"collision steps: {CEC_GPI} {int(ours.collisions.sum())}, "
         f"{BASELINE} {int(base.collisions.sum())}",
     ]

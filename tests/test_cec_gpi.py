@@ -243,3 +243,29 @@ def test_the_row_is_registered_outside_the_catalog() -> None:
     spec = controllers.spec(CEC_GPI)
     assert spec.benchmark_only and spec.needs_periodic_reference
     assert CEC_GPI not in controllers.available()
+
+
+def test_the_benchmark_pairs_the_shared_cost_and_says_met_or_missed() -> None:
+    from studies import bench_cec_gpi as bench
+
+    def result(errors: list[float], costs: list[float], step: float) -> Any:
+        return bench.Result(
+            errors=np.array(errors),
+            shared_costs=np.array(costs),
+            collisions=np.zeros(len(errors)),
+            step_ms=np.full(4, step),
+            build_s=1.0,
+        )
+
+    results = {
+        bench.BASELINE: result([20.0, 22.0], [10.0, 12.0], 2.0),
+        bench.CEC_GPI: result([21.0, 23.5], [9.0, 11.5], 0.5),
+    }
+    rows = bench.row_lines(results)
+    assert "shared cost" in rows[0]
+    assert "-0.750 ± 0.250" in rows[2]  # the paired shared-cost difference
+    lines = bench.target_lines(results)
+    assert lines[0].startswith(f"target {bench.CEC_GPI} aligned error: paired difference")
+    assert lines[0].endswith("MISSED")  # +1.25 beyond one SE (0.25)
+    assert lines[1].endswith("met")  # ratio 0.25
+    assert "shared discounted cost" in lines[2] and lines[2].endswith("-0.750 ± 0.250")
