@@ -174,8 +174,8 @@ def _acados_own_lines(table: pd.DataFrame, name: str) -> list[str]:
     rest = float(table.loc[ACADOS, "step_median"]) - own
     return [
         f"{name} median step {step:.3f} ms is {step / own:.2f} x {ACADOS}'s own reported "
-        f"time per step ({own:.3f} ms); the other {rest:.3f} ms of its median step is the "
-        "exchange with its worker process and acados' Python interface"
+        f"time per step ({own:.3f} ms); the other {rest:.3f} ms of {ACADOS}'s median step is "
+        "the exchange with its worker process and acados' Python interface"
     ]
 
 

@@ -287,7 +287,7 @@ def test_the_benchmark_says_met_or_missed_and_refuses_bad_arguments(
     lines = bench.step_target_lines(table, acados=True)
     assert lines[2].endswith("target median ratio 0.300 <= 0.3: met")
     assert lines[3].startswith(f"{NAME} median step 0.300 ms is 0.50 x {bench.ACADOS}'s own")
-    assert "the other 0.400 ms of its median step is the exchange" in lines[3]
+    assert f"the other 0.400 ms of {bench.ACADOS}'s median step is the exchange" in lines[3]
     table.loc[bench.ACADOS, "solver_own_median"] = np.nan  # no time reported: no line
     assert len(bench.step_target_lines(table, acados=True)) == 3
     errors = np.array([1.0, 3.0])
