@@ -102,14 +102,22 @@ def run_table(
     return pd.DataFrame(rows).set_index("controller")
 
 
-def print_episode_table(table: pd.DataFrame, scenario: Scenario, seed: int) -> None:
-    """The scenario line, then the table of one timed episode per row."""
+def print_episode_table(
+    table: pd.DataFrame, scenario: Scenario, seed: int, repeats: int = 1
+) -> None:
+    """The scenario line, then the table of ``repeats`` timed episodes per row."""
     print(
         f"scenario {scenario.name}: {scenario.problem.n_steps} steps, noise "
         f"{scenario.noise_for('crn')}, plant noise scale {scenario.noise_scale:g}"
         + course_note(scenario)
     )
-    print(f"time per step in ms over one episode (seed {seed}); total_s = sum of steps")
+    if repeats == 1:
+        print(f"time per step in ms over one episode (seed {seed}); total_s = sum of steps")
+    else:
+        print(
+            f"time per step in ms over {repeats} episodes per row (seed {seed}), run "
+            "round-robin over the rows; total_s = sum of an episode's steps"
+        )
     with pd.option_context("display.width", 250, "display.max_columns", 40):
         print(table.to_string(float_format=lambda v: f"{v:.3f}"))
 

@@ -1,7 +1,9 @@
 """Time per control step of RTI on HPIPM (Riccati interior point, CasADi's conic plugin).
 
-One full episode (240 steps, seed 10, common random numbers) of ``rti-hpipm`` (the QP in
-its stage form on HPIPM, :mod:`mpc_zoo.controllers.qp.backends.hpipm`), of
+Full episodes (240 steps, seed 10, common random numbers; ``--repeats`` of each, default
+3, run round-robin over the rows so that the machine's slow spells fall on every row
+alike) of ``rti-hpipm`` (the QP in its stage form on HPIPM,
+:mod:`mpc_zoo.controllers.qp.backends.hpipm`), of
 ``rti-hpipm-c`` (the same QPs and settings on HPIPM's own C API, the whole step one
 compiled call, :mod:`mpc_zoo.controllers.qp.hpipm_step`; listed unavailable with the
 reason where it cannot be built), of ``rti-osqp`` and of ``rti-osqp`` at ``qp_tol=1e-7``
@@ -13,7 +15,7 @@ own reported time, the rest of the step (Python) and the QP iterations. The trac
 error of each HPIPM row is compared with the accuracy-matched row's on seeds 0-19::
 
     python -m studies.bench_hpipm
-    python -m studies.bench_hpipm --seed 3 --accuracy-seeds 10
+    python -m studies.bench_hpipm --seed 3 --accuracy-seeds 10 --repeats 5
     python -m studies.bench_hpipm --scenario obstacles-none   # or a TOML file
     python -m studies.bench_hpipm --sqp      # full SQP too: sqp-hpipm, sqp-osqp, sqp-clarabel
 
@@ -49,7 +51,6 @@ from studies.bench_common import (
     outcome_columns,
     print_episode_table,
     print_lines,
-    run_table,
     scenario_or_exit,
     standard_error,
     timing_columns,
@@ -98,17 +99,31 @@ def make(run: Run, scen: Scenario) -> controllers.Controller:
     return controllers.make(name, problem=scen.problem, **settings)
 
 
-def bench(run: Run, seed: int, scen: Scenario) -> dict[str, float | str]:
-    """One episode of ``run``; per-step timing percentiles in milliseconds."""
-    rollout = scen.episode(make(run, scen), seed)
-    frame = rollout.to_frame()
-    row: dict[str, float | str] = {"controller": label_of(run), **timing_columns(frame)}
-    iterations = frame["iterations"].to_numpy(dtype=float)
-    row["qp_iter_median"] = float(np.median(iterations))
-    row["qp_iter_max"] = float(np.max(iterations))
-    row.update(outcome_columns(rollout))
-    row["total_s"] = float(frame["step_time"].sum())
-    return row
+def bench_rows(runs: list[Run], seed: int, scen: Scenario, repeats: int) -> pd.DataFrame:
+    """``repeats`` timed episodes of every run, round-robin (each run's controller built
+    once, reset per episode), so that the machine's slow spells fall on every row alike;
+    a row per run, its timings over the steps of all of its episodes (milliseconds;
+    ``total_s`` per episode), its iterations and its last episode's outcome."""
+    built = {run: make(run, scen) for run in runs}
+    frames: dict[Run, list[pd.DataFrame]] = {run: [] for run in runs}
+    outcomes: dict[Run, dict[str, float]] = {}
+    for repeat in range(repeats):
+        for run in runs:
+            rollout = scen.episode(built[run], seed)
+            frames[run].append(rollout.to_frame())
+            outcomes[run] = outcome_columns(rollout)
+            print(f"  [{repeat + 1}/{repeats}] {label_of(run)}: done", file=sys.stderr, flush=True)
+    rows = []
+    for run in runs:
+        frame = pd.concat(frames[run], ignore_index=True)
+        row: dict[str, float | str] = {"controller": label_of(run), **timing_columns(frame)}
+        iterations = frame["iterations"].to_numpy(dtype=float)
+        row["qp_iter_median"] = float(np.median(iterations))
+        row["qp_iter_max"] = float(np.max(iterations))
+        row.update(outcomes[run])
+        row["total_s"] = float(frame["step_time"].sum()) / repeats
+        rows.append(row)
+    return pd.DataFrame(rows).set_index("controller")
 
 
 def aligned_errors(run: Run, seeds: range, scen: Scenario) -> np.ndarray:
@@ -219,7 +234,14 @@ def _own(name: str) -> Run:
 
 def build_parser() -> StudyArgumentParser:
     parser = bench_parser("studies.bench_hpipm", __doc__)
-    parser.add_argument("--seed", type=int, default=10, help="the timed episode's seed")
+    parser.add_argument("--seed", type=int, default=10, help="the timed episodes' seed")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        metavar="R",
+        help="timed episodes per row, round-robin over the rows (default 3)",
+    )
     parser.add_argument(
         "--accuracy-seeds",
         type=int,
@@ -245,6 +267,8 @@ def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[
         parser.error(f"--seed must be >= 0, got {args.seed}")
     if args.accuracy_seeds < 0:
         parser.error(f"--accuracy-seeds must be >= 0, got {args.accuracy_seeds}")
+    if args.repeats < 1:
+        parser.error(f"--repeats must be >= 1, got {args.repeats}")
     runs: list[Run] = [(HPIPM, None)]
     if HPIPM_C in controllers.available(include_benchmark=True):
         runs.append((HPIPM_C, None))
@@ -263,7 +287,7 @@ def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[
 
 def print_report(table: pd.DataFrame, scen: Scenario, args: argparse.Namespace) -> None:
     """The scenario line, the table, the step targets and the accuracy target."""
-    print_episode_table(table, scen, args.seed)
+    print_episode_table(table, scen, args.seed, args.repeats)
     print_lines(step_target_lines(table, acados=ACADOS in table.index))
     print_lines(sqp_ratio_lines(table))
     if args.accuracy_seeds:
@@ -279,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     runs = planned_runs(args, parser)
     scen = scenario_or_exit(parser, args.scenario)
-    table = run_table(runs, lambda run: bench(run, args.seed, scen), label_of)
+    table = bench_rows(runs, args.seed, scen, args.repeats)
     print_report(table, scen, args)
     return 0
 

@@ -299,3 +299,25 @@ def test_the_benchmark_says_met_or_missed_and_refuses_bad_arguments(
     assert excinfo.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--accuracy-seeds must be >= 0" in err[0]
+
+
+def test_the_benchmark_times_its_rows_round_robin(capsys: pytest.CaptureFixture[str]) -> None:
+    from studies import bench_hpipm as bench
+    from studies.bench_common import load_scenario, print_episode_table
+
+    scen = load_scenario("course")
+    runs = [("rti-osqp", None), ("rti-osqp", 1e-5)]
+    table = bench.bench_rows(runs, seed=0, scen=scen, repeats=2)
+    assert list(table.index) == ["rti-osqp", "rti-osqp qp_tol=1e-05"]
+    progress = capsys.readouterr().err.splitlines()
+    # every row once per round, round after round
+    assert [line.split()[0] for line in progress] == ["[1/2]", "[1/2]", "[2/2]", "[2/2]"]
+    single = scen.episode(bench.make(runs[0], scen), 0).metrics()
+    assert table.loc["rti-osqp", "aligned_err"] == pytest.approx(single["aligned_error_trans"])
+    assert (table["total_s"] > 0).all() and (table["step_median"] > 0).all()
+    print_episode_table(table, scen, 0, repeats=2)
+    assert "over 2 episodes per row (seed 0), run round-robin" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as excinfo:
+        bench.main(["--repeats", "0"])
+    assert excinfo.value.code == 2
+    assert "--repeats must be >= 1" in capsys.readouterr().err
