@@ -102,6 +102,51 @@ def run_table(
     return pd.DataFrame(rows).set_index("controller")
 
 
+def round_robin_table(
+    runs: Sequence[Run],
+    build: Callable[[Run], Any],
+    episode: Callable[[Any], Rollout],
+    label: Callable[[Run], str],
+    repeats: int,
+) -> pd.DataFrame:
+    """``repeats`` timed episodes of every run, round-robin: each run's controller built
+    once (``build``), then every round one episode of each (``episode``: a rollout of that
+    controller, which it resets), so that the machine's slow spells fall on every row
+    alike (progress on stderr). A row per run (:func:`step_row`) over the steps of all of
+    its episodes."""
+    built = {run: build(run) for run in runs}
+    frames: dict[Run, list[pd.DataFrame]] = {run: [] for run in runs}
+    last: dict[Run, Rollout] = {}
+    for repeat in range(repeats):
+        for run in runs:
+            rollout = episode(built[run])
+            frames[run].append(rollout.to_frame())
+            last[run] = rollout
+            print(f"  [{repeat + 1}/{repeats}] {label(run)}: done", file=sys.stderr, flush=True)
+    rows = [
+        step_row(label(run), pd.concat(frames[run], ignore_index=True), last[run], repeats)
+        for run in runs
+    ]
+    return pd.DataFrame(rows).set_index("controller")
+
+
+def step_row(
+    label: str, frame: pd.DataFrame, rollout: Rollout, repeats: int = 1
+) -> dict[str, float | str]:
+    """One row of a timing table: the per-step timings of ``frame`` (the steps of
+    ``repeats`` episodes, :func:`timing_columns`), its QP iterations' median, mean and
+    max, the outcome of ``rollout`` (its last episode; the episodes replay one seed) and
+    ``total_s``, the sum of an episode's steps (the mean over the episodes)."""
+    row: dict[str, float | str] = {"controller": label, **timing_columns(frame)}
+    iterations = frame["iterations"].to_numpy(dtype=float)
+    row["qp_iter_median"] = float(np.median(iterations))
+    row["qp_iter_mean"] = float(np.mean(iterations))
+    row["qp_iter_max"] = float(np.max(iterations))
+    row.update(outcome_columns(rollout))
+    row["total_s"] = float(frame["step_time"].sum()) / repeats
+    return row
+
+
 def print_episode_table(
     table: pd.DataFrame, scenario: Scenario, seed: int, repeats: int = 1
 ) -> None:

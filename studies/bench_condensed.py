@@ -1,15 +1,17 @@
 """Time per control step of RTI on the condensed QP (DAQP, warm-started active set).
 
-One full episode (240 steps, seed 10, common random numbers) of ``rti-condensed-daqp``
-(the states eliminated, DAQP warm-started from the last active set shifted by one stage),
-of ``rti-condensed-daqp-c`` (the same step in one compiled call; listed unavailable with
-the reason where it cannot be built), of the numpy row warm-started from the unshifted
-active set (``warm=keep``) and cold (``warm=cold``), and of ``rti-osqp`` and ``rti-daqp``
-(DAQP on the sparse QP) as same-run baselines. Per step it reports the median / p95 /
-max of the whole step as the controller interface measured it (``step``), of the build
-(the fill, the condensing and DAQP's data update: ``build``) and of the solver call
-(``solve``), in milliseconds, the solver's own reported time, the rest of the step
-(Python) and the QP iterations. The tracking error is compared with ``rti-daqp``'s on seeds 0-19::
+Full episodes (240 steps, seed 10, common random numbers; ``--repeats`` of each, default
+3, run round-robin over the rows so that the machine's slow spells fall on every row
+alike) of ``rti-condensed-daqp`` (the states eliminated, DAQP warm-started from the last
+active set shifted by one stage), of ``rti-condensed-daqp-c`` (the same step in one
+compiled call; listed unavailable with the reason where it cannot be built), of the numpy
+row warm-started from the unshifted active set (``warm=keep``) and cold (``warm=cold``),
+and of ``rti-osqp`` and ``rti-daqp`` (DAQP on the sparse QP) as same-run baselines. Per
+step it reports the median / p95 / max of the whole step as the controller interface
+measured it (``step``), of the build (the fill, the condensing and DAQP's data update:
+``build``) and of the solver call (``solve``), in milliseconds, the solver's own reported
+time, the rest of the step (Python) and the QP iterations. The tracking error is
+compared with ``rti-daqp``'s on seeds 0-19::
 
     python -m studies.bench_condensed
     python -m studies.bench_condensed --seed 3 --accuracy-seeds 10
@@ -41,13 +43,11 @@ from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
     bench_parser,
     controllers_or_exit,
-    outcome_columns,
     print_episode_table,
     print_lines,
-    run_table,
+    round_robin_table,
     scenario_or_exit,
     standard_error,
-    timing_columns,
 )
 from studies.cli import StudyArgumentParser, add_scenario_argument
 
@@ -84,20 +84,6 @@ def make(run: Run, scen: Scenario) -> controllers.Controller:
     if warm is not None:
         controller._backend.warm_start_mode = warm  # type: ignore[attr-defined]
     return controller
-
-
-def bench(run: Run, seed: int, scen: Scenario) -> dict[str, float | str]:
-    """One episode of ``run``; per-step timing percentiles in milliseconds."""
-    rollout = scen.episode(make(run, scen), seed)
-    frame = rollout.to_frame()
-    row: dict[str, float | str] = {"controller": label_of(run), **timing_columns(frame)}
-    iterations = frame["iterations"].to_numpy(dtype=float)
-    row["qp_iter_median"] = float(np.median(iterations))
-    row["qp_iter_mean"] = float(np.mean(iterations))
-    row["qp_iter_max"] = float(np.max(iterations))
-    row.update(outcome_columns(rollout))
-    row["total_s"] = float(frame["step_time"].sum())
-    return row
 
 
 def aligned_errors(name: str, seeds: range, scen: Scenario) -> np.ndarray:
@@ -174,7 +160,14 @@ def accuracy_line(
 
 def build_parser() -> StudyArgumentParser:
     parser = bench_parser("studies.bench_condensed", __doc__)
-    parser.add_argument("--seed", type=int, default=10, help="the timed episode's seed")
+    parser.add_argument("--seed", type=int, default=10, help="the timed episodes' seed")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        metavar="R",
+        help="timed episodes per row, round-robin over the rows (default 3)",
+    )
     parser.add_argument(
         "--accuracy-seeds",
         type=int,
@@ -199,6 +192,8 @@ def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[
         parser.error(f"--seed must be >= 0, got {args.seed}")
     if args.accuracy_seeds < 0:
         parser.error(f"--accuracy-seeds must be >= 0, got {args.accuracy_seeds}")
+    if args.repeats < 1:
+        parser.error(f"--repeats must be >= 1, got {args.repeats}")
     runs: list[Run] = [(CONDENSED, None)]
     if COMPILED in controllers.available(include_benchmark=True):
         runs.append((COMPILED, None))
@@ -212,7 +207,7 @@ def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[
 
 def print_report(table: pd.DataFrame, scen: Scenario, args: argparse.Namespace) -> None:
     """The scenario line, the table, the step targets and the accuracy target."""
-    print_episode_table(table, scen, args.seed)
+    print_episode_table(table, scen, args.seed, args.repeats)
     print_lines(step_target_lines(table))
     if args.accuracy_seeds:
         seeds = range(args.accuracy_seeds)
@@ -227,7 +222,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     runs = planned_runs(args, parser)
     scen = scenario_or_exit(parser, args.scenario)
-    table = run_table(runs, lambda run: bench(run, args.seed, scen), label_of)
+    table = round_robin_table(
+        runs,
+        lambda run: make(run, scen),
+        lambda c: scen.episode(c, args.seed),
+        label_of,
+        args.repeats,
+    )
     print_report(table, scen, args)
     return 0
 

@@ -48,12 +48,11 @@ from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
     bench_parser,
     controllers_or_exit,
-    outcome_columns,
     print_episode_table,
     print_lines,
+    round_robin_table,
     scenario_or_exit,
     standard_error,
-    timing_columns,
 )
 from studies.cli import StudyArgumentParser, add_scenario_argument
 
@@ -100,30 +99,11 @@ def make(run: Run, scen: Scenario) -> controllers.Controller:
 
 
 def bench_rows(runs: list[Run], seed: int, scen: Scenario, repeats: int) -> pd.DataFrame:
-    """``repeats`` timed episodes of every run, round-robin (each run's controller built
-    once, reset per episode), so that the machine's slow spells fall on every row alike;
-    a row per run, its timings over the steps of all of its episodes (milliseconds;
-    ``total_s`` per episode), its iterations and its last episode's outcome."""
-    built = {run: make(run, scen) for run in runs}
-    frames: dict[Run, list[pd.DataFrame]] = {run: [] for run in runs}
-    outcomes: dict[Run, dict[str, float]] = {}
-    for repeat in range(repeats):
-        for run in runs:
-            rollout = scen.episode(built[run], seed)
-            frames[run].append(rollout.to_frame())
-            outcomes[run] = outcome_columns(rollout)
-            print(f"  [{repeat + 1}/{repeats}] {label_of(run)}: done", file=sys.stderr, flush=True)
-    rows = []
-    for run in runs:
-        frame = pd.concat(frames[run], ignore_index=True)
-        row: dict[str, float | str] = {"controller": label_of(run), **timing_columns(frame)}
-        iterations = frame["iterations"].to_numpy(dtype=float)
-        row["qp_iter_median"] = float(np.median(iterations))
-        row["qp_iter_max"] = float(np.max(iterations))
-        row.update(outcomes[run])
-        row["total_s"] = float(frame["step_time"].sum()) / repeats
-        rows.append(row)
-    return pd.DataFrame(rows).set_index("controller")
+    """``repeats`` timed episodes of every run on seed ``seed``, round-robin
+    (:func:`studies.bench_common.round_robin_table`): a row per run."""
+    return round_robin_table(
+        runs, lambda run: make(run, scen), lambda c: scen.episode(c, seed), label_of, repeats
+    )
 
 
 def aligned_errors(run: Run, seeds: range, scen: Scenario) -> np.ndarray:

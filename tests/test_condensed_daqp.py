@@ -265,6 +265,10 @@ def test_the_benchmark_says_met_or_missed_and_refuses_bad_arguments(
     assert excinfo.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--accuracy-seeds must be >= 0" in err[0]
+    with pytest.raises(SystemExit) as excinfo:
+        bench.main(["--repeats", "0"])
+    assert excinfo.value.code == 2
+    assert "--repeats must be >= 1" in capsys.readouterr().err
 
 
 def test_the_benchmark_registers_its_row_before_checking_it() -> None:
