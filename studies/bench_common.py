@@ -7,6 +7,7 @@ Each check refuses a bad argument as the study CLIs do, in one line with exit 2
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 from collections.abc import Callable, Iterable, Sequence
@@ -102,24 +103,46 @@ def run_table(
     return pd.DataFrame(rows).set_index("controller")
 
 
+def add_round_robin_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--seed`` and ``--repeats`` of a benchmark that times its rows with
+    :func:`round_robin_table` (checked by :func:`check_round_robin_arguments`)."""
+    parser.add_argument("--seed", type=int, default=10, help="the timed episodes' seed")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        metavar="R",
+        help="timed episodes per row, round-robin over the rows (default 3)",
+    )
+
+
+def check_round_robin_arguments(parser: StudyArgumentParser, args: argparse.Namespace) -> None:
+    """A one-line error and exit 2 for a negative ``--seed`` or a ``--repeats`` below 1."""
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    if args.repeats < 1:
+        parser.error(f"--repeats must be >= 1, got {args.repeats}")
+
+
 def round_robin_table(
     runs: Sequence[Run],
     build: Callable[[Run], Any],
-    episode: Callable[[Any], Rollout],
+    scenario: Scenario,
+    seed: int,
     label: Callable[[Run], str],
     repeats: int,
 ) -> pd.DataFrame:
-    """``repeats`` timed episodes of every run, round-robin: each run's controller built
-    once (``build``), then every round one episode of each (``episode``: a rollout of that
-    controller, which it resets), so that the machine's slow spells fall on every row
-    alike (progress on stderr). A row per run (:func:`step_row`) over the steps of all of
-    its episodes."""
+    """``repeats`` timed episodes of every run on the scenario's episode ``seed``,
+    round-robin: each run's controller built once (``build``), then every round one
+    episode of each (the controller reset by the episode), so that the machine's slow
+    spells fall on every row alike (progress on stderr). A row per run
+    (:func:`step_row`) over the steps of all of its episodes."""
     built = {run: build(run) for run in runs}
     frames: dict[Run, list[pd.DataFrame]] = {run: [] for run in runs}
     last: dict[Run, Rollout] = {}
     for repeat in range(repeats):
         for run in runs:
-            rollout = episode(built[run])
+            rollout = scenario.episode(built[run], seed)
             frames[run].append(rollout.to_frame())
             last[run] = rollout
             print(f"  [{repeat + 1}/{repeats}] {label(run)}: done", file=sys.stderr, flush=True)

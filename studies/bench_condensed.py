@@ -41,7 +41,9 @@ from mpc_zoo.controllers.provisional import CONDENSED_SPEC as PROVISIONAL_CONDEN
 from mpc_zoo.controllers.qp.condensed_step import toolchain_problem
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
+    add_round_robin_arguments,
     bench_parser,
+    check_round_robin_arguments,
     controllers_or_exit,
     print_episode_table,
     print_lines,
@@ -160,14 +162,7 @@ def accuracy_line(
 
 def build_parser() -> StudyArgumentParser:
     parser = bench_parser("studies.bench_condensed", __doc__)
-    parser.add_argument("--seed", type=int, default=10, help="the timed episodes' seed")
-    parser.add_argument(
-        "--repeats",
-        type=int,
-        default=3,
-        metavar="R",
-        help="timed episodes per row, round-robin over the rows (default 3)",
-    )
+    add_round_robin_arguments(parser)
     parser.add_argument(
         "--accuracy-seeds",
         type=int,
@@ -188,12 +183,9 @@ def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[
     """The timed episodes; a one-line error and exit 2 for a bad argument first."""
     _register()
     controllers_or_exit(parser, [CONDENSED, *BASELINES])
-    if args.seed < 0:
-        parser.error(f"--seed must be >= 0, got {args.seed}")
+    check_round_robin_arguments(parser, args)
     if args.accuracy_seeds < 0:
         parser.error(f"--accuracy-seeds must be >= 0, got {args.accuracy_seeds}")
-    if args.repeats < 1:
-        parser.error(f"--repeats must be >= 1, got {args.repeats}")
     runs: list[Run] = [(CONDENSED, None)]
     if COMPILED in controllers.available(include_benchmark=True):
         runs.append((COMPILED, None))
@@ -223,11 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     runs = planned_runs(args, parser)
     scen = scenario_or_exit(parser, args.scenario)
     table = round_robin_table(
-        runs,
-        lambda run: make(run, scen),
-        lambda c: scen.episode(c, args.seed),
-        label_of,
-        args.repeats,
+        runs, lambda run: make(run, scen), scen, args.seed, label_of, args.repeats
     )
     print_report(table, scen, args)
     return 0

@@ -46,7 +46,9 @@ from mpc_zoo.controllers.provisional import HPIPM_SPEC as PROVISIONAL_HPIPM
 from mpc_zoo.controllers.qp.hpipm_step import toolchain_problem
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
+    add_round_robin_arguments,
     bench_parser,
+    check_round_robin_arguments,
     controllers_or_exit,
     print_episode_table,
     print_lines,
@@ -96,14 +98,6 @@ def make(run: Run, scen: Scenario) -> controllers.Controller:
         controllers.register(spec, overwrite=True)
     settings: dict[str, Any] = {} if tol is None else {"qp_tol": tol}
     return controllers.make(name, problem=scen.problem, **settings)
-
-
-def bench_rows(runs: list[Run], seed: int, scen: Scenario, repeats: int) -> pd.DataFrame:
-    """``repeats`` timed episodes of every run on seed ``seed``, round-robin
-    (:func:`studies.bench_common.round_robin_table`): a row per run."""
-    return round_robin_table(
-        runs, lambda run: make(run, scen), lambda c: scen.episode(c, seed), label_of, repeats
-    )
 
 
 def aligned_errors(run: Run, seeds: range, scen: Scenario) -> np.ndarray:
@@ -214,14 +208,7 @@ def _own(name: str) -> Run:
 
 def build_parser() -> StudyArgumentParser:
     parser = bench_parser("studies.bench_hpipm", __doc__)
-    parser.add_argument("--seed", type=int, default=10, help="the timed episodes' seed")
-    parser.add_argument(
-        "--repeats",
-        type=int,
-        default=3,
-        metavar="R",
-        help="timed episodes per row, round-robin over the rows (default 3)",
-    )
+    add_round_robin_arguments(parser)
     parser.add_argument(
         "--accuracy-seeds",
         type=int,
@@ -243,12 +230,9 @@ def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[
     controllers.register(HPIPM_SPEC, overwrite=True)
     controllers.register(HPIPM_C_SPEC, overwrite=True)
     controllers_or_exit(parser, [HPIPM, OSQP])
-    if args.seed < 0:
-        parser.error(f"--seed must be >= 0, got {args.seed}")
+    check_round_robin_arguments(parser, args)
     if args.accuracy_seeds < 0:
         parser.error(f"--accuracy-seeds must be >= 0, got {args.accuracy_seeds}")
-    if args.repeats < 1:
-        parser.error(f"--repeats must be >= 1, got {args.repeats}")
     runs: list[Run] = [(HPIPM, None)]
     if HPIPM_C in controllers.available(include_benchmark=True):
         runs.append((HPIPM_C, None))
@@ -283,7 +267,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     runs = planned_runs(args, parser)
     scen = scenario_or_exit(parser, args.scenario)
-    table = bench_rows(runs, args.seed, scen, args.repeats)
+    table = round_robin_table(
+        runs, lambda run: make(run, scen), scen, args.seed, label_of, args.repeats
+    )
     print_report(table, scen, args)
     return 0
 

@@ -303,11 +303,11 @@ def test_the_benchmark_says_met_or_missed_and_refuses_bad_arguments(
 
 def test_the_benchmark_times_its_rows_round_robin(capsys: pytest.CaptureFixture[str]) -> None:
     from studies import bench_hpipm as bench
-    from studies.bench_common import load_scenario, print_episode_table
+    from studies.bench_common import load_scenario, print_episode_table, round_robin_table
 
     scen = load_scenario("course")
     runs = [("rti-osqp", None), ("rti-osqp", 1e-5)]
-    table = bench.bench_rows(runs, seed=0, scen=scen, repeats=2)
+    table = round_robin_table(runs, lambda run: bench.make(run, scen), scen, 0, bench.label_of, 2)
     assert list(table.index) == ["rti-osqp", "rti-osqp qp_tol=1e-05"]
     progress = capsys.readouterr().err.splitlines()
     # every row once per round, round after round
