@@ -36,8 +36,6 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers.provisional import CONDENSED_C_SPEC
-from mpc_zoo.controllers.provisional import CONDENSED_SPEC as PROVISIONAL_CONDENSED
 from mpc_zoo.controllers.qp.condensed_step import toolchain_problem
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
@@ -53,12 +51,10 @@ from studies.bench_common import (
 )
 from studies.cli import StudyArgumentParser, add_scenario_argument
 
-CONDENSED_SPEC = PROVISIONAL_CONDENSED
-"""The condensed row, a provisional one (:mod:`mpc_zoo.controllers.provisional`):
-registered by this benchmark and its tests only."""
-CONDENSED = CONDENSED_SPEC.name
-COMPILED = CONDENSED_C_SPEC.name
-"""The same row with its whole step one compiled call (provisional too)."""
+CONDENSED = "rti-condensed-daqp"
+"""The condensed row (DAQP from numpy)."""
+COMPILED = "rti-condensed-daqp-c"
+"""The same row with its whole step one compiled call."""
 BASELINES: tuple[str, ...] = ("rti-osqp", "rti-daqp")
 WARM_VARIANTS: tuple[str, ...] = ("keep", "cold")
 """The warm starts run beside the registered one (the active set shifted by one stage)."""
@@ -81,7 +77,6 @@ def make(run: Run, scen: Scenario) -> controllers.Controller:
     """The controller of ``run`` on the scenario's problem. The warm start is the
     backend's own setting, which the controller does not expose: it is set on its backend."""
     name, warm = run
-    _register()
     controller = controllers.make(name, problem=scen.problem)
     if warm is not None:
         controller._backend.warm_start_mode = warm  # type: ignore[attr-defined]
@@ -101,11 +96,6 @@ def _verdict(value: float, limit: float, unit: str = " ms") -> str:
     return f"{value:.3f}{unit} {'<=' if met else '>'} {limit:g}{unit}: " + (
         "met" if met else "MISSED"
     )
-
-
-def _register() -> None:
-    for spec in (CONDENSED_SPEC, CONDENSED_C_SPEC):
-        controllers.register(spec, overwrite=True)
 
 
 def step_target_lines(table: pd.DataFrame) -> list[str]:
@@ -181,7 +171,6 @@ def build_parser() -> StudyArgumentParser:
 
 def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[Run]:
     """The timed episodes; a one-line error and exit 2 for a bad argument first."""
-    _register()
     controllers_or_exit(parser, [CONDENSED, *BASELINES])
     check_round_robin_arguments(parser, args)
     if args.accuracy_seeds < 0:

@@ -70,8 +70,18 @@ TRICKS: dict[str, dict[str, Any]] = {
 }
 
 
+OWN_BENCHMARK: tuple[str, ...] = ("ltv-cvxpygen",)
+"""The LTV rows timed by a benchmark of their own (``studies.bench_cvxpygen``), left out
+of this one's default."""
+
+
 def ltv_backends() -> list[str]:
-    return [name for name in controllers.available() if name.startswith("ltv-")]
+    """The installed cvxpy LTV rows this benchmark times by default."""
+    return [
+        name
+        for name in controllers.available()
+        if name.startswith("ltv-") and name not in OWN_BENCHMARK
+    ]
 
 
 def _ms(values: np.ndarray) -> dict[str, float]:

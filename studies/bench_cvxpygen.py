@@ -40,7 +40,6 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers.provisional import LTV_CVXPYGEN_SPEC
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
     bench_parser,
@@ -54,7 +53,7 @@ from studies.bench_common import (
 )
 from studies.cli import StudyArgumentParser, add_scenario_argument
 
-LTV_CVXPYGEN = LTV_CVXPYGEN_SPEC.name
+LTV_CVXPYGEN = "ltv-cvxpygen"
 OSQP = "ltv-osqp"
 RATIO_TARGET = 0.3
 """ltv-cvxpygen's median step at most this times the same-run ltv-osqp's."""
@@ -64,17 +63,14 @@ its standard errors."""
 _SETUP_SCRIPT = """
 import json, sys
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers.provisional import LTV_CVXPYGEN_SPEC
 from mpc_zoo.scenarios import load_scenario
-controllers.register(LTV_CVXPYGEN_SPEC, overwrite=True)
-ctrl = controllers.make(LTV_CVXPYGEN_SPEC.name, problem=load_scenario(sys.argv[1]).problem)
+ctrl = controllers.make("ltv-cvxpygen", problem=load_scenario(sys.argv[1]).problem)
 print(json.dumps(ctrl.setup.as_row()))
 """
 
 
 def make(name: str, scen: Scenario) -> controllers.Controller:
     """The controller ``name`` on the scenario's problem."""
-    controllers.register(LTV_CVXPYGEN_SPEC, overwrite=True)
     return controllers.make(name, problem=scen.problem)
 
 
@@ -246,7 +242,6 @@ def build_parser() -> StudyArgumentParser:
 
 def check_arguments(args: argparse.Namespace, parser: StudyArgumentParser) -> Scenario:
     """The scenario; a one-line error and exit 2 for a bad argument, before any run."""
-    controllers.register(LTV_CVXPYGEN_SPEC, overwrite=True)
     controllers_or_exit(parser, [LTV_CVXPYGEN, OSQP])
     if args.seed < 0:
         parser.error(f"--seed must be >= 0, got {args.seed}")

@@ -28,7 +28,6 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers.provisional import FATROP_C_SPEC
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
     bench_parser,
@@ -40,9 +39,8 @@ from studies.bench_common import (
 from studies.cli import StudyArgumentParser, add_scenario_argument
 
 BASELINE = "nlp-fatrop"
-GENERATED = FATROP_C_SPEC.name
-"""The generated row, a provisional one (:mod:`mpc_zoo.controllers.provisional`):
-registered by this benchmark and its tests only."""
+GENERATED = "nlp-fatrop-c"
+"""The generated row (FATROP's nlpsol generated to C)."""
 RATIO_TARGET = 1.0
 """nlp-fatrop-c's median step below this times the same-run nlp-fatrop's."""
 Episode = tuple[pd.DataFrame, np.ndarray, dict[str, float]]
@@ -51,7 +49,6 @@ Episode = tuple[pd.DataFrame, np.ndarray, dict[str, float]]
 def episode(name: str, seed: int, scen: Scenario) -> Episode:
     """One episode of ``name`` built fresh on the scenario: its step table, its controls
     and its set-up and outcome figures."""
-    controllers.register(FATROP_C_SPEC, overwrite=True)
     ctrl = controllers.make(name, problem=scen.problem)
     rollout = scen.episode(ctrl, seed)
     metrics = rollout.metrics()
@@ -111,7 +108,6 @@ def check_arguments(args: argparse.Namespace, parser: StudyArgumentParser) -> Sc
         parser.error(f"--repeats must be at least 1, got {args.repeats}")
     if args.seed < 0:
         parser.error(f"--seed must be >= 0, got {args.seed}")
-    controllers.register(FATROP_C_SPEC, overwrite=True)
     controllers_or_exit(parser, [BASELINE, GENERATED])
     return scenario_or_exit(parser, args.scenario)
 

@@ -41,8 +41,6 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
-from mpc_zoo.controllers.provisional import HPIPM_C_SPEC, SQP_HPIPM_SPEC
-from mpc_zoo.controllers.provisional import HPIPM_SPEC as PROVISIONAL_HPIPM
 from mpc_zoo.controllers.qp.hpipm_step import toolchain_problem
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
@@ -58,12 +56,10 @@ from studies.bench_common import (
 )
 from studies.cli import StudyArgumentParser, add_scenario_argument
 
-HPIPM_SPEC = PROVISIONAL_HPIPM
-HPIPM = HPIPM_SPEC.name
-"""The HPIPM row, a provisional one (:mod:`mpc_zoo.controllers.provisional`): registered
-by this benchmark and its tests only."""
-HPIPM_C = HPIPM_C_SPEC.name
-"""The same QPs on HPIPM's C API, the whole step one compiled call (provisional too)."""
+HPIPM = "rti-hpipm"
+"""The HPIPM row (CasADi's conic plugin)."""
+HPIPM_C = "rti-hpipm-c"
+"""The same QPs on HPIPM's C API, the whole step one compiled call."""
 HPIPM_ROWS: tuple[str, ...] = (HPIPM, HPIPM_C)
 """The rows the targets are printed for, each where it was timed."""
 OSQP = "rti-osqp"
@@ -80,7 +76,7 @@ row's."""
 Run = tuple[str, float | None]
 """A controller's name and the QP tolerance it is given (None: its own)."""
 MATCHED: Run = (OSQP, MATCHED_TOL)
-SQP_HPIPM = SQP_HPIPM_SPEC.name
+SQP_HPIPM = "sqp-hpipm"
 SQP_BASELINES: tuple[str, ...] = ("sqp-osqp", "sqp-clarabel")
 """The same-run rows ``--sqp`` compares sqp-hpipm with (no target: full SQP is no real-time
 row)."""
@@ -94,8 +90,6 @@ def label_of(run: Run) -> str:
 def make(run: Run, scen: Scenario) -> controllers.Controller:
     """The controller of ``run`` on the scenario's problem."""
     name, tol = run
-    for spec in (HPIPM_SPEC, HPIPM_C_SPEC, SQP_HPIPM_SPEC):
-        controllers.register(spec, overwrite=True)
     settings: dict[str, Any] = {} if tol is None else {"qp_tol": tol}
     return controllers.make(name, problem=scen.problem, **settings)
 
@@ -227,8 +221,6 @@ def build_parser() -> StudyArgumentParser:
 
 def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[Run]:
     """The timed episodes; a one-line error and exit 2 for a bad argument first."""
-    controllers.register(HPIPM_SPEC, overwrite=True)
-    controllers.register(HPIPM_C_SPEC, overwrite=True)
     controllers_or_exit(parser, [HPIPM, OSQP])
     check_round_robin_arguments(parser, args)
     if args.accuracy_seeds < 0:
@@ -243,7 +235,6 @@ def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[
     if ACADOS in controllers.available():
         runs.append((ACADOS, None))
     if args.sqp:
-        controllers.register(SQP_HPIPM_SPEC, overwrite=True)
         controllers_or_exit(parser, [SQP_HPIPM, *SQP_BASELINES])
         runs += [(name, None) for name in (SQP_HPIPM, *SQP_BASELINES)]
     return runs

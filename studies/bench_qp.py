@@ -63,9 +63,26 @@ Run = tuple[str, dict[str, Any]]
 """A controller's name and the settings it is built with for one episode."""
 
 
+OWN_BENCHMARK: tuple[str, ...] = (
+    "rti-hpipm",
+    "rti-hpipm-c",
+    "sqp-hpipm",
+    "rti-condensed-daqp",
+    "rti-condensed-daqp-c",
+)
+"""The family's stage-structured and condensed rows, timed by their own benchmarks
+(``studies.bench_hpipm``, ``studies.bench_condensed``) against the rows their targets
+name; left out of this one's default (still timed when named)."""
+
+
 def sqp_family() -> list[str]:
-    """Every installed controller of the successive-linearisation family."""
-    return [n for n in controllers.available(include_benchmark=True) if spec(n).family == "sqp"]
+    """Every installed controller of the successive-linearisation family but those
+    :data:`OWN_BENCHMARK` times."""
+    return [
+        n
+        for n in controllers.available(include_benchmark=True)
+        if spec(n).family == "sqp" and n not in OWN_BENCHMARK
+    ]
 
 
 def bench(

@@ -7,14 +7,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers.base import Status
-from mpc_zoo.controllers.provisional import CONDENSED_SPEC
 from mpc_zoo.controllers.qp.backends import installed_backends
 from mpc_zoo.controllers.qp.backends.condensed_daqp import CondensedDAQPBackend
 from mpc_zoo.controllers.qp.condense import Condenser, cec_layout
@@ -25,7 +23,7 @@ from mpc_zoo.simulate import simulate
 
 pytest.importorskip("daqp")
 
-NAME = CONDENSED_SPEC.name
+NAME = "rti-condensed-daqp"
 # Fixed states of the course (step, state): the start, free space, beside obstacle b,
 # next to obstacle a inside its margin while the reference runs through it, and inside
 # obstacle a's margin heading into it.
@@ -70,19 +68,11 @@ def _dense_P(ctrl: SQPController, data: QPData, floor: float) -> np.ndarray:
     return P
 
 
-@pytest.fixture(scope="module", autouse=True)
-def registered() -> Iterator[None]:
-    """The row as its benchmark registers it (it is not in the catalog yet)."""
-    controllers.register(CONDENSED_SPEC, overwrite=True)
-    yield
-    # left registered, as tests/conftest.py registers every provisional row for every test
-
-
 def test_the_registered_row_and_the_condensed_size(condensed: SQPController) -> None:
     assert "condensed-daqp" in installed_backends()
     assert NAME in controllers.registered(include_benchmark=True)
-    assert NAME not in controllers.registered(include_benchmark=False)
-    assert controllers.spec(NAME).benchmark_only
+    assert NAME in controllers.registered(include_benchmark=False)  # a catalog row
+    assert not controllers.spec(NAME).benchmark_only
     backend = condensed._backend
     assert isinstance(backend, CondensedDAQPBackend)
     assert condensed.qp_tol == CondensedDAQPBackend.default_tol["rti"]
@@ -269,17 +259,3 @@ def test_the_benchmark_says_met_or_missed_and_refuses_bad_arguments(
         bench.main(["--repeats", "0"])
     assert excinfo.value.code == 2
     assert "--repeats must be >= 1" in capsys.readouterr().err
-
-
-def test_the_benchmark_registers_its_row_before_checking_it() -> None:
-    """``python -m studies.bench_condensed`` names a row the catalog does not hold: it
-    registers it before its argument checks, not only when it builds the controller."""
-    from studies import bench_condensed
-
-    controllers.unregister(NAME)
-    try:
-        parser = bench_condensed.build_parser()
-        runs = bench_condensed.planned_runs(parser.parse_args([]), parser)
-        assert runs[0] == (NAME, None)
-    finally:
-        controllers.register(CONDENSED_SPEC, overwrite=True)

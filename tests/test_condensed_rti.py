@@ -19,7 +19,6 @@ import pytest
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers import ccompile
 from mpc_zoo.controllers.base import Status
-from mpc_zoo.controllers.provisional import CONDENSED_C_SPEC, CONDENSED_SPEC
 from mpc_zoo.controllers.qp import condensed_step
 from mpc_zoo.model import Problem
 from mpc_zoo.simulate import simulate
@@ -28,7 +27,7 @@ pytest.importorskip("daqp")
 _MISSING = condensed_step.toolchain_problem()
 pytestmark = pytest.mark.skipif(_MISSING is not None, reason=f"compiled step: {_MISSING}")
 
-NAME = CONDENSED_C_SPEC.name
+NAME = "rti-condensed-daqp-c"
 STATES = {
     "course-start": (0, (1.5, 0.0, math.pi / 2.0)),
     "free-space": (70, (-0.537, 1.15, 7.587)),
@@ -85,7 +84,7 @@ def test_it_solves_the_qp_the_numpy_path_solves(compiled: Any, case: str) -> Non
 def test_a_closed_loop_follows_rti_condensed_daqp(problem: Problem, seed: int) -> None:
     steps = 40
     expected = simulate(
-        controllers.make(CONDENSED_SPEC.name, problem=problem), seed=seed, n_steps=steps
+        controllers.make("rti-condensed-daqp", problem=problem), seed=seed, n_steps=steps
     )
     got = simulate(controllers.make(NAME, problem=problem), seed=seed, n_steps=steps)
     assert all(r.status == Status.OK for r in got.results)
@@ -152,8 +151,6 @@ def test_without_a_toolchain_the_row_is_unavailable_with_the_reason(
     assert condensed_step.toolchain_problem() == "no C compiler (set $CC, or install gcc or clang)"
     code = (
         "import mpc_zoo.controllers as c\n"
-        "from mpc_zoo.controllers.provisional import register_provisional\n"
-        f"register_provisional(['{NAME}'])\n"
         f"print('{NAME}' in c.available(include_benchmark=True))\n"
         "try:\n"
         f"    c.make('{NAME}')\n"
@@ -170,7 +167,9 @@ def test_without_a_toolchain_the_row_is_unavailable_with_the_reason(
     assert "unavailable: no C compiler" in lines[1]
 
 
-@pytest.mark.parametrize("tolerance", ["DATA_RTOL", "OBJECTIVE_RTOL", "VIOLATION_TOL"])
+@pytest.mark.parametrize(
+    "tolerance", ["DATA_RTOL", "OBJECTIVE_RTOL", "PRIMAL_TOL", "VIOLATION_TOL"]
+)
 def test_a_disagreeing_step_is_not_used(
     problem: Problem, monkeypatch: pytest.MonkeyPatch, tolerance: str
 ) -> None:
@@ -180,3 +179,20 @@ def test_a_disagreeing_step_is_not_used(
     monkeypatch.setattr(condensed_step, tolerance, -1.0)
     with pytest.raises(ControllerError, match="differ from the numpy path"):
         CondensedRTIController(problem)
+
+
+def test_two_exact_solutions_of_a_near_linear_slack_qp_agree_to_daqps_tolerance() -> None:
+    """On the big centre obstacle the slacks' weights sum to thousands and their quadratic
+    weight is the regularisation: two exact solutions of one sample QP differ by 9e-4 in
+    its objective, which DAQP's primal tolerance times those weights covers. The step is
+    built there, and follows the numpy row's closed loop."""
+    from mpc_zoo.controllers.condensed_rti import CondensedRTIController
+    from mpc_zoo.scenarios import load_scenario
+
+    scenario = load_scenario("obstacles-big-centre")
+    compiled = CondensedRTIController(scenario.problem)
+    numpy_row = controllers.make("rti-condensed-daqp", problem=scenario.problem)
+    ours = scenario.episode(compiled, 0).metrics()
+    theirs = scenario.episode(numpy_row, 0).metrics()
+    assert ours["n_failed"] == ours["n_fallback"] == 0
+    assert ours["aligned_error_trans"] == pytest.approx(theirs["aligned_error_trans"], rel=1e-6)

@@ -29,11 +29,10 @@ from mpc_zoo.controllers.ccompile import CompileError, library_path  # noqa: E40
 from mpc_zoo.controllers.nlp.controller import NLPController  # noqa: E402
 from mpc_zoo.controllers.nlp.fatrop_generated import GeneratedFatropController  # noqa: E402
 from mpc_zoo.controllers.nlp.options import NLPOptions  # noqa: E402
-from mpc_zoo.controllers.provisional import FATROP_C_SPEC  # noqa: E402
 from mpc_zoo.model import Problem  # noqa: E402
 from mpc_zoo.simulate import simulate  # noqa: E402
 
-NAME = FATROP_C_SPEC.name
+NAME = "nlp-fatrop-c"
 # Fixed states of the course (step, state), as tests/test_hpipm.py has them.
 STATES = {
     "course-start": (0, (1.5, 0.0, math.pi / 2.0)),
@@ -58,14 +57,6 @@ def problem() -> Problem:
     return Problem()
 
 
-@pytest.fixture(scope="module", autouse=True)
-def registered() -> Iterator[None]:
-    """The row as its benchmark registers it (it is not in the catalog yet); left
-    registered, as tests/conftest.py registers every provisional row for every test."""
-    controllers.register(FATROP_C_SPEC, overwrite=True)
-    yield
-
-
 @pytest.fixture(scope="module")
 def generated(cache: Path, problem: Problem) -> GeneratedFatropController:
     """The controller, its solver generated and compiled into the module's cache (once)."""
@@ -78,7 +69,7 @@ def test_the_registered_row_and_its_build(
     generated: GeneratedFatropController, cache: Path
 ) -> None:
     assert NAME in controllers.registered(include_benchmark=True)
-    assert NAME not in controllers.registered(include_benchmark=False)
+    assert NAME in controllers.registered(include_benchmark=False)  # a catalog row
     assert generated.name == generated.registry_name == NAME
     assert generated.options == NLPOptions(solver="fatrop", jit=True)
     assert generated.setup.compiled and generated.setup.compile_time > 0
@@ -216,8 +207,6 @@ def test_without_a_toolchain_the_row_is_unavailable_with_the_reason(
     # in a fresh interpreter without a compiler on the PATH: listed, not available
     code = (
         "import mpc_zoo.controllers as c\n"
-        "from mpc_zoo.controllers.provisional import register_provisional\n"
-        "register_provisional(['nlp-fatrop-c'])\n"
         "print('nlp-fatrop-c' in c.available(include_benchmark=True))\n"
         "try:\n"
         "    c.make('nlp-fatrop-c')\n"

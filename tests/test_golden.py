@@ -41,6 +41,7 @@ from tests.golden.closed_loop import (
     COUNT_COLUMNS,
     FLOAT_COLUMNS,
     KEY,
+    ONE_KIND_CATALOG_ROWS,
     PENDING_RECORD,
     PROXY_EXCEPTIONS,
     PROXY_FACTOR,
@@ -112,7 +113,12 @@ def test_a_row_is_recorded_across_kinds_or_on_one_kind_not_both(
     # a row in some machine kinds' records but not all has neither rule
     anywhere = set.union(*(set(r.index.get_level_values("controller")) for r in records.values()))
     assert anywhere == _cross_kind_rows(records)
-    assert set(SINGLE_KIND_ROWS) <= set(PROVISIONAL)
+    assert set(SINGLE_KIND_ROWS) == set(PROVISIONAL) - set(PENDING_RECORD) | set(
+        ONE_KIND_CATALOG_ROWS
+    )
+    # the catalog's one-kind rows are catalog rows, default ones
+    assert not set(ONE_KIND_CATALOG_ROWS) & set(PROVISIONAL)
+    assert set(ONE_KIND_CATALOG_ROWS) <= set(controllers.registered(include_benchmark=False))
 
 
 def test_the_rows_pending_their_record_are_provisional_rows() -> None:

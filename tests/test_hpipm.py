@@ -10,7 +10,6 @@ import math
 import subprocess
 import sys
 import textwrap
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -21,7 +20,6 @@ if not casadi.has_conic("hpipm"):
 
 import mpc_zoo.controllers as controllers  # noqa: E402
 from mpc_zoo.controllers.base import Status  # noqa: E402
-from mpc_zoo.controllers.provisional import HPIPM_SPEC  # noqa: E402
 from mpc_zoo.controllers.qp.backends import hpipm, installed_backends  # noqa: E402
 from mpc_zoo.controllers.qp.backends.hpipm import HPIPMBackend  # noqa: E402
 from mpc_zoo.controllers.qp.stages import stage_form  # noqa: E402
@@ -30,7 +28,7 @@ from mpc_zoo.controllers.sqp import SQPController  # noqa: E402
 from mpc_zoo.model import Problem  # noqa: E402
 from mpc_zoo.simulate import simulate  # noqa: E402
 
-NAME = HPIPM_SPEC.name
+NAME = "rti-hpipm"
 # Fixed states of the course (step, state), as tests/test_condensed_daqp.py has them.
 STATES = {
     "course-start": (0, (1.5, 0.0, math.pi / 2.0)),
@@ -59,14 +57,6 @@ def ours(problem: Problem) -> SQPController:
     return SQPController(problem, backend="hpipm")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def registered() -> Iterator[None]:
-    """The row as its benchmark registers it (it is not in the catalog yet)."""
-    controllers.register(HPIPM_SPEC, overwrite=True)
-    yield
-    # left registered, as tests/conftest.py registers every provisional row for every test
-
-
 def _data(ctrl: SQPController, case: str) -> QPData:
     t, x = STATES[case]
     nominal = ctrl.cec.feasible_guess(t, np.array(x))
@@ -79,7 +69,7 @@ def _data(ctrl: SQPController, case: str) -> QPData:
 def test_the_registered_row_and_the_stage_form(ours: SQPController) -> None:
     assert "hpipm" in installed_backends()
     assert NAME in controllers.registered(include_benchmark=True)
-    assert NAME not in controllers.registered(include_benchmark=False)
+    assert NAME in controllers.registered(include_benchmark=False)  # a catalog row
     assert ours.qp_tol == HPIPMBackend.default_tol["rti"]
     assert ours.setup.compiled_fill is True
     form = ours._backend.form

@@ -19,7 +19,6 @@ import pytest
 import mpc_zoo.controllers as controllers
 from mpc_zoo.controllers import ccompile
 from mpc_zoo.controllers.base import ControllerError, Status
-from mpc_zoo.controllers.provisional import HPIPM_C_SPEC, HPIPM_SPEC
 from mpc_zoo.controllers.qp import hpipm_layout, hpipm_step
 from mpc_zoo.model import Problem
 from mpc_zoo.simulate import simulate
@@ -28,7 +27,7 @@ pytest.importorskip("casadi")
 _MISSING = hpipm_step.toolchain_problem()
 pytestmark = pytest.mark.skipif(_MISSING is not None, reason=f"compiled step: {_MISSING}")
 
-NAME = HPIPM_C_SPEC.name
+NAME = "rti-hpipm-c"
 STATES = {
     "course-start": (0, (1.5, 0.0, math.pi / 2.0)),
     "free-space": (70, (-0.537, 1.15, 7.587)),
@@ -87,7 +86,7 @@ def test_it_solves_the_qp_the_plugin_solves(compiled: Any, case: str) -> None:
 @pytest.mark.parametrize("seed", [0, 10])
 def test_a_closed_loop_follows_rti_hpipm(problem: Problem, seed: int) -> None:
     steps = 40
-    plugin = controllers.make(HPIPM_SPEC.name, problem=problem)
+    plugin = controllers.make("rti-hpipm", problem=problem)
     expected = simulate(plugin, seed=seed, n_steps=steps)
     got = simulate(controllers.make(NAME, problem=problem), seed=seed, n_steps=steps)
     assert all(r.status == Status.OK for r in got.results)
@@ -148,7 +147,7 @@ def test_a_stalled_solve_is_retried_then_falls_back(problem: Problem) -> None:
     from mpc_zoo.controllers.hpipm_rti import HPIPMRTIController
 
     ctrl = HPIPMRTIController(problem, qp_max_iter=1)
-    plugin = controllers.make(HPIPM_SPEC.name, problem=problem, qp_max_iter=1)
+    plugin = controllers.make("rti-hpipm", problem=problem, qp_max_iter=1)
     x0 = problem.x0_array
     got, expected = ctrl.step(0, x0), plugin.step(0, x0)
     assert got.status == expected.status == Status.FAILED
@@ -165,8 +164,6 @@ def test_without_a_toolchain_the_row_is_unavailable_with_the_reason(
     assert hpipm_step.toolchain_problem() == "no C compiler (set $CC, or install gcc or clang)"
     code = (
         "import mpc_zoo.controllers as c\n"
-        "from mpc_zoo.controllers.provisional import register_provisional\n"
-        f"register_provisional(['{NAME}'])\n"
         f"print('{NAME}' in c.available(include_benchmark=True))\n"
         "try:\n"
         f"    c.make('{NAME}')\n"

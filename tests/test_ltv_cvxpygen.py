@@ -26,14 +26,13 @@ from mpc_zoo.controllers.base import Status
 from mpc_zoo.controllers.ccompile import CompileError
 from mpc_zoo.controllers.ltv import LTVController, codegen, generated
 from mpc_zoo.controllers.ltv.cvxpygen import CvxpygenOptions, LTVCvxpygenController
-from mpc_zoo.controllers.provisional import LTV_CVXPYGEN_SPEC
 from mpc_zoo.model import Problem
 from mpc_zoo.simulate import simulate
 
 if codegen.toolchain_problem() is not None:
     pytest.skip(f"cannot build here: {codegen.toolchain_problem()}", allow_module_level=True)
 
-NAME = LTV_CVXPYGEN_SPEC.name
+NAME = "ltv-cvxpygen"
 GATE = "mpc_zoo.controllers.ltv.cvxpygen_gate"
 # Fixed states of the course (step, state), as tests/test_hpipm.py has them.
 STATES = {
@@ -62,14 +61,6 @@ def problem() -> Problem:
 def built(cache: Path, problem: Problem) -> LTVCvxpygenController:
     """The one generated and compiled solver of this module (the course problem)."""
     return LTVCvxpygenController(problem)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def registered() -> Iterator[None]:
-    """The row as its benchmark registers it (it is not in the catalog)."""
-    controllers.register(LTV_CVXPYGEN_SPEC, overwrite=True)
-    yield
-    # left registered, as tests/conftest.py registers every provisional row for every test
 
 
 def test_the_first_build_generates_into_the_cache(
@@ -188,7 +179,7 @@ def test_without_cmake_it_is_unavailable_with_the_reason(
 ) -> None:
     monkeypatch.setattr(codegen, "find_cmake", lambda: None)
     monkeypatch.delitem(sys.modules, GATE, raising=False)
-    controllers.register(LTV_CVXPYGEN_SPEC, overwrite=True)  # forgets what was available
+    controllers.register(controllers.spec(NAME), overwrite=True)  # forgets what was available
     try:
         assert NAME not in controllers.available(include_benchmark=True)
         with pytest.raises(controllers.ControllerNotAvailable, match="no cmake"):
@@ -197,7 +188,7 @@ def test_without_cmake_it_is_unavailable_with_the_reason(
             LTVCvxpygenController(problem)
     finally:
         monkeypatch.undo()
-        controllers.register(LTV_CVXPYGEN_SPEC, overwrite=True)
+        controllers.register(controllers.spec(NAME), overwrite=True)
     assert NAME in controllers.available(include_benchmark=True)
 
 

@@ -37,7 +37,7 @@ def test_registered_for_the_tests_and_pinned_by_the_golden_records_unless_pendin
 
 
 def test_an_unknown_name_is_refused_with_the_known_ones() -> None:
-    with pytest.raises(ValueError, match=r"unknown provisional rows.*rti-hpipm"):
+    with pytest.raises(ValueError, match=r"unknown provisional rows.*gpi-continuous"):
         register_provisional(["rti-nothing"])
 
 

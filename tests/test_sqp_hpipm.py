@@ -1,4 +1,4 @@
-"""sqp-hpipm: full SQP on HPIPM (the hpipm backend in SQP mode): the provisional row, its
+"""sqp-hpipm: full SQP on HPIPM (the hpipm backend in SQP mode): the row, its
 converged solution equal to tight SQP on Clarabel and OSQP from fixed states, the warm
 start changing the iterations and not the solution, and the robust-mode retry of a QP
 that stalls at HPIPM's iteration cap (a stall of its own: a clear status, never a NaN)."""
@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -18,14 +17,13 @@ if not casadi.has_conic("hpipm"):
 
 import mpc_zoo.controllers as controllers  # noqa: E402
 from mpc_zoo.controllers.base import Status  # noqa: E402
-from mpc_zoo.controllers.provisional import SQP_HPIPM_SPEC  # noqa: E402
 from mpc_zoo.controllers.qp.backends.hpipm import RETRY_MODE, HPIPMBackend  # noqa: E402
 from mpc_zoo.controllers.qp.structure import QPData, QPResult  # noqa: E402
 from mpc_zoo.controllers.sqp import SQPController  # noqa: E402
 from mpc_zoo.model import FloatArray, Problem  # noqa: E402
 from mpc_zoo.simulate import simulate  # noqa: E402
 
-NAME = SQP_HPIPM_SPEC.name
+NAME = "sqp-hpipm"
 # Fixed states of the course (step, state), as tests/test_hpipm.py has them.
 STATES = {
     "course-start": (0, (1.5, 0.0, math.pi / 2.0)),
@@ -47,14 +45,6 @@ def problem() -> Problem:
     return Problem()
 
 
-@pytest.fixture(scope="module", autouse=True)
-def registered() -> Iterator[None]:
-    """The row as its benchmark registers it (it is not in the catalog yet); left
-    registered, as tests/conftest.py registers every provisional row for every test."""
-    controllers.register(SQP_HPIPM_SPEC, overwrite=True)
-    yield
-
-
 @pytest.fixture(scope="module")
 def tight(problem: Problem) -> dict[str, SQPController]:
     return {
@@ -65,7 +55,7 @@ def tight(problem: Problem) -> dict[str, SQPController]:
 
 def test_the_registered_row(problem: Problem) -> None:
     assert NAME in controllers.registered(include_benchmark=True)
-    assert NAME not in controllers.registered(include_benchmark=False)
+    assert NAME in controllers.registered(include_benchmark=False)  # a catalog row
     ctrl = controllers.make(NAME, problem=problem)
     assert isinstance(ctrl, SQPController)
     assert ctrl.options.mode == "sqp" and ctrl.options.backend == "hpipm"

@@ -41,6 +41,13 @@ LOOKS: dict[str, Look] = {
     "peer-dompc": Look("#da467d", ">", filled=False),
     "peer-acados-rti": Look("#ae8b0c", "p", filled=False),
     "peer-acados-sqp": Look("#01889f", "h", filled=False),
+    "nlp-fatrop-c": Look("#0db8f1", "X", filled=False),
+    "rti-hpipm": Look("#005555", "8", filled=False),
+    "rti-hpipm-c": Look("#17e82a", "1", filled=True),
+    "sqp-hpipm": Look("#544e54", "H", filled=False),
+    "rti-condensed-daqp": Look("#ed0dd9", "d", filled=False),
+    "rti-condensed-daqp-c": Look("#91817d", "+", filled=True),
+    "ltv-cvxpygen": Look("#789687", "x", filled=True),
 }
 """Each built-in controller's colour and marker in every figure."""
 GPI_TEST_SETTINGS: dict[str, object] = {"preset": "tiny", "cache": False, "progress": False}
@@ -88,6 +95,17 @@ def register_builtin() -> None:
             settings={"solver": "ipopt", "rebuild_each_step": True},
             install_hint="pip install casadi",
             benchmark_only=True,
+        ),
+        ControllerSpec(
+            name="nlp-fatrop-c",
+            factory="mpc_zoo.controllers.nlp.fatrop_gate:GeneratedFatropController",
+            description="CEC as nlp-fatrop's full NLP, FATROP's nlpsol generated to C by "
+            "CasADi and compiled once per problem into the cache",
+            family=Family.NLP,
+            look=LOOKS["nlp-fatrop-c"],
+            requires=("casadi",),
+            install_hint="pip install casadi, with a C compiler (the casadi wheel ships FATROP's "
+            "header and libraries)",
         ),
         # -- CEC by successive linearisation (mpc_zoo.controllers.sqp) ------------------
         ControllerSpec(
@@ -154,6 +172,66 @@ def register_builtin() -> None:
                 ("scs", "scs"),
             )
         ),
+        # The stage-structured and condensed QP rows: HPIPM (Riccati) on the QP's stage
+        # form and DAQP on the condensed QP, each also as one compiled step.
+        ControllerSpec(
+            name="rti-hpipm",
+            factory="mpc_zoo.controllers.sqp:SQPController",
+            description="real-time iteration: the QP in its stage form on HPIPM (Riccati-based "
+            "interior point, through CasADi's conic plugin)",
+            family=Family.SQP,
+            look=LOOKS["rti-hpipm"],
+            requires=("casadi",),
+            settings={"mode": "rti", "backend": "hpipm"},
+            install_hint="pip install 'casadi>=3.6' (its wheels ship the hpipm plugin)",
+        ),
+        ControllerSpec(
+            name="rti-hpipm-c",
+            factory="mpc_zoo.controllers.hpipm_rti_gate:HPIPMRTIController",
+            description="real-time iteration: rti-hpipm's stage-form QP and settings on "
+            "HPIPM's own C API (its objects created once), the whole step (fill, stage data, "
+            "solve, rollout) one compiled call",
+            family=Family.SQP,
+            look=LOOKS["rti-hpipm-c"],
+            requires=("casadi",),
+            install_hint="pip install 'casadi>=3.6', with a C compiler (the casadi wheel "
+            "ships HPIPM's and BLASFEO's headers and libraries)",
+        ),
+        ControllerSpec(
+            name="sqp-hpipm",
+            factory="mpc_zoo.controllers.sqp:SQPController",
+            description="full SQP to convergence (L1-merit line search), the QPs in their stage "
+            "form on HPIPM (CasADi's conic plugin), warm-started across iterations and steps",
+            family=Family.SQP,
+            look=LOOKS["sqp-hpipm"],
+            requires=("casadi",),
+            settings={"mode": "sqp", "backend": "hpipm"},
+            install_hint="pip install 'casadi>=3.6' (its wheels ship the hpipm plugin)",
+        ),
+        ControllerSpec(
+            name="rti-condensed-daqp",
+            factory="mpc_zoo.controllers.sqp:SQPController",
+            description="real-time iteration: the QP condensed (states eliminated) to a dense "
+            "QP in the controls and slacks, DAQP warm-started from the last active set shifted "
+            "by one stage",
+            family=Family.SQP,
+            look=LOOKS["rti-condensed-daqp"],
+            requires=("daqp",),
+            settings={"mode": "rti", "backend": "condensed-daqp"},
+            install_hint="pip install daqp",
+        ),
+        ControllerSpec(
+            name="rti-condensed-daqp-c",
+            factory="mpc_zoo.controllers.condensed_rti_gate:CondensedRTIController",
+            description="real-time iteration on the condensed QP (DAQP warm-started from the last "
+            "active set shifted by one stage), the whole step (fill, condensing, solve, rollout) "
+            "one compiled call",
+            family=Family.SQP,
+            look=LOOKS["rti-condensed-daqp-c"],
+            requires=("casadi", "daqp"),
+            install_hint="pip install casadi daqp, with a C compiler (the casadi wheel ships "
+            "DAQP's header and library)",
+        ),
         # -- CEC as cvxpy LTV-MPC (mpc_zoo.controllers.ltv) -----------------------------
         ControllerSpec(
             name="ltv-osqp",
@@ -196,6 +274,17 @@ def register_builtin() -> None:
             requires=("cvxpy", "ecos"),
             settings={"solver": "ECOS"},
             install_hint="pip install cvxpy ecos",
+        ),
+        ControllerSpec(
+            name="ltv-cvxpygen",
+            factory="mpc_zoo.controllers.ltv.cvxpygen_gate:LTVCvxpygenController",
+            description="CEC as ltv-osqp's cvxpy LTV-MPC QP, generated to C by cvxpygen (OSQP, "
+            "ltv-osqp's settings), compiled once per problem into the cache",
+            family=Family.LTV,
+            look=LOOKS["ltv-cvxpygen"],
+            requires=("cvxpy", "osqp", "cvxpygen"),
+            settings={"solver": "OSQP"},
+            install_hint='pip install -e ".[codegen]", with a C and a C++ compiler and cmake',
         ),
         # -- GPI on the discretised MDP (mpc_zoo.controllers.gpi) -----------------------
         ControllerSpec(

@@ -166,18 +166,24 @@ def benchmark_entries() -> list[Entry]:
     """The controllers the benchmark scripts time by default, and the GPI presets whose
     MDP ``bench_gpi`` builds."""
     from mpc_zoo.controllers.provisional import PROVISIONAL
-    from studies import bench_nlp
+    from studies import bench_cvxpy, bench_nlp, bench_qp
 
-    # bench_qp: the sqp family, benchmark-only entries included; the provisional rows
-    # are registered only on request (their own benchmarks time them), so a process
-    # that registered them, such as the test session, still describes the same table
+    # bench_qp: the sqp family, benchmark-only entries included, but the rows timed by
+    # benchmarks of their own; the provisional rows are registered only on request, so a
+    # process that registered them, such as the test session, describes the same table
     names = [
         n
         for n in controllers.registered()
-        if controllers.spec(n).family == "sqp" and n not in PROVISIONAL
+        if controllers.spec(n).family == "sqp"
+        and n not in PROVISIONAL
+        and n not in bench_qp.OWN_BENCHMARK
     ]
     names += list(bench_nlp.DEFAULT_CONTROLLERS)
-    names += [n for n in controllers.registered(include_benchmark=False) if n.startswith("ltv-")]
+    names += [
+        n
+        for n in controllers.registered(include_benchmark=False)
+        if n.startswith("ltv-") and n not in bench_cvxpy.OWN_BENCHMARK
+    ]
     names.append("gpi-lookahead")
     entries = [Entry(n, n) for n in dict.fromkeys(names)]
     entries += [Entry(gpi_label(p), "gpi", {"preset": p}) for p in GPI_BENCH_PRESETS]

@@ -43,14 +43,13 @@ DEFAULT_CONTROLLERS: tuple[str, ...] = (
 )
 """The methods compared by default (those installed here): sparse QPs inside real-time
 iteration and full SQP, the Riccati interior point on the stage structure (HPIPM) and
-the condensed dense QP on DAQP, each through Python and as one compiled call (all four
-provisional rows, :mod:`mpc_zoo.controllers.provisional`, registered through
-:data:`PROVISIONAL_PLUGIN`), the multiple-shooting NLP on IPOPT and on
-FATROP, and the cvxpy LTV-MPC QP. ``ltv-cvxpygen`` is left to ``--controllers``: it
-generates and compiles C once per problem shape, about a minute for each of the cells."""
+the condensed dense QP on DAQP, each through Python and as one compiled call, the
+multiple-shooting NLP on IPOPT and on FATROP, and the cvxpy LTV-MPC QP. ``ltv-cvxpygen``
+is left to ``--controllers``: it generates and compiles C once per problem shape, about a
+minute for each of the cells."""
 PROVISIONAL_PLUGIN = "mpc_zoo.controllers.provisional_rows"
 """The plugin every scaling study loads, in this process and its workers, so that the
-provisional rows can be named."""
+provisional rows (:mod:`mpc_zoo.controllers.provisional`) can be named."""
 DEFAULT_HORIZONS: tuple[int, ...] = (5, 10, 15, 20, 30, 45, 60)
 DEFAULT_OBSTACLES: tuple[int, ...] = (0, 2, 6, 12)
 DEFAULT_OBSTACLE_HORIZON = 15

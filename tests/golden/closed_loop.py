@@ -73,7 +73,20 @@ until recorded (``--single-kind NAME``). Every other registered row must have a 
 NOISE_MODES = ("crn", "course")
 SEEDS = tuple(range(10))
 BENCHMARK_ONLY_SEEDS = (0, 1)
-"""Benchmark-only entries are slow (a rebuild every step, a fine GPI grid): two seeds."""
+"""Benchmark-only entries are slow (a rebuild every step, a fine GPI grid): two seeds.
+So are the catalog's rows recorded on one kind (:data:`ONE_KIND_CATALOG_ROWS`)."""
+ONE_KIND_CATALOG_ROWS: tuple[str, ...] = (
+    "nlp-fatrop-c",
+    "rti-hpipm",
+    "rti-hpipm-c",
+    "sqp-hpipm",
+    "rti-condensed-daqp",
+    "rti-condensed-daqp-c",
+    "ltv-cvxpygen",
+)
+"""Catalog rows built where one machine kind was at hand: pinned, like the provisional
+rows, by the single-kind record (:data:`SINGLE_KIND_RECORD`, on :data:`BENCHMARK_ONLY_SEEDS`)
+until every kind records them (then on :data:`SEEDS`, in the kinds' records)."""
 FLOAT_COLUMNS = (
     "aligned_error_trans",
     "aligned_error_rot",
@@ -141,7 +154,8 @@ def cases_of(name: str, seeds: Iterable[int] | None = None) -> list[tuple[str, s
     import mpc_zoo.controllers as controllers
 
     if seeds is None:
-        seeds = BENCHMARK_ONLY_SEEDS if controllers.spec(name).benchmark_only else SEEDS
+        few = controllers.spec(name).benchmark_only or name in ONE_KIND_CATALOG_ROWS
+        seeds = BENCHMARK_ONLY_SEEDS if few else SEEDS
     return [(name, mode, seed) for mode in NOISE_MODES for seed in seeds]
 
 
@@ -540,18 +554,20 @@ def replace_rows(path: Path, table: pd.DataFrame) -> None:
 
 
 def record_single_kind(names: list[str], replays: int, jobs: int) -> None:
-    """Record ``names`` (provisional rows) on this machine kind: their closed-loop
-    replays into :data:`SINGLE_KIND_RECORD` and their open-loop cases."""
+    """Record ``names`` (provisional rows, or :data:`ONE_KIND_CATALOG_ROWS`) on this
+    machine kind: their closed-loop replays into :data:`SINGLE_KIND_RECORD` and their
+    open-loop cases."""
     from mpc_zoo.controllers.provisional import PROVISIONAL, register_provisional
     from tests.golden.open_loop import record_rows
 
-    unknown = [n for n in names if n not in PROVISIONAL]
+    known = {*PROVISIONAL, *ONE_KIND_CATALOG_ROWS}
+    unknown = [n for n in names if n not in known]
     if unknown:
         raise ValueError(
-            f"--single-kind takes provisional rows; unknown: {unknown}, "
-            f"known: {', '.join(sorted(PROVISIONAL))}"
+            f"--single-kind takes provisional rows and the catalog rows recorded on one "
+            f"kind; unknown: {unknown}, known: {', '.join(sorted(known))}"
         )
-    register_provisional(names)
+    register_provisional([n for n in names if n in PROVISIONAL])
     table = run_replays(names, replays=replays, jobs=jobs)
     table.insert(0, "machine", numerics_platform())
     replace_rows(SINGLE_KIND_RECORD, table)

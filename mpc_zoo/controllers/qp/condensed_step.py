@@ -51,7 +51,15 @@ DATA_RTOL = 1e-9
 """Largest difference of the condensed QP's numbers between the compiled step and the
 numpy path, relative to the largest finite one plus one: rounding, not a formula."""
 OBJECTIVE_RTOL = 1e-6
-"""Largest relative difference of the two solutions' objectives on the condensed QP."""
+"""Largest relative difference of the two solutions' objectives on the condensed QP,
+beside :data:`PRIMAL_TOL`'s share."""
+PRIMAL_TOL = 1e-6
+"""DAQP's primal tolerance. Each solution may leave its rows off by this much, and a row
+moved by it moves the objective by its multiplier: an obstacle row's is at most its
+slack's weight (the exact penalty), so the two objectives may also differ by this times
+the sum of the slack weights. That share matters where the slacks' quadratic weight is
+the regularisation alone (1e-5) and their weights sum to thousands: on the big centre
+obstacle two exact solutions of one QP differ by 9e-4 in an objective of 195."""
 VIOLATION_TOL = 1e-5
 """Largest row violation of the compiled step's solution (DAQP's tolerance is 1e-6)."""
 SETUP_FLAGS: dict[int, str] = {
@@ -389,9 +397,9 @@ def agrees(
     cold) on ``samples`` QPs about the proportional-law guess from perturbed states with
     perturbed controls: the same condensed QP to rounding (:data:`DATA_RTOL`), both
     solved or both not, and a solution as good as the numpy path's, to the solver's
-    tolerance (:data:`OBJECTIVE_RTOL`, :data:`VIOLATION_TOL`). Two exact active-set
-    solutions of an ill-conditioned condensed QP may differ by more than that
-    tolerance in the controls: the objective and the rows are what both meet."""
+    tolerance (:data:`OBJECTIVE_RTOL`, :data:`PRIMAL_TOL`, :data:`VIOLATION_TOL`). Two
+    exact active-set solutions of an ill-conditioned condensed QP may differ by more
+    than that tolerance in the controls: the objective and the rows are what both meet."""
     rng = np.random.default_rng(20261220)
     base = problem.problem.x0_array
     fill = step.fill
@@ -426,7 +434,10 @@ def agrees(
         theirs = _quality(qp, result.x[condenser.u_index], result.x[condenser.s_index])
         if not mine[1] <= VIOLATION_TOL:
             return False
-        if not abs(mine[0] - theirs[0]) <= OBJECTIVE_RTOL * (1.0 + abs(theirs[0])):
+        allowed = OBJECTIVE_RTOL * (1.0 + abs(theirs[0])) + PRIMAL_TOL * float(
+            np.sum(np.abs(qp["f_s"]))
+        )
+        if not abs(mine[0] - theirs[0]) <= allowed:
             return False
     step.reset()
     backend.reset()
