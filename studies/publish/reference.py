@@ -199,12 +199,12 @@ reference, which has none)."""
 
 
 def scaling_entries(quick: bool = False) -> list[Entry]:
-    """Every default controller of ``studies.scaling`` (its provisional rows included,
-    whose plugin it loads) at every horizon of its profile, the obstacle axis's among
-    them; a controller not installed here is recorded as unavailable."""
+    """Every default controller of ``studies.scaling`` at every horizon of its profile,
+    the obstacle axis's among them; a controller not installed here is recorded as
+    unavailable. The study loads the provisional rows' plugin, and so does this."""
     from studies.scaling import plan
 
-    importlib.import_module(plan.PROVISIONAL_PLUGIN)  # registers the rows named below
+    importlib.import_module(plan.PROVISIONAL_PLUGIN)  # as the study does
     profile = plan.QUICK if quick else plan.FULL
     names = plan.QUICK_CONTROLLERS if quick else plan.DEFAULT_CONTROLLERS
     horizons = dict.fromkeys([*profile.horizons, plan.DEFAULT_OBSTACLE_HORIZON])

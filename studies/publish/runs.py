@@ -83,8 +83,9 @@ SAFETY = cli_study(
 )
 
 SCALING = cli_study("studies.scaling", full=[], quick=["--quick"])
-"""The scaling study's defaults: its CEC solvers (the provisional rows included), T
-5-60 and 0-12 obstacles, seeds 0-2, 60 steps; ``--quick`` its smoke profile."""
+"""The scaling study's defaults: its CEC solvers (the stage-structured, condensed and
+compiled rows among them), T 5-60 and 0-12 obstacles, seeds 0-2, 60 steps; ``--quick``
+its smoke profile."""
 REFINEMENT = cli_study("studies.gpi_refinement", full=[], quick=["--quick"])
 """The refinement study's defaults: its three GPI methods on five grids beside
 ``nlp-ipopt``, seeds 0-19; ``--quick`` the tiny MDPs on two small grids."""

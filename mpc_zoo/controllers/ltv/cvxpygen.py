@@ -16,9 +16,9 @@ start both take the same iterations to the same plan (to about 1e-11 on the test
 states, ``tests/test_ltv_cvxpygen.py``). A status other than ``solved`` (or a
 non-finite solution) falls back to the shifted plan as the LTV controller does.
 
-Its row, ``ltv-cvxpygen``, is a provisional one (:mod:`mpc_zoo.controllers.provisional`),
-through the import gate :mod:`~mpc_zoo.controllers.ltv.cvxpygen_gate`, which lists it as
-unavailable, with the reason, where no C/C++ compiler or cmake is found.
+Its row, ``ltv-cvxpygen``, goes through the import gate
+:mod:`~mpc_zoo.controllers.ltv.cvxpygen_gate`, which lists it as unavailable, with the
+reason, where no C/C++ compiler or cmake is found.
 """
 
 from __future__ import annotations
