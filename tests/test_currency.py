@@ -217,3 +217,42 @@ def test_the_refinement_rows_are_its_methods_on_its_grids() -> None:
     [tiny] = [e for e in study.profile_entries(quick=True) if e.label == "gpi grid=7x7x6"]
     assert tiny.settings == {"preset": "tiny", "n_x": 7, "n_y": 7, "n_theta": 6}
     assert study.profile_entries(quick=False) == study.entries()
+
+
+GATES = sorted(
+    {
+        controllers.spec(n).factory.partition(":")[0]
+        for n in controllers.registered(include_benchmark=True)
+        if controllers.spec(n).factory.partition(":")[0].endswith("_gate")
+    }
+)
+
+
+@pytest.mark.parametrize("gate", GATES)
+def test_a_gated_row_resolves_its_settings_where_its_gate_refuses_to_import(
+    monkeypatch: pytest.MonkeyPatch, gate: str
+) -> None:
+    """A row behind an import gate (its toolkit or toolchain missing here: listed as
+    unavailable) still resolves its settings, so a published folder that holds it stays
+    checkable on such a machine (found when CI had no cvxpygen: ``ltv-cvxpygen``)."""
+    import importlib
+    import sys
+
+    from studies.publish.digests import digest
+
+    names = [
+        n
+        for n in controllers.registered(include_benchmark=True)
+        if controllers.spec(n).factory.partition(":")[0] == gate
+    ]
+    real = importlib.import_module
+
+    def refusing(name: str, *args: object, **kwargs: object) -> object:
+        if name == gate:
+            raise ImportError(f"unavailable: {gate} refused by the test")
+        return real(name, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.delitem(sys.modules, gate, raising=False)
+    monkeypatch.setattr(importlib, "import_module", refusing)
+    for name in names:
+        assert isinstance(digest(name), str)

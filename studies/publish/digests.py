@@ -38,10 +38,15 @@ from studies.runner.tasks import settings_digest
 
 GATED_FACTORIES: dict[str, str] = {
     "mpc_zoo.controllers.peers.acados_gate": "mpc_zoo.controllers.peers.acados_peer",
+    "mpc_zoo.controllers.hpipm_rti_gate": "mpc_zoo.controllers.hpipm_rti",
+    "mpc_zoo.controllers.condensed_rti_gate": "mpc_zoo.controllers.condensed_rti",
+    "mpc_zoo.controllers.nlp.fatrop_gate": "mpc_zoo.controllers.nlp.fatrop_generated",
+    "mpc_zoo.controllers.ltv.cvxpygen_gate": "mpc_zoo.controllers.ltv.cvxpygen",
 }
-"""Factory modules that refuse to import where their toolkit is missing (the registry's
-way of listing such a controller as unavailable), and the module the class lives in,
-which imports anywhere: its settings resolve without the toolkit."""
+"""Factory modules that refuse to import where their toolkit or toolchain is missing (the
+registry's way of listing such a controller as unavailable), and the module the class
+lives in, which imports without it: its settings resolve there too, so a published row
+stays checkable on a machine that cannot run it."""
 
 
 @dataclass(frozen=True)
