@@ -42,7 +42,9 @@ import pandas as pd
 import mpc_zoo.controllers as controllers
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
+    add_round_robin_arguments,
     bench_parser,
+    check_round_robin_arguments,
     controllers_or_exit,
     course_note,
     outcome_columns,
@@ -220,10 +222,7 @@ def accuracy_lines(ours: np.ndarray, base: np.ndarray, seeds: range) -> list[str
 
 def build_parser() -> StudyArgumentParser:
     parser = bench_parser("studies.bench_cvxpygen", __doc__)
-    parser.add_argument("--seed", type=int, default=10, help="the timed episodes' seed")
-    parser.add_argument(
-        "--repeats", type=int, default=3, help="episodes per controller, round-robin (default 3)"
-    )
+    add_round_robin_arguments(parser)
     parser.add_argument(
         "--accuracy-seeds",
         type=int,
@@ -243,10 +242,7 @@ def build_parser() -> StudyArgumentParser:
 def check_arguments(args: argparse.Namespace, parser: StudyArgumentParser) -> Scenario:
     """The scenario; a one-line error and exit 2 for a bad argument, before any run."""
     controllers_or_exit(parser, [LTV_CVXPYGEN, OSQP])
-    if args.seed < 0:
-        parser.error(f"--seed must be >= 0, got {args.seed}")
-    if args.repeats < 1:
-        parser.error(f"--repeats must be at least 1, got {args.repeats}")
+    check_round_robin_arguments(parser, args)
     if args.accuracy_seeds < 0:
         parser.error(f"--accuracy-seeds must be >= 0, got {args.accuracy_seeds}")
     return scenario_or_exit(parser, args.scenario)

@@ -30,7 +30,9 @@ import pandas as pd
 import mpc_zoo.controllers as controllers
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
+    add_round_robin_arguments,
     bench_parser,
+    check_round_robin_arguments,
     controllers_or_exit,
     course_note,
     print_lines,
@@ -90,13 +92,7 @@ def summarise(name: str, episodes: list[Episode]) -> dict[str, float | str]:
 
 def build_parser() -> StudyArgumentParser:
     parser = bench_parser("studies.bench_fatrop_codegen", __doc__)
-    parser.add_argument("--seed", type=int, default=10, help="the episodes' seed (default 10)")
-    parser.add_argument(
-        "--repeats",
-        type=int,
-        default=3,
-        help="episodes per controller, interleaved across the two (default 3)",
-    )
+    add_round_robin_arguments(parser)
     add_scenario_argument(parser)
     return parser
 
@@ -104,10 +100,7 @@ def build_parser() -> StudyArgumentParser:
 def check_arguments(args: argparse.Namespace, parser: StudyArgumentParser) -> Scenario:
     """The scenario; a one-line error and exit 2 for a bad argument or a row that cannot
     run here (nlp-fatrop-c without its toolchain: the reason), before any episode."""
-    if args.repeats < 1:
-        parser.error(f"--repeats must be at least 1, got {args.repeats}")
-    if args.seed < 0:
-        parser.error(f"--seed must be >= 0, got {args.seed}")
+    check_round_robin_arguments(parser, args)
     controllers_or_exit(parser, [BASELINE, GENERATED])
     return scenario_or_exit(parser, args.scenario)
 

@@ -219,11 +219,15 @@ def test_the_refinement_rows_are_its_methods_on_its_grids() -> None:
     assert study.profile_entries(quick=False) == study.entries()
 
 
+def _factory_module(name: str) -> str:
+    return controllers.spec(name).factory.partition(":")[0]
+
+
 GATES = sorted(
     {
-        controllers.spec(n).factory.partition(":")[0]
+        _factory_module(n)
         for n in controllers.registered(include_benchmark=True)
-        if controllers.spec(n).factory.partition(":")[0].endswith("_gate")
+        if _factory_module(n).endswith("_gate")
     }
 )
 
@@ -241,9 +245,7 @@ def test_a_gated_row_resolves_its_settings_where_its_gate_refuses_to_import(
     from studies.publish.digests import digest
 
     names = [
-        n
-        for n in controllers.registered(include_benchmark=True)
-        if controllers.spec(n).factory.partition(":")[0] == gate
+        n for n in controllers.registered(include_benchmark=True) if _factory_module(n) == gate
     ]
     real = importlib.import_module
 

@@ -248,4 +248,4 @@ def test_the_benchmark_says_met_or_missed_and_refuses_bad_arguments(
         bench.main(["--repeats", "0"])
     assert excinfo.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--repeats must be at least 1" in err[-1]
+    assert len(err) == 1 and "--repeats must be >= 1" in err[-1]

@@ -74,7 +74,7 @@ NOISE_MODES = ("crn", "course")
 SEEDS = tuple(range(10))
 BENCHMARK_ONLY_SEEDS = (0, 1)
 """Benchmark-only entries are slow (a rebuild every step, a fine GPI grid): two seeds.
-So are the catalog's rows recorded on one kind (:data:`ONE_KIND_CATALOG_ROWS`)."""
+The catalog's rows recorded on one kind (:data:`ONE_KIND_CATALOG_ROWS`) take them too."""
 ONE_KIND_CATALOG_ROWS: tuple[str, ...] = (
     "nlp-fatrop-c",
     "rti-hpipm",
