@@ -21,7 +21,7 @@ if not casadi.has_conic("hpipm"):
 import mpc_zoo.controllers as controllers  # noqa: E402
 from mpc_zoo.controllers.base import Status  # noqa: E402
 from mpc_zoo.controllers.qp.backends import hpipm, installed_backends  # noqa: E402
-from mpc_zoo.controllers.qp.backends.hpipm import HPIPMBackend  # noqa: E402
+from mpc_zoo.controllers.qp.backends.hpipm import MU0, HPIPMBackend  # noqa: E402
 from mpc_zoo.controllers.qp.stages import stage_form  # noqa: E402
 from mpc_zoo.controllers.qp.structure import QPData  # noqa: E402
 from mpc_zoo.controllers.sqp import SQPController  # noqa: E402
@@ -236,8 +236,30 @@ def test_the_warm_start_changes_the_iterations_not_the_solution(problem: Problem
         runs[warm] = simulate(ctrl, seed=0, n_steps=steps)
     np.testing.assert_allclose(runs[True].controls, runs[False].controls, atol=1e-5)
     iterations = {warm: sum(r.iterations for r in run.results) for warm, run in runs.items()}
-    # measured on seed 0: 10.4 a step warm, 11.1 cold
+    # measured on seed 0: 7.5 a step warm, 11.4 cold (at MU0)
     assert iterations[True] < iterations[False]
+
+
+def test_mu0_changes_the_iterations_not_the_solution(problem: Problem) -> None:
+    """MU0 (30) starts the path farther from the boundary than HPIPM's default (10) and
+    takes fewer iterations to the same controls."""
+    steps = 40
+    runs = {}
+    for mu0 in (MU0, 10.0):
+        ctrl = SQPController(problem, backend="hpipm", fill="numpy")
+        ctrl._backend = HPIPMBackend(ctrl.structure, tol=ctrl.qp_tol, mu0=mu0)
+        ctrl._backend.prepare(ctrl._qp.data())
+        runs[mu0] = simulate(ctrl, seed=0, n_steps=steps)
+    np.testing.assert_allclose(runs[MU0].controls, runs[10.0].controls, atol=1e-5)
+    iterations = {mu0: sum(r.iterations for r in run.results) for mu0, run in runs.items()}
+    # measured on seed 0: 7.5 a step at MU0, 10.4 at 10
+    assert iterations[MU0] < iterations[10.0]
+
+
+@pytest.mark.parametrize("mu0", [0.0, -1.0, math.inf, "30"])
+def test_a_bad_mu0_is_refused_by_name(ours: SQPController, mu0: object) -> None:
+    with pytest.raises(ValueError, match="mu0 must be"):
+        HPIPMBackend(ours.structure, mu0=mu0)  # type: ignore[arg-type]
 
 
 def test_a_qp_of_another_shape_is_refused(ours: SQPController) -> None:

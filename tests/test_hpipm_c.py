@@ -214,6 +214,23 @@ def test_the_agreement_check_refuses_a_corrupted_step(
         HPIPMRTIController(problem)
 
 
+def test_the_step_starts_from_the_backends_mu0(compiled: Any, problem: Problem) -> None:
+    """The C step sets HPIPM's mu0 from the backend (as the plugin does): given another,
+    its cold solves leave the plugin's."""
+    step, backend = compiled._step, compiled._backend
+    assert step._struct.mu0 == backend.mu0
+    assert hpipm_step.disagreement(step, backend, compiled.cec, compiled._layout) is None
+    step._struct.mu0 = backend.mu0 / 3.0
+    try:
+        setup = step._lib.mpc_zoo_hpipm_setup(step._ref)
+        assert setup == 0
+        found = hpipm_step.disagreement(step, backend, compiled.cec, compiled._layout)
+    finally:
+        step._struct.mu0 = backend.mu0
+        step._lib.mpc_zoo_hpipm_setup(step._ref)
+    assert found is not None and ", cold: the solutions differ" in found
+
+
 def test_a_stage_form_that_does_not_fit_is_refused(compiled: Any) -> None:
     from dataclasses import replace
 

@@ -62,7 +62,7 @@ typedef struct {
     double *nominal;           /* the fill's nominal controls (T, 2) */
     double *w, *guess, *last;  /* stage-form order (n): the solution, the start, the last one */
     int mode, retry_mode, iter_max, warm_start;
-    double tol;
+    double tol, mu0;
     void *hp;                  /* the HPIPM objects, created by the setup */
     /* outputs */
     double *plan_controls;     /* (T, 2), clipped into the box */
@@ -93,7 +93,8 @@ static double now(void)
 
 static size_t aligned(size_t size) { return (size + 63) / 64 * 64; }
 
-/* The arguments of one mode: HPIPM's defaults, then the plugin row's settings. */
+/* The arguments of one mode: HPIPM's defaults, then the plugin row's settings (the
+   plugin sets mu0 after the mode's defaults too). */
 static void set_arg(const Step *st, int mode, struct d_ocp_qp_ipm_arg *arg)
 {
     d_ocp_qp_ipm_arg_set_default((enum hpipm_mode)mode, arg);
@@ -103,6 +104,7 @@ static void set_arg(const Step *st, int mode, struct d_ocp_qp_ipm_arg *arg)
     arg->res_m_max = st->tol;
     arg->iter_max = st->iter_max;
     arg->warm_start = st->warm_start;
+    arg->mu0 = st->mu0;
 }
 
 static void set_dims(const Step *st, const Hpipm *hp, struct d_ocp_qp_dim *dim)

@@ -98,6 +98,7 @@ class _Step(ctypes.Structure):
         *((name, _D) for name in ("nominal", "w", "guess", "last")),
         *((name, ctypes.c_int) for name in ("mode", "retry_mode", "iter_max", "warm_start")),
         ("tol", ctypes.c_double),
+        ("mu0", ctypes.c_double),
         ("hp", ctypes.c_void_p),
         ("plan_controls", _D),
         ("plan_states", _D),
@@ -237,6 +238,7 @@ class HPIPMStep:
         st.iter_max = backend.max_iter
         st.warm_start = int(backend.warm_start_primal)
         st.tol = backend.tol
+        st.mu0 = backend.mu0
         self.plan_controls = np.zeros((T, 2))
         self.plan_states = np.zeros((T + 1, 3))
         st.plan_controls = _pointer(self.plan_controls, _D, np.float64)

@@ -24,8 +24,8 @@ What the plugin's defects ask of this backend:
 
 Warm start: HPIPM's ``warm_start`` option starts from the primal guess, the last solution
 shifted by one stage (what the real-time iteration passes) or, without one, the last
-solution: 10.4 iterations a step against 11.1 cold over 40 closed-loop steps, the same
-controls to 1e-5.
+solution: 7.5 iterations a step against 11.4 cold over 40 closed-loop steps (seed 0, at
+:data:`MU0`; 10.4 against 11.1 at HPIPM's default 10), the same controls to 2e-6.
 
 Status: HPIPM's return status 0 is a solution; every other (iteration cap, minimum step
 length, NaN, inconsistent equalities; an infeasible QP ends in one of them, as HPIPM
@@ -45,6 +45,7 @@ import numpy as np
 from mpc_zoo.controllers.qp.backends.base import Gather, QPBackend
 from mpc_zoo.controllers.qp.stages import StageForm, stage_form
 from mpc_zoo.controllers.qp.structure import FloatArray, QPData, QPResult, QPStructure
+from mpc_zoo.validation import real
 
 INFINITY = 1e6
 """Infinite sides and boxes as HPIPM gets them. Not the plugin's default 1e8: boxes that
@@ -55,6 +56,17 @@ MODES: tuple[str, ...] = ("speed", "speed_abs", "balance", "robust")
 """HPIPM's solver modes (``d_ocp_qp_ipm_arg_set_default``). The default, "speed", stops on
 the residuals; "speed_abs" stops on the duality measure alone, which left controls up to
 2e-2 off at steps with an active slack (the L1 penalty's kink) over 40 closed-loop steps."""
+MU0 = 30.0
+"""HPIPM's initial barrier parameter ``mu0`` (its "speed" mode's default is 10), for both
+modes and the retry. Chosen on the course problem's seeds 100-119 (``rti-hpipm-c``, mean
+iterations a step: 10.8 at 10, 9.4 at 15, 8.1 at 20, 7.8 at 30, 8.0 at 50, 8.1 at 100,
+8.5 at 300, 8.8 at 1000) and confirmed on seeds 0-19: 7.7 iterations a step against
+10.7 at 10, the mean aligned error the same to 1e-5 (paired difference 6e-6, SE 1e-5).
+Full SQP (``sqp-hpipm``, seeds 100-104): 74.8 QP iterations a step against 100.8, the same
+aligned error. With the warm primal start (the default ``t0_init``), the slacks start at
+the guess's distance to each bound and their multipliers at ``mu0`` over it, so a larger
+``mu0`` starts the multipliers of the constraints the guess leaves inactive away from zero
+and the path's first steps long."""
 RETRY_MODE = "robust"
 """The mode of the one retry after a solve that stops at the iteration cap or the minimum
 step length. Over two full-SQP episodes (seeds 0 and 1, the SQP default tolerance 1e-9)
@@ -92,8 +104,9 @@ class HPIPMBackend(QPBackend):
     install_hint: ClassVar[str] = "pip install 'casadi>=3.6' (its wheels ship the hpipm plugin)"
     # HPIPM's residual tolerances (stationarity, equalities, inequalities, complementarity)
     # in "speed" mode. RTI: 1e-8 costs ~2% more iterations than 1e-7 (11.1 against 11.0 a
-    # step over 40 closed-loop steps) for controls 30x closer to a tight Clarabel's. SQP:
-    # tighter, as the predicted decrease is compared with the QP's tolerance.
+    # step over 40 closed-loop steps, at mu0 10) for controls 30x closer to a tight
+    # Clarabel's. SQP: tighter, as the predicted decrease is compared with the QP's
+    # tolerance.
     default_tol: ClassVar[dict[str, float]] = {"rti": 1e-8, "sqp": 1e-9}
 
     def __init__(
@@ -103,6 +116,7 @@ class HPIPMBackend(QPBackend):
         max_iter: int = 100,
         mode: str = "speed",
         warm_start: bool = True,
+        mu0: float = MU0,
     ) -> None:
         super().__init__(structure, tol, max_iter)
         import casadi
@@ -110,6 +124,8 @@ class HPIPMBackend(QPBackend):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         self.mode = mode
+        self.mu0 = real(mu0, "mu0", 0.0, low_open=True)
+        """HPIPM's initial barrier parameter (:data:`MU0`)."""
         self.warm_start_primal = bool(warm_start)
         form = stage_form(structure)
         self.form: StageForm = form
@@ -134,6 +150,7 @@ class HPIPMBackend(QPBackend):
                 "res_d_max": self.tol,
                 "res_m_max": self.tol,
                 "warm_start": int(self.warm_start_primal),
+                "mu0": self.mu0,
             },
         }
         self.solver: Any = casadi.conic("hpipm_qp", "hpipm", {"h": H_sp, "a": A_sp}, options)
