@@ -27,6 +27,14 @@ higher than the accuracy-matched row's by more than two of its standard errors, 
 acados' own reported time per step (its linearisation, condensing and HPIPM): the rest of
 ``peer-acados-rti``'s step is the exchange with the worker process acados runs in.
 
+``peer-acados-rti`` solves the problem of the peers' preset (``sigma-margin``, fixed
+margins), not the project's default (``tuned``, a heading-aware margin that the
+linearisation makes more cautious). So where acados is installed each HPIPM row is also
+timed on acados' problem (``preset=sigma-margin``), with its ratio to acados and the same
+target, and its aligned error over the accuracy seeds is compared with acados' on the same
+seeds: equal or lower when the paired difference is not above two of its standard errors
+(the rule of ``studies.peers.versus``).
+
 Timings on a shared 2-core machine are noisy and inflated; compare controllers run in
 the same invocation.
 """
@@ -41,6 +49,7 @@ import numpy as np
 import pandas as pd
 
 import mpc_zoo.controllers as controllers
+from mpc_zoo.controllers.peers.common import PEER_DEFAULT_PRESET
 from mpc_zoo.controllers.qp.hpipm_step import toolchain_problem
 from mpc_zoo.scenarios import Scenario
 from studies.bench_common import (
@@ -73,24 +82,36 @@ ACADOS_RATIO_TARGET = 0.3
 ACCURACY_SE = 2.0
 """An HPIPM row's mean aligned error at most this many standard errors above the matched
 row's."""
-Run = tuple[str, float | None]
-"""A controller's name and the QP tolerance it is given (None: its own)."""
-MATCHED: Run = (OSQP, MATCHED_TOL)
+PEER_PRESET = PEER_DEFAULT_PRESET
+"""The CEC preset whose problem ``peer-acados-rti`` solves (the peers' default): where
+acados is installed each HPIPM row is also timed on it, and its tracking error compared
+with acados' on the same problem."""
+Run = tuple[str, float | None, str | None]
+"""A controller's name, the QP tolerance it is given and its CEC preset (None: its own)."""
+MATCHED: Run = (OSQP, MATCHED_TOL, None)
 SQP_HPIPM = "sqp-hpipm"
 SQP_BASELINES: tuple[str, ...] = ("sqp-osqp", "sqp-clarabel")
 """The same-run rows ``--sqp`` compares sqp-hpipm with (no target: full SQP is no real-time
 row)."""
 
 
-def label_of(run: Run) -> str:
-    name, tol = run
-    return name if tol is None else f"{name} qp_tol={tol:g}"
+def _parts(run: Run | tuple[str, float | None]) -> Run:
+    """``run`` with its preset (a pair has none)."""
+    return (run[0], run[1], run[2] if len(run) > 2 else None)
 
 
-def make(run: Run, scen: Scenario) -> controllers.Controller:
+def label_of(run: Run | tuple[str, float | None]) -> str:
+    name, tol, preset = _parts(run)
+    label = name if tol is None else f"{name} qp_tol={tol:g}"
+    return label if preset is None else f"{label} preset={preset}"
+
+
+def make(run: Run | tuple[str, float | None], scen: Scenario) -> controllers.Controller:
     """The controller of ``run`` on the scenario's problem."""
-    name, tol = run
+    name, tol, preset = _parts(run)
     settings: dict[str, Any] = {} if tol is None else {"qp_tol": tol}
+    if preset is not None:
+        settings["preset"] = preset
     return controllers.make(name, problem=scen.problem, **settings)
 
 
@@ -108,19 +129,36 @@ def _ratio_verdict(ratio: float, limit: float) -> str:
 
 
 def step_target_lines(table: pd.DataFrame, acados: bool) -> list[str]:
-    """Each timed HPIPM row's ratios to the same-run rows and the step-time targets."""
+    """Each timed HPIPM row's ratios to the same-run rows and the step-time targets, then
+    (where acados was timed) each HPIPM row's on acados' problem against acados."""
     lines: list[str] = []
     for name in HPIPM_ROWS:
         if name in table.index:
             lines += _row_target_lines(table, name, acados)
+    for name in HPIPM_ROWS:
+        label = label_of(on_peer_problem(name))
+        if label in table.index and ACADOS in table.index:
+            lines += _ratio_lines(table, label, (ACADOS,))
     return lines
 
 
 def _row_target_lines(table: pd.DataFrame, name: str, acados: bool) -> list[str]:
     """One HPIPM row's ratios to the same-run rows and its step-time targets."""
+    lines = _ratio_lines(table, name, (OSQP, label_of(MATCHED), ACADOS))
+    if not acados:
+        lines.append(
+            f"target {name} median step <= {ACADOS_RATIO_TARGET:g} x same-run {ACADOS}: "
+            f"not measured ({ACADOS} needs acados, not installed here)"
+        )
+    return lines
+
+
+def _ratio_lines(table: pd.DataFrame, name: str, bases: tuple[str, ...]) -> list[str]:
+    """Row ``name``'s median and p95 ratios to each of ``bases`` timed in the same run,
+    with the target of the matched row and of acados."""
     row = table.loc[name]
     lines = []
-    for base in (OSQP, label_of(MATCHED), ACADOS):
+    for base in bases:
         if base not in table.index:
             continue
         ratios = {
@@ -138,11 +176,6 @@ def _row_target_lines(table: pd.DataFrame, name: str, acados: bool) -> list[str]
         lines.append(text)
         if base == ACADOS:
             lines += _acados_own_lines(table, name)
-    if not acados:
-        lines.append(
-            f"target {name} median step <= {ACADOS_RATIO_TARGET:g} x same-run {ACADOS}: "
-            f"not measured ({ACADOS} needs acados, not installed here)"
-        )
     return lines
 
 
@@ -195,9 +228,30 @@ def accuracy_line(hpipm: np.ndarray, reference: np.ndarray, seeds: range, name: 
     )
 
 
+def peer_accuracy_line(ours: np.ndarray, peer: np.ndarray, seeds: range, label: str) -> str:
+    """The HPIPM row ``label`` (on acados' problem) against ``peer-acados-rti`` on the same
+    seeds (common random numbers): its aligned error equal or lower when the mean paired
+    difference is not positive, or not above two standard errors of the differences (the
+    rule of ``studies.peers.versus``)."""
+    diff = ours - peer
+    mean, se = float(diff.mean()), standard_error(diff)
+    met = mean <= 0.0 or (np.isfinite(se) and mean <= ACCURACY_SE * se)
+    return (
+        f"target {label} aligned error vs {ACADOS} (the same problem), seeds "
+        f"{seeds.start}-{seeds.stop - 1}: mean {ours.mean():.4f} vs {peer.mean():.4f}; paired "
+        f"difference {mean:+.4f} ± {se:.4f}: "
+        + ("equal or lower: met" if met else f"higher beyond {ACCURACY_SE:g} SE: MISSED")
+    )
+
+
+def on_peer_problem(name: str) -> Run:
+    """The run of ``name`` on the problem ``peer-acados-rti`` solves (:data:`PEER_PRESET`)."""
+    return (name, None, PEER_PRESET)
+
+
 def _own(name: str) -> Run:
     """The run of ``name`` with its own QP tolerance."""
-    return (name, None)
+    return (name, None, None)
 
 
 def build_parser() -> StudyArgumentParser:
@@ -225,18 +279,18 @@ def planned_runs(args: argparse.Namespace, parser: StudyArgumentParser) -> list[
     check_round_robin_arguments(parser, args)
     if args.accuracy_seeds < 0:
         parser.error(f"--accuracy-seeds must be >= 0, got {args.accuracy_seeds}")
-    runs: list[Run] = [(HPIPM, None)]
+    hpipm = [HPIPM]
     if HPIPM_C in controllers.available(include_benchmark=True):
-        runs.append((HPIPM_C, None))
+        hpipm.append(HPIPM_C)
     else:
         reason = toolchain_problem() or "its module failed to import"
         print(f"{HPIPM_C}: not available here ({reason}); {HPIPM} is timed without it")
-    runs += [(OSQP, None), MATCHED]
+    runs: list[Run] = [*map(_own, hpipm), _own(OSQP), MATCHED]
     if ACADOS in controllers.available():
-        runs.append((ACADOS, None))
+        runs += [_own(ACADOS), *(on_peer_problem(name) for name in hpipm)]
     if args.sqp:
         controllers_or_exit(parser, [SQP_HPIPM, *SQP_BASELINES])
-        runs += [(name, None) for name in (SQP_HPIPM, *SQP_BASELINES)]
+        runs += [_own(name) for name in (SQP_HPIPM, *SQP_BASELINES)]
     return runs
 
 
@@ -251,6 +305,12 @@ def print_report(table: pd.DataFrame, scen: Scenario, args: argparse.Namespace) 
         errors = {run: aligned_errors(run, seeds, scen) for run in [*map(_own, timed), MATCHED]}
         for name in timed:
             print(accuracy_line(errors[_own(name)], errors[MATCHED], seeds, name))
+        on_peer = [run for run in map(on_peer_problem, timed) if label_of(run) in table.index]
+        if on_peer:
+            peer = aligned_errors(_own(ACADOS), seeds, scen)
+            for run in on_peer:
+                ours = aligned_errors(run, seeds, scen)
+                print(peer_accuracy_line(ours, peer, seeds, label_of(run)))
 
 
 def main(argv: list[str] | None = None) -> int:

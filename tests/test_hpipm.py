@@ -313,6 +313,40 @@ def test_the_benchmark_says_met_or_missed_and_refuses_bad_arguments(
     assert len(err) == 1 and "--accuracy-seeds must be >= 0" in err[0]
 
 
+def test_the_benchmark_compares_each_row_with_acados_on_acados_problem() -> None:
+    import pandas as pd
+
+    from studies import bench_hpipm as bench
+
+    run = bench.on_peer_problem(NAME)
+    label = bench.label_of(run)
+    assert label == f"{NAME} preset={bench.PEER_PRESET}" and bench.PEER_PRESET == "sigma-margin"
+    assert bench.label_of(("rti-osqp", 1e-7)) == bench.label_of(bench.MATCHED)
+    # the row on acados' problem: its ratio to acados and the same target, nothing else
+    table = pd.DataFrame(
+        {
+            "step_median": [0.3, 0.25, 0.9, 1.0, 1.0],
+            "step_p95": [0.8, 0.7, 2.0, 2.0, 2.0],
+            "solver_own_median": [np.nan, np.nan, 0.2, 0.9, 0.5],
+        },
+        index=[NAME, label, "rti-osqp", bench.label_of(bench.MATCHED), bench.ACADOS],
+    )
+    lines = bench.step_target_lines(table, acados=True)
+    assert lines[-2] == (
+        f"ratio {label} / same-run {bench.ACADOS}: median 0.25, p95 0.35; "
+        "target median ratio 0.250 <= 0.3: met"
+    )
+    assert lines[-1].startswith(f"{label} median step 0.250 ms is 0.50 x {bench.ACADOS}'s own")
+    peer = np.array([22.0, 23.0, 24.0])
+    seeds = range(3)
+    assert bench.peer_accuracy_line(peer - 0.1, peer, seeds, label).endswith("equal or lower: met")
+    # higher, but within two standard errors of the paired differences: equal
+    noisy = peer + np.array([0.3, -0.1, 0.1])
+    assert bench.peer_accuracy_line(noisy, peer, seeds, label).endswith("met")
+    higher = bench.peer_accuracy_line(peer + np.array([0.9, 1.0, 1.1]), peer, seeds, label)
+    assert "paired difference +1.0000 ± 0.0577" in higher and higher.endswith("MISSED")
+
+
 def test_the_benchmark_times_its_rows_round_robin(capsys: pytest.CaptureFixture[str]) -> None:
     from studies import bench_hpipm as bench
     from studies.bench_common import load_scenario, print_episode_table, round_robin_table
