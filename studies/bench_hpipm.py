@@ -95,20 +95,15 @@ SQP_BASELINES: tuple[str, ...] = ("sqp-osqp", "sqp-clarabel")
 row)."""
 
 
-def _parts(run: Run | tuple[str, float | None]) -> Run:
-    """``run`` with its preset (a pair has none)."""
-    return (run[0], run[1], run[2] if len(run) > 2 else None)
-
-
-def label_of(run: Run | tuple[str, float | None]) -> str:
-    name, tol, preset = _parts(run)
+def label_of(run: Run) -> str:
+    name, tol, preset = run
     label = name if tol is None else f"{name} qp_tol={tol:g}"
     return label if preset is None else f"{label} preset={preset}"
 
 
-def make(run: Run | tuple[str, float | None], scen: Scenario) -> controllers.Controller:
+def make(run: Run, scen: Scenario) -> controllers.Controller:
     """The controller of ``run`` on the scenario's problem."""
-    name, tol, preset = _parts(run)
+    name, tol, preset = run
     settings: dict[str, Any] = {} if tol is None else {"qp_tol": tol}
     if preset is not None:
         settings["preset"] = preset

@@ -321,7 +321,7 @@ def test_the_benchmark_compares_each_row_with_acados_on_acados_problem() -> None
     run = bench.on_peer_problem(NAME)
     label = bench.label_of(run)
     assert label == f"{NAME} preset={bench.PEER_PRESET}" and bench.PEER_PRESET == "sigma-margin"
-    assert bench.label_of(("rti-osqp", 1e-7)) == bench.label_of(bench.MATCHED)
+    assert bench.label_of(("rti-osqp", 1e-7, None)) == bench.label_of(bench.MATCHED)
     # the row on acados' problem: its ratio to acados and the same target, nothing else
     table = pd.DataFrame(
         {
@@ -352,7 +352,7 @@ def test_the_benchmark_times_its_rows_round_robin(capsys: pytest.CaptureFixture[
     from studies.bench_common import load_scenario, print_episode_table, round_robin_table
 
     scen = load_scenario("course")
-    runs = [("rti-osqp", None), ("rti-osqp", 1e-5)]
+    runs = [("rti-osqp", None, None), ("rti-osqp", 1e-5, None)]
     table = round_robin_table(runs, lambda run: bench.make(run, scen), scen, 0, bench.label_of, 2)
     assert list(table.index) == ["rti-osqp", "rti-osqp qp_tol=1e-05"]
     progress = capsys.readouterr().err.splitlines()
