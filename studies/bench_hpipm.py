@@ -64,6 +64,7 @@ from studies.bench_common import (
     standard_error,
 )
 from studies.cli import StudyArgumentParser, add_scenario_argument
+from studies.peers import versus
 
 HPIPM = "rti-hpipm"
 """The HPIPM row (CasADi's conic plugin)."""
@@ -225,17 +226,18 @@ def accuracy_line(hpipm: np.ndarray, reference: np.ndarray, seeds: range, name: 
 
 def peer_accuracy_line(ours: np.ndarray, peer: np.ndarray, seeds: range, label: str) -> str:
     """The HPIPM row ``label`` (on acados' problem) against ``peer-acados-rti`` on the same
-    seeds (common random numbers): its aligned error equal or lower when the mean paired
-    difference is not positive, or not above two standard errors of the differences (the
-    rule of ``studies.peers.versus``)."""
-    diff = ours - peer
-    mean, se = float(diff.mean()), standard_error(diff)
-    met = mean <= 0.0 or (np.isfinite(se) and mean <= ACCURACY_SE * se)
+    seeds (common random numbers), by the rule of ``studies.peers.versus``
+    (:func:`~studies.peers.versus.equal_or_lower`)."""
+    mean, se = versus.paired_difference(ours, peer)
     return (
         f"target {label} aligned error vs {ACADOS} (the same problem), seeds "
         f"{seeds.start}-{seeds.stop - 1}: mean {ours.mean():.4f} vs {peer.mean():.4f}; paired "
         f"difference {mean:+.4f} ± {se:.4f}: "
-        + ("equal or lower: met" if met else f"higher beyond {ACCURACY_SE:g} SE: MISSED")
+        + (
+            "equal or lower: met"
+            if versus.equal_or_lower(mean, se)
+            else f"higher beyond {versus.EQUAL_SE:g} SE: MISSED"
+        )
     )
 
 

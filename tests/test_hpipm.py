@@ -10,6 +10,7 @@ import math
 import subprocess
 import sys
 import textwrap
+from typing import Any
 
 import numpy as np
 import pytest
@@ -226,34 +227,31 @@ def test_the_conic_is_called_directly_never_inside_an_mx_function(
     assert done.returncode < 0, done.stderr.decode()[-2000:]
 
 
+def _forty_steps(problem: Problem, **backend_options: Any) -> Any:
+    """Seed 0's first 40 closed-loop steps of RTI on an HPIPM backend with these options;
+    the rollout and its total QP iterations."""
+    ctrl = SQPController(problem, backend="hpipm", fill="numpy")
+    ctrl._backend = HPIPMBackend(ctrl.structure, tol=ctrl.qp_tol, **backend_options)
+    ctrl._backend.prepare(ctrl._qp.data())
+    run = simulate(ctrl, seed=0, n_steps=40)
+    return run, sum(r.iterations for r in run.results)
+
+
 def test_the_warm_start_changes_the_iterations_not_the_solution(problem: Problem) -> None:
-    steps = 40
-    runs = {}
-    for warm in (True, False):
-        ctrl = SQPController(problem, backend="hpipm", fill="numpy")
-        ctrl._backend = HPIPMBackend(ctrl.structure, tol=ctrl.qp_tol, warm_start=warm)
-        ctrl._backend.prepare(ctrl._qp.data())
-        runs[warm] = simulate(ctrl, seed=0, n_steps=steps)
-    np.testing.assert_allclose(runs[True].controls, runs[False].controls, atol=1e-5)
-    iterations = {warm: sum(r.iterations for r in run.results) for warm, run in runs.items()}
+    warm, warm_iterations = _forty_steps(problem, warm_start=True)
+    cold, cold_iterations = _forty_steps(problem, warm_start=False)
+    np.testing.assert_allclose(warm.controls, cold.controls, atol=1e-5)
     # measured on seed 0: 7.5 a step warm, 11.4 cold (at MU0)
-    assert iterations[True] < iterations[False]
+    assert warm_iterations < cold_iterations
 
 
 def test_mu0_changes_the_iterations_not_the_solution(problem: Problem) -> None:
-    """MU0 (30) starts the path farther from the boundary than HPIPM's default (10) and
-    takes fewer iterations to the same controls."""
-    steps = 40
-    runs = {}
-    for mu0 in (MU0, 10.0):
-        ctrl = SQPController(problem, backend="hpipm", fill="numpy")
-        ctrl._backend = HPIPMBackend(ctrl.structure, tol=ctrl.qp_tol, mu0=mu0)
-        ctrl._backend.prepare(ctrl._qp.data())
-        runs[mu0] = simulate(ctrl, seed=0, n_steps=steps)
-    np.testing.assert_allclose(runs[MU0].controls, runs[10.0].controls, atol=1e-5)
-    iterations = {mu0: sum(r.iterations for r in run.results) for mu0, run in runs.items()}
+    """MU0 (30) takes fewer iterations than HPIPM's default (10) to the same controls."""
+    ours, our_iterations = _forty_steps(problem, mu0=MU0)
+    default, default_iterations = _forty_steps(problem, mu0=10.0)
+    np.testing.assert_allclose(ours.controls, default.controls, atol=1e-5)
     # measured on seed 0: 7.5 a step at MU0, 10.4 at 10
-    assert iterations[MU0] < iterations[10.0]
+    assert our_iterations < default_iterations
 
 
 @pytest.mark.parametrize("mu0", [0.0, -1.0, math.inf, "30"])

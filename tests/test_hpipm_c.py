@@ -214,7 +214,7 @@ def test_the_agreement_check_refuses_a_corrupted_step(
         HPIPMRTIController(problem)
 
 
-def test_the_step_starts_from_the_backends_mu0(compiled: Any, problem: Problem) -> None:
+def test_the_step_starts_from_the_backends_mu0(compiled: Any) -> None:
     """The C step sets HPIPM's mu0 from the backend (as the plugin does): given another,
     its cold solves leave the plugin's."""
     step, backend = compiled._step, compiled._backend

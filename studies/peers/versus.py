@@ -133,6 +133,18 @@ def paired_difference(project: FloatArray, peer: FloatArray) -> tuple[float, flo
     return float(np.mean(diff)), sem
 
 
+EQUAL_SE = 2.0
+"""A paired difference above zero by at most this many of its standard errors is
+seed-to-seed noise: the project's error counts as equal to the peer's."""
+
+
+def equal_or_lower(mean: float, sem: float) -> bool:
+    """Whether a paired difference ``project - peer`` (its mean and standard error) says
+    the project's error is equal or lower: not above zero, or not by more than
+    :data:`EQUAL_SE` standard errors."""
+    return mean <= 0.0 or (math.isfinite(sem) and mean <= EQUAL_SE * sem)
+
+
 Pair = tuple[str, str, float | None]
 
 
@@ -179,10 +191,7 @@ def print_pairs(pairs: list[Pair], times: dict[str, Timing], errors: dict[str, F
         verdict = (
             "-" if target is None else f"<= {target}: {'met' if ratio <= target else 'MISSED'}"
         )
-        # "Equal or lower": the paired difference is not above zero by more than two
-        # standard errors (seed-to-seed noise).
-        equal_or_lower = mean <= 0.0 or (math.isfinite(sem) and mean <= 2.0 * sem)
-        error_verdict = "equal or lower" if equal_or_lower else "HIGHER"
+        error_verdict = "equal or lower" if equal_or_lower(mean, sem) else "HIGHER"
         print(
             f"| `{project}` vs `{peer}` | {ratio:.3f} | {verdict} | {mean:+.2f} ± {sem:.2f} "
             f"({error_verdict}) |"

@@ -108,8 +108,7 @@ def pair_row(
         peer_error=float(np.mean(errors[peer])),
         error_difference=mean,
         error_difference_se=sem,
-        # versus's rule: "equal or lower" unless above zero by more than two standard errors
-        error_equal_or_lower=bool(mean <= 0.0 or (math.isfinite(sem) and mean <= 2.0 * sem)),
+        error_equal_or_lower=versus.equal_or_lower(mean, sem),
         peer_setup_s=times[peer].setup_s,
     )
     return row

@@ -63,10 +63,9 @@ iterations a step: 10.8 at 10, 9.4 at 15, 8.1 at 20, 7.8 at 30, 8.0 at 50, 8.1 a
 8.5 at 300, 8.8 at 1000) and confirmed on seeds 0-19: 7.7 iterations a step against
 10.7 at 10, the mean aligned error the same to 1e-5 (paired difference 6e-6, SE 1e-5).
 Full SQP (``sqp-hpipm``, seeds 100-104): 74.8 QP iterations a step against 100.8, the same
-aligned error. With the warm primal start (the default ``t0_init``), the slacks start at
-the guess's distance to each bound and their multipliers at ``mu0`` over it, so a larger
-``mu0`` starts the multipliers of the constraints the guess leaves inactive away from zero
-and the path's first steps long."""
+aligned error. HPIPM starts each inequality's multiplier at ``mu0`` over its slack
+(``t0_init`` 2, the default), so ``mu0`` sets how far from complementarity the path
+starts."""
 RETRY_MODE = "robust"
 """The mode of the one retry after a solve that stops at the iteration cap or the minimum
 step length. Over two full-SQP episodes (seeds 0 and 1, the SQP default tolerance 1e-9)
